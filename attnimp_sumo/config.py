@@ -248,7 +248,10 @@ class RunnerConfig:
     backend: ``local`` (a pebble process pool) or ``ray``.
     workers: worker processes (0 = the number of cores); with fewer tasks than workers a task forks
         several branches at once instead.
-    task_timeout [s]: a task (one scenario's scenes) running longer is killed and retried.
+    chunk_scenes: at most this many scenes per task (0 = one task per scenario). A scenario's scenes are
+        split in time order into tasks that each simulate from the start to their first scene, so one
+        long scenario spreads over all workers instead of holding one while the others idle.
+    task_timeout [s]: a task (up to ``chunk_scenes`` scenes of one scenario) running longer is killed and retried.
     task_retries: a task whose worker died or timed out is retried this many times (resuming from the
         scenes already written), then its remaining scenes are recorded as failed.
     address: Ray cluster address (``auto``, ``ray://host:port``); empty = start a local Ray.
@@ -256,6 +259,7 @@ class RunnerConfig:
 
     backend: str = "local"
     workers: int = 0
+    chunk_scenes: int = 40
     task_timeout: float = 3600.0
     task_retries: int = 1
     address: str = ""
@@ -263,8 +267,9 @@ class RunnerConfig:
     def __post_init__(self) -> None:
         if self.backend not in ("local", "ray"):
             raise ValueError(f"runner.backend: expected 'local' or 'ray', got {self.backend!r}")
-        if self.workers < 0 or self.task_retries < 0 or self.task_timeout <= 0:
-            raise ValueError("runner.workers and runner.task_retries must be >= 0, runner.task_timeout > 0 s")
+        if self.workers < 0 or self.task_retries < 0 or self.task_timeout <= 0 or self.chunk_scenes < 0:
+            raise ValueError("runner.workers, runner.chunk_scenes and runner.task_retries must be >= 0, "
+                             "runner.task_timeout > 0 s")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -3,8 +3,8 @@
 A *scene key* is (scenario, seed, t0, ego, removal sets of the scene); its result is one part file
 ``parts/<key-hash>.parquet`` (the scene's rows, written atomically) or, when it failed in this run,
 ``parts/<key-hash>.failed.json`` (its error). A *task* is one scenario and seed's simulation run forward
-through its scenes that have no part yet, so a rerun with the same ``--out`` does only what is missing and
-work spreads across scenarios. When all tasks are done the parts are merged into
+through up to ``runner.chunk_scenes`` of its scenes that have no part yet (in time order), so a rerun with
+the same ``--out`` does only what is missing and work spreads across scenarios and across a long scenario. When all tasks are done the parts are merged into
 ``counterfactuals.parquet`` and ``summary.json``.
 
 Failure handling: a branch child that dies or hangs is retried inside its task (counterfactual.py); a
@@ -90,7 +90,8 @@ class Source:
 
 @dataclasses.dataclass(frozen=True)
 class Task:
-    """One simulation run forward through ``scenes`` (SceneSpec) of one scenario and seed."""
+    """One simulation run forward through ``scenes`` (SceneSpec) of one scenario and seed; ``part``
+    numbers the tasks of one scenario and seed."""
 
     sumocfg: str
     scenario: str
@@ -100,6 +101,11 @@ class Task:
     out: str
     concurrency: int = 1
     fault: Mapping[str, Any] | None = None
+    part: int = 0
+
+    @property
+    def name(self) -> str:
+        return f"{self.scenario}-s{self.seed}-p{self.part}"
 
 
 # ------------------------------------------------------------------------------------------- keys
@@ -281,7 +287,7 @@ def run_task(task: Task, settings: Settings) -> dict[str, Any]:
     """
     from . import counterfactual as cf
 
-    prog_path = Path(task.out) / "progress" / f"{task.scenario}-s{task.seed}.json"
+    prog_path = Path(task.out) / "progress" / f"{task.name}.json"
     state = {"current": "", "branches_done": 0, "branches_known": 0, "scenes_done": 0}
     if prog_path.is_file():  # a resubmitted task continues the counters of the one whose worker died
         with contextlib.suppress(ValueError):
@@ -441,13 +447,15 @@ def run_batch(inputs: Sequence[str | Path], out: str | Path, settings: Settings,
         unknown = sorted(set(sets) - known_ids)
         if unknown:
             raise ValueError(f"{removal_sets_file}: scene_id {unknown[0]!r} is not among the scenes to run")
-        tasks = []
+        per_source = []
         for src, specs in zip(sources, specs_by_source, strict=True):
-            missing = tuple(s for s in specs if not part_path(out, scene_key(s, sets.get(s.scene_id, ()))).exists())
-            if missing:
-                tasks.append(Task(src.sumocfg, src.scenario, src.seed, missing,
-                                  {s.scene_id: sets[s.scene_id] for s in missing if s.scene_id in sets},
-                                  str(out), fault=fault))
+            missing = [s for s in specs if not part_path(out, scene_key(s, sets.get(s.scene_id, ()))).exists()]
+            per_source.append([Task(src.sumocfg, src.scenario, src.seed, chunk,
+                                    {s.scene_id: sets[s.scene_id] for s in chunk if s.scene_id in sets},
+                                    str(out), fault=fault, part=i)
+                               for i, chunk in enumerate(chunk_scenes(missing, settings.runner.chunk_scenes))])
+        # round-robin over scenarios: every scenario starts early, and the queue's tail is one chunk
+        tasks = [ts[i] for i in range(max(map(len, per_source), default=0)) for ts in per_source if i < len(ts)]
         workers = executor.workers
         tasks = [dataclasses.replace(t, concurrency=max(1, workers // max(1, len(tasks)))) for t in tasks]
         _execute(executor, tasks, settings, out, progress, sets)
@@ -455,6 +463,16 @@ def run_batch(inputs: Sequence[str | Path], out: str | Path, settings: Settings,
         executor.close()
     summary = merge(out, all_specs, sets, wall_seconds=time.perf_counter() - t_wall)
     return summary
+
+
+def chunk_scenes(specs: Sequence[Any], size: int) -> list[tuple[Any, ...]]:
+    """Split scenes in time order into ceil(n / size) chunks of near-equal length (size 0 = one chunk)."""
+    ordered = sorted(specs, key=lambda s: (s.t0, s.ego_id))
+    if not ordered:
+        return []
+    n = 1 if size <= 0 else math.ceil(len(ordered) / size)
+    bounds = [round(i * len(ordered) / n) for i in range(n + 1)]
+    return [tuple(ordered[a:b]) for a, b in zip(bounds, bounds[1:], strict=False) if b > a]
 
 
 def _sha(path: str | Path | None) -> str:
@@ -640,7 +658,7 @@ def _after_failure(task: Task, err: str, attempts: dict[str, int], retries: int,
     retries are used up."""
     from .counterfactual import SceneOutcome
 
-    prog = Path(out) / "progress" / f"{task.scenario}-s{task.seed}.json"
+    prog = Path(out) / "progress" / f"{task.name}.json"
     current = ""
     if prog.is_file():
         try:
@@ -666,11 +684,11 @@ def _after_failure(task: Task, err: str, attempts: dict[str, int], retries: int,
 def _update_bar(bar: Any, out: Path, tasks: Sequence[Task], done_prev: dict[str, int]) -> None:
     done = known = 0
     total_est = 0
-    first: dict[tuple[str, int], Task] = {}
+    first: dict[str, Task] = {}
     for t in tasks:
-        first.setdefault((t.scenario, t.seed), t)
+        first.setdefault(t.name, t)
     for t in first.values():
-        p = out / "progress" / f"{t.scenario}-s{t.seed}.json"
+        p = out / "progress" / f"{t.name}.json"
         st = {}
         if p.is_file():
             try:

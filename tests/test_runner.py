@@ -77,6 +77,30 @@ def test_batch_writes_table_and_summary_and_a_rerun_does_nothing(grid: Path, tmp
     pd.testing.assert_frame_equal(comparable(pd.read_parquet(out / "counterfactuals.parquet")), comparable(reference))
 
 
+def test_scenes_split_into_one_task_each_give_the_one_task_table(grid: Path, tmp_path: Path,
+                                                                 reference: pd.DataFrame) -> None:
+    """Each chunk simulates from t = 0 to its own first scene: the branches must be the same bits."""
+    chunked = dataclasses.replace(SETTINGS, runner=dataclasses.replace(SETTINGS.runner, chunk_scenes=1))
+    out = tmp_path / "out"
+    s = runner.run_batch([grid], out, chunked, scenes_n=6, progress=False)
+    assert s["scenes_done"] == 6 and s["scenes_failed"] == 0
+    assert len(list((out / "progress").glob("*-p5.json"))) == 1  # six tasks ran
+    pd.testing.assert_frame_equal(comparable(pd.read_parquet(out / "counterfactuals.parquet")), comparable(reference))
+
+
+def test_chunk_scenes_splits_in_time_order_into_near_equal_chunks() -> None:
+    from attnimp_sumo.counterfactual import SceneSpec
+
+    specs = [SceneSpec("a", 1, float(t), f"v{t % 3}") for t in (50, 10, 40, 20, 30, 60, 70)]
+    chunks = runner.chunk_scenes(specs, 3)
+    assert [len(c) for c in chunks] == [2, 3, 2]
+    flat = [s for c in chunks for s in c]
+    assert [s.t0 for s in flat] == sorted(s.t0 for s in specs)
+    assert runner.chunk_scenes(specs, 0) == [tuple(flat)]
+    assert runner.chunk_scenes(specs, 100) == [tuple(flat)]
+    assert runner.chunk_scenes([], 5) == []
+
+
 def test_run_killed_with_sigkill_then_resumed_gives_exactly_the_uninterrupted_table(
         grid: Path, tmp_path: Path, config_file: Path, reference: pd.DataFrame) -> None:
     out = tmp_path / "out"

@@ -51,7 +51,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--backend", choices=("local", "ray"), help="local process pool (default) or Ray")
     p.add_argument("--address", help="Ray cluster address (default: start a local Ray)")
     p.add_argument("--workers", type=int, help="worker processes (default: the number of cores)")
-    p.add_argument("--timeout", type=float, metavar="S", help="per-task timeout [s] (a task = one scenario run)")
+    p.add_argument("--chunk-scenes", type=int, metavar="N", help="at most N scenes per task; a scenario's scenes "
+                   "are split in time order so a long scenario spreads over all workers (default 40; 0 = one task "
+                   "per scenario)")
+    p.add_argument("--timeout", type=float, metavar="S", help="per-task timeout [s] (a task = up to --chunk-scenes "
+                   "scenes of one scenario run)")
     p.add_argument("--branch-timeout", type=float, metavar="S", help="per-branch timeout [s]")
     p.add_argument("--branching", choices=("fork", "load"), help="fork (default) or simulation.load of a saved "
                    "state (exact, slower; where fork is unavailable)")
@@ -76,7 +80,7 @@ def settings_from(args: argparse.Namespace):  # noqa: ANN201 - runner.Settings, 
         cf = dataclasses.replace(cf, branch_timeout=args.branch_timeout)
     rn = load_section(RunnerConfig, data, "runner")
     for field, value in (("backend", args.backend), ("address", args.address), ("workers", args.workers),
-                         ("task_timeout", args.timeout)):
+                         ("task_timeout", args.timeout), ("chunk_scenes", args.chunk_scenes)):
         if value is not None:
             rn = dataclasses.replace(rn, **{field: value})
     return Settings(sim, load_section(HorizonConfig, data, "horizon"), load_section(SceneConfig, data, "scene"),
