@@ -159,14 +159,14 @@ def gallery_scene(agents: pd.DataFrame, cf_scene: pd.DataFrame, attention: str, 
     """One scene: lanes (if given, (P, 2) polylines in the ego frame), agents coloured by attention, the
     ego's factual (control) and counterfactual simulated futures for the agent whose deletion moved it
     most, and the model's predictions before and after that deletion."""
-    fig, ax = plt.subplots(figsize=(5.5, 5.5))
-    fig.subplots_adjust(left=0.14, right=0.97, bottom=0.1, top=0.93)
+    # constrained layout with the legend below the map: nothing overlaps the agents or is clipped
+    fig, ax = plt.subplots(figsize=(6.4, 7.2), layout="constrained")
     for ln in lanes or []:
         ax.plot(-ln[:, 1], ln[:, 0], color="0.85", lw=1, zorder=0)
     a = agents[attention].to_numpy(float)
     sc = ax.scatter(-agents["y"], agents["x"], c=a, cmap="viridis", s=45, edgecolors="k", linewidths=0.4, zorder=3,
                     vmin=0, vmax=max(float(np.nanmax(a)) if np.isfinite(a).any() else 1.0, 1e-6))
-    fig.colorbar(sc, ax=ax, shrink=0.7, label="normalised attention")
+    fig.colorbar(sc, ax=ax, shrink=0.6, label="normalised attention")
     ax.plot([0], [0], marker="^", ms=12, color="red", mec="k", ls="none", zorder=4, label="ego")
     d = agents["sim_traj_delta"].to_numpy(float)
     removed = agents.iloc[int(np.nanargmax(d))] if np.isfinite(d).any() else None
@@ -184,9 +184,10 @@ def gallery_scene(agents: pd.DataFrame, cf_scene: pd.DataFrame, attention: str, 
     if removed is not None and removed["pred_after_x"] is not None:
         ax.plot(-np.asarray(removed["pred_after_y"]), np.asarray(removed["pred_after_x"]), "b:", lw=1.5,
                 label="model, after the same deletion")
-    ax.set_aspect("equal")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.margins(0.08)
     ax.set_xlabel("lateral [m]")
     ax.set_ylabel("longitudinal [m] (ego heading up)")
     ax.set_title(title, fontsize=9)
-    ax.legend(fontsize=6, loc="lower left")
+    fig.legend(loc="outside lower center", ncols=2, fontsize=7, frameon=False)
     return _png(fig)
