@@ -13,7 +13,7 @@ that would differ from the recorded one, each branch point t0 forks a *holder*: 
 at t0 (``os.fork``, bit-exact, ~5 ms) that waits on a pipe. The main simulation keeps stepping; at
 t0 + F (+ the recorder's teleport margin, so teleport masks are final) its own polls hold the window
 [t0 - H, t0 + F]: the uninterrupted run *is* the control branch (fork is exact). The window goes through
-the recorder's own conversion (``record._vehicles_table``), the recorder's sampling rule
+the recorder's own conversion (``record.vehicles_table``), the recorder's sampling rule
 (``record.sample_scenes``) and the dataset builder (``scenes.build_scene``): one code path, the same scene
 ids and arrays as ``simulate -> dataset build``. The scenes go to the scorer while the simulation steps on;
 when the scores of a t0 are back, the top-k of ``--scorer`` (``runner.topk_removal_sets``'s rule) are sent
@@ -288,7 +288,7 @@ def _holder_body(session: simmod.SumoSession, cmd_r: int, res_w: int, st: CosimS
     """A holder: wait for orders [(spec, expected agent ids, loo ids, sets)], branch each, reply, exit."""
     code = 0
     try:
-        cf._die_with_parent()
+        cf.die_with_parent()
         session.forget_after_fork()
         data = _read_all(cmd_r)
         orders = pickle.loads(data) if data else []
@@ -379,22 +379,22 @@ def live_vehicles(polls: Sequence[tuple[float, tuple[str, ...], dict[str, list]]
                   static: Mapping[str, tuple[float, float, str]], teleports: Any, rec: RecordConfig) -> pd.DataFrame:
     """Polled steps (``SumoSession.poll_raw``) -> the rows ``attnimp simulate`` records for them.
 
-    The recorder's own conversion (``record._vehicles_table``); with ``rec.method == "fcd"`` SUMO's angle
+    The recorder's own conversion (``record.vehicles_table``); with ``rec.method == "fcd"`` SUMO's angle
     is first rounded to float32, as SUMO's FCD file stores it, so the yaw and centre equal the recording's.
     """
-    raw = record._raw_from_polls(list(polls))
+    raw = record.raw_from_polls(list(polls))
     if rec.method == "fcd":
         raw["angle"] = pa.array(raw["angle"].to_numpy().astype(np.float32).astype(np.float64))
-    return record._vehicles_table(raw, dict(static), teleports, rec.teleport_margin).to_pandas()
+    return record.vehicles_table(raw, dict(static), teleports, rec.teleport_margin).to_pandas()
 
 
 def branch_grid(sampling: SamplingConfig, step_length: float, k_max: int) -> list[int]:
     """Steps of the candidate branch points up to ``k_max`` (``record.sample_scenes``'s grid)."""
-    dt_ms = record._time_ms(step_length)
+    dt_ms = record.time_ms(step_length)
     out = []
     t0 = sampling.warmup
-    while record._time_ms(t0) // dt_ms <= k_max:
-        out.append(int(round(record._time_ms(t0) / dt_ms)))
+    while record.time_ms(t0) // dt_ms <= k_max:
+        out.append(int(round(record.time_ms(t0) / dt_ms)))
         t0 += sampling.spacing
     return sorted(set(out))
 
@@ -430,7 +430,7 @@ def run_source(src: rn.Source, out: str | Path, st: CosimSettings, checkpoint: s
     out = Path(out)
     sim, hz, cc, rec = st.sim, st.horizon, st.cosim, st.record
     dt = sim.step_length
-    dt_ms = record._time_ms(dt)
+    dt_ms = record.time_ms(dt)
     hh, ff = hz.history_steps, hz.future_steps
     margin = int(math.ceil(rec.teleport_margin / dt - 1e-9)) + 1
     lanes_file = out / "lanes" / f"{src.scenario}-s{src.seed}.parquet"
@@ -449,7 +449,7 @@ def run_source(src: rn.Source, out: str | Path, st: CosimSettings, checkpoint: s
     holders: dict[int, Holder] = {}   # k0 -> holder still running
     waiting: dict[int, Holder] = {}   # request id -> holder whose scenes are being scored
     static: dict[str, tuple[float, float, str]] = {}
-    teleports = record._Teleports()
+    teleports = record.Teleports()
     buf: deque = deque(maxlen=hh + ff + margin + 2)
     scorer = ScorerClient(checkpoint, st.importance, cc.threads, int((fault or {}).get("scorer_die_after", 0)))
     rid_next = [0]
@@ -489,7 +489,7 @@ def run_source(src: rn.Source, out: str | Path, st: CosimSettings, checkpoint: s
         t = time.perf_counter()
         h.built = True
         lo, hi = (h.k0 - hh) * dt_ms, (h.k0 + ff) * dt_ms
-        polls = [p for p in buf if lo <= record._time_ms(p[0]) <= hi]
+        polls = [p for p in buf if lo <= record.time_ms(p[0]) <= hi]
         specs: list[cf.SceneSpec] = []
         if polls:
             df = live_vehicles(polls, static, teleports, rec)
@@ -610,7 +610,7 @@ def run_source(src: rn.Source, out: str | Path, st: CosimSettings, checkpoint: s
                 if ids:
                     buf.append((now, ids, s.poll_raw(ids)))
                 busy["step"] += time.perf_counter() - t
-                k = record._time_ms(now) // dt_ms
+                k = record.time_ms(now) // dt_ms
                 if k in grid and k + ff <= k_end:
                     stats["branch_points"] += 1
                     pf = _point_file(out, src.scenario, src.seed, k)

@@ -256,7 +256,7 @@ def _apply_fault(fault: Fault | None, scene_id: str, branch: str, attempt: int) 
         raise RuntimeError("injected fault")
 
 
-def _die_with_parent() -> None:
+def die_with_parent() -> None:
     """Linux: the child gets SIGKILL when its parent dies (a killed worker leaves no orphan branches)."""
     parent = os.getppid()
     try:
@@ -274,7 +274,7 @@ def _child(session: simmod.SumoSession, w: int, spec: SceneSpec, branch: Branch,
     """Body of a forked branch: never returns (``os._exit``)."""
     code = 0
     try:
-        _die_with_parent()
+        die_with_parent()
         session.forget_after_fork()
         _apply_fault(fault, spec.scene_id, branch.name, attempt)
         session.remove(branch.removed_ids)

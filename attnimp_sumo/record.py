@@ -111,11 +111,11 @@ def _writer(path: Path, compression: str) -> pq.ParquetWriter:
                             use_dictionary=["vehicle_id", "vclass", "lane_id"])
 
 
-def _time_ms(t: float) -> int:
+def time_ms(t: float) -> int:
     return int(round(t * 1000.0))
 
 
-class _Teleports:
+class Teleports:
     """Teleport intervals per vehicle: [start, end] [s], end = inf until the vehicle is back."""
 
     def __init__(self) -> None:
@@ -132,7 +132,7 @@ class _Teleports:
             spans[-1][1] = t
 
 
-def note_step(s: SumoSession, static: dict[str, tuple[float, float, str]], teleports: _Teleports) -> float:
+def note_step(s: SumoSession, static: dict[str, tuple[float, float, str]], teleports: Teleports) -> float:
     """After a step: cache the static values of the vehicles that departed and note teleports starting or
     ending; returns the simulation time [s]. The recorder and the live co-simulation share it, so both
     see the same vehicles with the same validity."""
@@ -175,7 +175,7 @@ def _record(sumocfg: Path, seed: int, end: float, out: Path, tmp_out: Path, fcd:
     dt = sim.step_length
     extra = fcd_options(fcd, rec.compression) if rec.method == "fcd" else []
     static: dict[str, tuple[float, float, str]] = {}
-    teleports = _Teleports()
+    teleports = Teleports()
     writer: pq.ParquetWriter | None = None
     rows = 0
     buf: list[tuple[float, tuple[str, ...], dict[str, list]]] = []
@@ -184,7 +184,7 @@ def _record(sumocfg: Path, seed: int, end: float, out: Path, tmp_out: Path, fcd:
         nonlocal writer, rows
         if not buf:
             return
-        table = _vehicles_table(_raw_from_polls(buf), static, teleports, rec.teleport_margin)
+        table = vehicles_table(raw_from_polls(buf), static, teleports, rec.teleport_margin)
         buf.clear()
         if writer is None:
             writer = _writer(tmp_out, rec.compression)
@@ -231,7 +231,7 @@ def _record(sumocfg: Path, seed: int, end: float, out: Path, tmp_out: Path, fcd:
     c0 = time.perf_counter()
     if rec.method == "fcd":
         for raw in _raw_from_fcd(fcd, dt):
-            table = _vehicles_table(raw, static, teleports, rec.teleport_margin)
+            table = vehicles_table(raw, static, teleports, rec.teleport_margin)
             if writer is None:
                 writer = _writer(tmp_out, rec.compression)
             writer.write_table(table)
@@ -360,7 +360,7 @@ def check_sumocfg(sumocfg: str | Path) -> dict[str, list[Path]]:
 # ------------------------------------------------------------------------------------ raw -> table
 
 
-def _raw_from_polls(buf: list[tuple[float, tuple[str, ...], dict[str, list]]]) -> dict[str, pa.Array]:
+def raw_from_polls(buf: list[tuple[float, tuple[str, ...], dict[str, list]]]) -> dict[str, pa.Array]:
     """Polled steps -> the raw columns (t, vehicle_id, fx, fy, angle, speed, accel, lane_id, lane_pos,
     signals) as Arrow arrays."""
     t = np.concatenate([np.full(len(ids), now) for now, ids, _ in buf])
@@ -395,7 +395,7 @@ def _raw_from_fcd(path: Path, dt: float) -> Iterator[dict[str, pa.Array]]:
     missing = [c for c in _FCD_COLUMNS if c not in f.schema_arrow.names]
     if missing:
         raise RuntimeError(f"{path}: SUMO's FCD output lacks column(s) {missing}")
-    dt_ms = _time_ms(dt)
+    dt_ms = time_ms(dt)
     for batch in f.iter_batches(batch_size=1 << 18, columns=list(_FCD_COLUMNS)):
         b = pa.Table.from_batches([batch])
         if b.column("vehicle_x").null_count:  # empty steps (and persons, if any) have no vehicle_x
@@ -409,8 +409,8 @@ def _raw_from_fcd(path: Path, dt: float) -> Iterator[dict[str, pa.Array]]:
         yield raw
 
 
-def _vehicles_table(raw: dict[str, pa.Array], static: dict[str, tuple[float, float, str]],
-                    teleports: _Teleports, margin: float) -> pa.Table:
+def vehicles_table(raw: dict[str, pa.Array], static: dict[str, tuple[float, float, str]],
+                    teleports: Teleports, margin: float) -> pa.Table:
     """Raw columns -> a vehicles.parquet table: centre, yaw, static values, teleport validity."""
     n = len(raw["t"])
     enc = pc.dictionary_encode(raw["vehicle_id"])
@@ -478,7 +478,7 @@ def sample_scenes(vehicles: str | Path | pd.DataFrame, scenario: str, seed: int,
                           zip(SCENE_COLUMNS, (object, object, np.int64, np.float64, object), strict=True)})
     if df.empty:
         return empty
-    dt_ms = _time_ms(step_length)
+    dt_ms = time_ms(step_length)
     k = np.round(df["t"].to_numpy(np.float64) * 1000.0 / dt_ms).astype(np.int64)
     vid = pd.Categorical(df["vehicle_id"])
     names = np.asarray(vid.categories, dtype=object)
@@ -497,8 +497,8 @@ def sample_scenes(vehicles: str | Path | pd.DataFrame, scenario: str, seed: int,
     kmax = int(kc.max())
     grid = []
     t0 = sampling.warmup
-    while _time_ms(t0) // dt_ms <= kmax:
-        grid.append(int(round(_time_ms(t0) / dt_ms)))
+    while time_ms(t0) // dt_ms <= kmax:
+        grid.append(int(round(time_ms(t0) / dt_ms)))
         t0 += sampling.spacing
     g = np.array(sorted(set(grid)), dtype=np.int64)
     lo = np.searchsorted(g, kc[starts] + h, side="left")
