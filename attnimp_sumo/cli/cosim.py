@@ -7,14 +7,13 @@ import dataclasses
 import sys
 from pathlib import Path
 
+from attnimp_sumo.cli.sim_options import add_pool_options, add_run_options, runner_from, sim_from
 from attnimp_sumo.config import (
     CounterfactualConfig,
     HorizonConfig,
     RecordConfig,
-    RunnerConfig,
     SamplingConfig,
     SceneConfig,
-    SimConfig,
     load_section,
     read_toml,
 )
@@ -52,14 +51,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, help="simulation seed (default: the scenario's)")
     p.add_argument("--end", type=float, metavar="S", help="stop the simulation at this time [s] "
                    "(default: the scenario's end)")
-    p.add_argument("--backend", choices=("local", "ray"), help="local (default) or Ray: one task per scenario")
-    p.add_argument("--address", help="Ray cluster address (default: start a local Ray)")
-    p.add_argument("--workers", type=int, help="worker processes for several inputs (default: the cores)")
+    add_pool_options(p, backend_help="local (default) or Ray: one task per scenario",
+                     workers_help="worker processes for several inputs (default: the cores)")
     p.add_argument("--threads", type=int, help="torch threads of the scorer process (default 1)")
-    p.add_argument("--deterministic-drivers", action="store_true", help="sigma = 0 for every driver")
-    p.add_argument("--config", metavar="FILE", help="TOML with [sim] [horizon] [scene] [sampling] [record] "
-                   "[counterfactual] [importance] [cosim] [runner] sections")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_run_options(p, sections="[sim] [horizon] [scene] [sampling] [record] [counterfactual] [importance] "
+                    "[cosim] [runner]")
     p.set_defaults(func=main)
 
 
@@ -67,9 +63,7 @@ def settings_from(args: argparse.Namespace):  # noqa: ANN201 - cosim.CosimSettin
     from attnimp_sumo.cosim import CosimConfig, CosimSettings
 
     data = read_toml(args.config) if args.config else {}  # sections of other stages are ignored
-    sim = load_section(SimConfig, data, "sim")
-    if args.deterministic_drivers:
-        sim = dataclasses.replace(sim, deterministic_drivers=True)
+    sim = sim_from(data, args)
     sampling = load_section(SamplingConfig, data, "sampling")
     if args.every is not None:
         sampling = dataclasses.replace(sampling, spacing=args.every)
@@ -81,10 +75,7 @@ def settings_from(args: argparse.Namespace):  # noqa: ANN201 - cosim.CosimSettin
             cc = dataclasses.replace(cc, **{field: value})
     if args.no_bottom_k:
         cc = dataclasses.replace(cc, bottom_k=False)
-    rn = load_section(RunnerConfig, data, "runner")
-    for field, value in (("backend", args.backend), ("address", args.address), ("workers", args.workers)):
-        if value is not None:
-            rn = dataclasses.replace(rn, **{field: value})
+    rn = runner_from(data, args)
     importance = data.get("importance", {})
     if not isinstance(importance, dict):
         raise ValueError(f"{args.config}: [importance] must be a table")

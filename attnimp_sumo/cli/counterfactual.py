@@ -7,13 +7,12 @@ import dataclasses
 import sys
 from pathlib import Path
 
+from attnimp_sumo.cli.sim_options import add_pool_options, add_run_options, runner_from, sim_from
 from attnimp_sumo.config import (
     CounterfactualConfig,
     HorizonConfig,
-    RunnerConfig,
     SamplingConfig,
     SceneConfig,
-    SimConfig,
     load_section,
     read_toml,
 )
@@ -48,9 +47,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "(default: the scenario's end)")
     p.add_argument("--removal-sets", metavar="FILE", help="extra removal sets: parquet/csv with scene_id, name, "
                    "removed_ids (branch 'set:<name>')")
-    p.add_argument("--backend", choices=("local", "ray"), help="local process pool (default) or Ray")
-    p.add_argument("--address", help="Ray cluster address (default: start a local Ray)")
-    p.add_argument("--workers", type=int, help="worker processes (default: the number of cores)")
+    add_pool_options(p, backend_help="local process pool (default) or Ray",
+                     workers_help="worker processes (default: the number of cores)")
     p.add_argument("--chunk-scenes", type=int, metavar="N", help="at most N scenes per task; a scenario's scenes "
                    "are split in time order so a long scenario spreads over all workers (default 40; 0 = one task "
                    "per scenario)")
@@ -59,10 +57,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--branch-timeout", type=float, metavar="S", help="per-branch timeout [s]")
     p.add_argument("--branching", choices=("fork", "load"), help="fork (default) or simulation.load of a saved "
                    "state (exact, slower; where fork is unavailable)")
-    p.add_argument("--deterministic-drivers", action="store_true", help="sigma = 0 for every driver")
-    p.add_argument("--config", metavar="FILE", help="TOML with [sim] [horizon] [scene] [sampling] "
-                   "[counterfactual] [runner] sections")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_run_options(p, sections="[sim] [horizon] [scene] [sampling] [counterfactual] [runner]")
     p.set_defaults(func=main)
 
 
@@ -70,19 +65,13 @@ def settings_from(args: argparse.Namespace):  # noqa: ANN201 - runner.Settings, 
     from attnimp_sumo.runner import Settings
 
     data = read_toml(args.config) if args.config else {}  # sections of other stages are ignored
-    sim = load_section(SimConfig, data, "sim")
-    if args.deterministic_drivers:
-        sim = dataclasses.replace(sim, deterministic_drivers=True)
+    sim = sim_from(data, args)
     cf = load_section(CounterfactualConfig, data, "counterfactual")
     if args.branching:
         cf = dataclasses.replace(cf, branching=args.branching)
     if args.branch_timeout is not None:
         cf = dataclasses.replace(cf, branch_timeout=args.branch_timeout)
-    rn = load_section(RunnerConfig, data, "runner")
-    for field, value in (("backend", args.backend), ("address", args.address), ("workers", args.workers),
-                         ("task_timeout", args.timeout), ("chunk_scenes", args.chunk_scenes)):
-        if value is not None:
-            rn = dataclasses.replace(rn, **{field: value})
+    rn = runner_from(data, args, (("task_timeout", args.timeout), ("chunk_scenes", args.chunk_scenes)))
     return Settings(sim, load_section(HorizonConfig, data, "horizon"), load_section(SceneConfig, data, "scene"),
                     load_section(SamplingConfig, data, "sampling"), cf, rn)
 
