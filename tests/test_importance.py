@@ -8,6 +8,7 @@ import warnings
 import numpy as np
 import pytest
 
+from attnimp_sumo import baselines as bl
 from attnimp_sumo import importance as imp
 from attnimp_sumo.scenes import dilated_successors
 from attnimp_sumo.types import Scene
@@ -209,27 +210,27 @@ def test_angular_delta_wraps_to_pi_and_is_null_for_a_standing_ego() -> None:
 
 def test_lane_relation_rule_ranks_the_same_lane_leader_first() -> None:
     scene = junction_scene()
-    levels = imp.lane_relation_levels(scene)
+    levels = bl.lane_relation_levels(scene)
     by_id = dict(zip(scene.agent_ids[1:], levels.tolist(), strict=True))
     assert by_id == {"leader": 5, "crossing": 4, "beside": 3, "far_ahead": 2, "follower": 1, "unrelated": 0}
-    score = imp.score_lane_relation(scene)
-    rank = imp.rank_scores(score, np.hypot(*imp.agent_xy(scene).T))
+    score = bl.score_lane_relation(scene)
+    rank = imp.rank_scores(score, np.hypot(*bl.agent_xy(scene).T))
     assert scene.agent_ids[1:][rank == 1][0] == "leader"
 
 
 def test_vehicle_on_a_non_crossing_connection_of_the_junction_is_not_conflicting() -> None:
     scene = make_scene([EGO, ("left_lane_in_junction", 35.0, 3.2, 0.0, 10.0, ":J_1_0")])
-    assert imp.lane_relation_levels(scene).tolist() == [0]  # a parallel connection: not a conflict (4)
+    assert bl.lane_relation_levels(scene).tolist() == [0]  # a parallel connection: not a conflict (4)
 
 
 def test_ttc_of_a_stopped_car_ahead_is_the_gap_over_the_speed() -> None:
     # centre distance 20 m, boxes touch at 5 m: 15 m gap closed at 10 m/s -> 1.5 s
     scene = make_scene([EGO, ("stopped", 20.0, 0.0, 0.0, 0.0, "e_in_0"), ("beside", 20.0, 3.2, 0.0, 0.0, "e_in_1")])
-    ttc = imp.time_to_collision(scene, horizon=8.0, dt=0.1)
+    ttc = bl.time_to_collision(scene, horizon=8.0, dt=0.1)
     assert ttc[0] == pytest.approx(1.5, abs=0.1 + 1e-9)
     assert np.isinf(ttc[1])  # passes 3.2 m to the side, boxes 1.8 m wide
-    np.testing.assert_allclose(imp.closest_approach(scene)[1], 3.2, atol=1e-6)
-    s = imp.score_ttc(scene)
+    np.testing.assert_allclose(bl.closest_approach(scene)[1], 3.2, atol=1e-6)
+    s = bl.score_ttc(scene)
     assert s[0] > s[1]
 
 
@@ -238,12 +239,12 @@ def test_closest_approach_of_a_crossing_car_is_reached_mid_horizon() -> None:
     scene = make_scene([EGO, ("crossing", 35.0, -20.0, math.pi / 2, 8.0, "s_in_0")])
     dp, dv = np.array([35.0, -20.0]), np.array([-10.0, 8.0])
     t = -(dp @ dv) / (dv @ dv)
-    np.testing.assert_allclose(imp.closest_approach(scene), np.linalg.norm(dp + dv * t), rtol=1e-5)
+    np.testing.assert_allclose(bl.closest_approach(scene), np.linalg.norm(dp + dv * t), rtol=1e-5)
 
 
 def test_model_free_scorers_give_one_finite_score_per_non_ego_agent() -> None:
     for scene in (junction_scene(), make_scene([EGO]), make_scene([EGO, ("one", 8.0, 0.0, 0.0, 5.0, "e_in_0")])):
-        for name, fn in imp.MODEL_FREE_SCORERS.items():
+        for name, fn in bl.MODEL_FREE_SCORERS.items():
             s = fn(scene)
             assert s.shape == (scene.num_agents - 1,), name
             assert np.isfinite(s).all(), name
@@ -251,7 +252,7 @@ def test_model_free_scorers_give_one_finite_score_per_non_ego_agent() -> None:
 
 def test_distance_score_is_minus_the_distance() -> None:
     scene = junction_scene()
-    np.testing.assert_allclose(imp.score_distance(scene)[5], -20.0, atol=1e-5)
+    np.testing.assert_allclose(bl.score_distance(scene)[5], -20.0, atol=1e-5)
 
 
 def test_drop_agents_keeps_the_ego_and_the_map() -> None:

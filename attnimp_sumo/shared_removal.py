@@ -1,0 +1,237 @@
+"""Shared-prefix evaluation of a scene's removal copies (the fast path of
+:func:`attnimp_sumo.importance.run_removals`).
+
+The masked batch of :mod:`attnimp_sumo.importance` recomputes everything for every copy, although most of
+it cannot depend on which agent is removed: ActorNet (per agent), MapNet (map only), the edge geometry,
+every edge MLP of the edge features. Here the same network is evaluated once on the scene, and for each
+removal copy only the rows whose inputs differ from the factual pass are recomputed (an "overlay" of changed
+rows on the factual features), with the linear maps applied per node before the gathers (W cat(d, q, x_j)
+= W_d d + W_q q + W_s x_j). Same numbers to float round-off (tested against rebuilt scenes; checked at run
+time against the model's own factual pass, falling back to the masked batch if they ever differ).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+import torch
+
+from .model import Predictor, collate
+from .types import Scene
+
+
+@dataclasses.dataclass
+class _Overlay:
+    """Per-copy features: ``base`` (M, n) (the factual pass) with rows ``rows`` (R, n) replacing
+    (copy, index) wherever ``rowid`` (C, M) >= 0."""
+
+    base: torch.Tensor
+    rowid: torch.Tensor
+    rows: torch.Tensor
+
+    @staticmethod
+    def plain(base: torch.Tensor, copies: int) -> _Overlay:
+        return _Overlay(base, torch.full((copies, base.shape[0]), -1, dtype=torch.long), base[:0])
+
+    @property
+    def changed(self) -> torch.Tensor:
+        return self.rowid >= 0
+
+    def gather(self, c: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """(K, n): the features of (copy c[k], index u[k])."""
+        if self.rows.shape[0] == 0:
+            return self.base[u]
+        ids = self.rowid[c, u]
+        return torch.cat([self.base, self.rows]).index_select(0, torch.where(ids >= 0, ids + self.base.shape[0], u))
+
+    def map(self, fn: Callable[[torch.Tensor], torch.Tensor]) -> _Overlay:
+        return _Overlay(fn(self.base), self.rowid, fn(self.rows) if self.rows.shape[0] else fn(self.base[:0]))
+
+
+def _rows_of(affected: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    c, u = affected.nonzero(as_tuple=True)
+    rowid = torch.full(affected.shape, -1, dtype=torch.long)
+    rowid[c, u] = torch.arange(c.numel())
+    return c, u, rowid
+
+
+def _reaches(src_flag: torch.Tensor, dst: torch.Tensor, src: torch.Tensor, m_dst: int) -> torch.Tensor:
+    """(C, m_dst) bool: destinations with an edge from a flagged source; src_flag (C, E) per edge."""
+    hits = torch.zeros(src_flag.shape[0], m_dst).index_add(1, dst, src_flag.float())
+    return hits > 0
+
+
+def _att_rows(layer: Any, xd: _Overlay, xs: _Overlay, e: Any, pd: torch.Tensor, affected: torch.Tensor,
+              keep: torch.Tensor, record: list[Any] | None = None) -> _Overlay:
+    """model.Att on the affected (copy, dst) rows only; edges with ``keep`` (C, E) False are absent.
+    ``record`` (the factual pass, one copy): append the layer's attention vectors g(i, j) = m_ij."""
+    c, i, rowid = _rows_of(affected)
+    x_rows = xd.gather(c, i)
+    ce, ee = (affected[:, e.dst] & keep).nonzero(as_tuple=True)
+    row = rowid[ce, e.dst[ee]]
+    w = layer.ctx[0].linear.weight  # (n_dst, 3 n_src): blocks for dist(edge), query(x_i), x_j
+    ns = w.shape[1] // 3
+    pq = _linear_gn(layer.query, x_rows) @ w[:, ns:2 * ns].T
+    ps = xs.map(lambda x: x @ w[:, 2 * ns:].T)
+    pre = pd[ee] + pq[row] + ps.gather(ce, e.src[ee])
+    hid = F_relu(_gn(layer.ctx[0].norm, pre))  # (E_sel, n); the message is ctx[1](hid), ctx[1] linear
+    if record is not None:
+        msg = layer.ctx[1](hid)
+        record.append(SimpleNamespace(dst=e.dst[ee], src=e.src[ee], vectors=msg, weights=None))
+        agg = torch.zeros(x_rows.shape[0], msg.shape[1]).index_add(0, row, msg)
+    else:  # sum_j W m_ij = W sum_j m_ij: one matrix product per row instead of per edge
+        agg = layer.ctx[1](torch.zeros(x_rows.shape[0], hid.shape[1]).index_add(0, row, hid))
+    y = F_relu(_gn(layer.norm, layer.agt(x_rows) + agg))
+    y = F_relu(_linear_gn(layer.linear, y) + x_rows)
+    return _Overlay(xd.base, rowid, y)
+
+
+def _att_pd(layer: Any, e: Any) -> torch.Tensor:
+    w = layer.ctx[0].linear.weight
+    return layer.dist(e.feat) @ w[:, : w.shape[1] // 3].T
+
+
+def _transformer_rows(layer: Any, x: _Overlay, e: Any, rk: torch.Tensor, rv: torch.Tensor,
+                      affected: torch.Tensor, keep: torch.Tensor, record: list[Any] | None = None) -> _Overlay:
+    """model.TransformerA2A on the affected (copy, agent) rows only (``record``: as :func:`_att_rows`, with
+    g(i, j) = W_o (sum_h a_h v_h) per edge and the softmax weights)."""
+    from .model import scatter_softmax
+
+    h, d = layer.heads, layer.d
+    c, i, rowid = _rows_of(affected)
+    x_rows = x.gather(c, i)
+    xn = x.map(layer.norm1)
+    q = layer.q(xn.gather(c, i))
+    ce, ee = (affected[:, e.dst] & keep).nonzero(as_tuple=True)
+    row = rowid[ce, e.dst[ee]]
+    k = xn.map(layer.k).gather(ce, e.src[ee]) + rk[ee]
+    v = xn.map(layer.v).gather(ce, e.src[ee]) + rv[ee]
+    a = scatter_softmax((q[row].view(-1, h, d) * k.view(-1, h, d)).sum(-1) / math.sqrt(d), row, x_rows.shape[0])
+    av = (a[..., None] * v.view(-1, h, d)).reshape(-1, h * d)
+    agg = layer.o(torch.zeros(x_rows.shape[0], h * d).index_add(0, row, av))  # o is linear: o(sum) = sum(o)
+    if record is not None:
+        record.append(SimpleNamespace(dst=e.dst[ee], src=e.src[ee], vectors=layer.o(av), weights=a))
+    y = x_rows + agg
+    y = y + layer.ff(layer.norm2(y))
+    return _Overlay(x.base, rowid, y)
+
+
+def _lane_block(conv: Any, b: int, x: _Overlay, pairs: list[tuple[str, torch.Tensor]],
+                affected: torch.Tensor) -> _Overlay:
+    """Block ``b`` of model.LaneConv on the affected (copy, node) rows only."""
+    fuse, norm, ctr2 = conv.fuse[b], conv.norm[b], conv.ctr2[b]
+    c, u, rowid = _rows_of(affected)
+    x_rows = x.gather(c, u)
+    temp = fuse["ctr"](x_rows)
+    for key, e in pairs:
+        ce, ee = affected[:, e[0]].nonzero(as_tuple=True)
+        temp = temp.index_add(0, rowid[ce, e[0][ee]], x.map(fuse[key]).gather(ce, e[1][ee]))
+    feat = _linear_gn(ctr2, F_relu(_gn(norm, temp)))
+    return _Overlay(x.base, rowid, F_relu(feat + x_rows))
+
+
+def F_relu(x: torch.Tensor) -> torch.Tensor:  # noqa: N802 - torch.nn.functional.relu
+    return torch.relu(x)
+
+
+def _gn(norm: Any, x: torch.Tensor) -> torch.Tensor:
+    """GroupNorm(1, n) of (R, n) rows = a layer norm of each row with the group norm's affine (much faster)."""
+    return torch.nn.functional.layer_norm(x, (x.shape[1],), norm.weight, norm.bias, norm.eps)
+
+
+def _linear_gn(m: Any, x: torch.Tensor) -> torch.Tensor:
+    """model.LinearGN via :func:`_gn`."""
+    x = _gn(m.norm, m.linear(x))
+    return torch.relu(x) if m.act else x
+
+
+def _step(stage: Callable[..., _Overlay], xd: _Overlay, xs: _Overlay | None, affected: torch.Tensor,
+          keep: torch.Tensor, record: list[Any] | None = None) -> _Overlay:
+    """Run a stage for the factual pass (one copy, every row, every edge; its attention into ``record``) and
+    for the copies (the affected rows only, the edges of ``keep`` (C, E)); the factual output becomes the
+    base of the result."""
+    m = xd.base.shape[0]
+    full = stage(_Overlay.plain(xd.base, 1), None if xs is None else _Overlay.plain(xs.base, 1),
+                 torch.ones(1, m, dtype=torch.bool), torch.ones(1, keep.shape[1], dtype=torch.bool), record)
+    out = stage(xd, xs, affected, keep, None)
+    return _Overlay(full.rows, out.rowid, out.rows)
+
+
+@torch.no_grad()
+def shared_removals(model: Predictor, scene: Scene, keep: np.ndarray, records: list[Any] | None = None) -> np.ndarray:
+    """The ego's top-mode prediction (C, F, 2) [m] for each keep mask (C, A) of one scene: the model's output
+    on the scene without the agents whose mask is False, by the shared-prefix evaluation (section comment).
+
+    ``records``, if given, receives the factual pass's A2A attention, one record per layer (dst, src,
+    vectors, weights as :class:`attnimp_sumo.model.AttentionRecord`)."""
+    cfg = model.cfg
+    b = collate([scene])
+    keep_t = torch.from_numpy(np.asarray(keep, dtype=bool))
+    removed = ~keep_t
+    n_c, a, n = keep_t.shape[0], b.num_agents, b.num_nodes
+    edges = model.edges(b)
+    actors = _Overlay.plain(model.actor_net(b.actor_input, b.agent_size, b.agent_type), n_c)  # (A, n)
+    nodes = _Overlay.plain(model.map_net(b), n_c)  # (N, n)
+
+    e = edges["a2m"]  # dst node <- src agent; the edge goes with its agent
+    for layer in model.a2m:
+        pd = _att_pd(layer, e)
+        aff = nodes.changed | _reaches(actors.changed[:, e.src] | removed[:, e.src], e.dst, e.src, n)
+        nodes = _step(lambda xd, xs, af, kp, rec, layer=layer, pd=pd, e=e: _att_rows(layer, xd, xs, e, pd, af, kp),
+                      nodes, actors, aff, ~removed[:, e.src])
+    pairs = [("left", b.left), ("right", b.right)]
+    for s in model.m2m.scales:
+        if s in b.suc:
+            pairs += [(f"suc{s}", b.suc[s]), (f"pre{s}", b.suc[s].flip(0))]
+    pairs = [(k, p) for k, p in pairs if p.shape[1]]
+    for blk in range(len(model.m2m.fuse)):
+        aff = nodes.changed.clone()
+        for _, p in pairs:
+            aff |= _reaches(nodes.changed[:, p[1]], p[0], p[1], n)
+        nodes = _step(lambda xd, xs, af, kp, rec, blk=blk: _lane_block(model.m2m, blk, xd, pairs, af),
+                      nodes, None, aff, torch.ones(n_c, 1, dtype=torch.bool))
+    e = edges["m2a"]  # dst agent <- src node; a removed agent's own output is never used again
+    for layer in model.m2a:
+        pd = _att_pd(layer, e)
+        aff = (actors.changed | _reaches(nodes.changed[:, e.src], e.dst, e.src, a)) & keep_t
+        actors = _step(lambda xd, xs, af, kp, rec, layer=layer, pd=pd, e=e: _att_rows(layer, xd, xs, e, pd, af, kp),
+                       actors, nodes, aff, torch.ones(n_c, e.dst.numel(), dtype=torch.bool))
+    e = edges["a2a"]
+    keep_e = keep_t[:, e.src] & keep_t[:, e.dst]
+    for li, layer in enumerate(model.a2a):
+        aff = (actors.changed | _reaches(actors.changed[:, e.src] | removed[:, e.src], e.dst, e.src, a)) & keep_t
+        if li == len(model.a2a) - 1:
+            aff[:, 1:] = False  # only the ego's output is needed from the last layer
+        if cfg.a2a_kind == "lanegcn":
+            pd = _att_pd(layer, e)
+
+            def stage(xd: _Overlay, xs: _Overlay, af: torch.Tensor, kp: torch.Tensor, rec: list[Any] | None,
+                      layer: Any = layer, pd: torch.Tensor = pd) -> _Overlay:
+                return _att_rows(layer, xd, xd, e, pd, af, kp, rec)
+        else:
+            r = layer.rel(e.feat)
+            rk, rv = layer.rk(r), layer.rv(r)
+
+            def stage(xd: _Overlay, xs: _Overlay, af: torch.Tensor, kp: torch.Tensor, rec: list[Any] | None,
+                      layer: Any = layer, rk: torch.Tensor = rk, rv: torch.Tensor = rv) -> _Overlay:
+                return _transformer_rows(layer, xd, e, rk, rv, af, kp, rec)
+        actors = _step(stage, actors, actors, aff, keep_e, records)
+    idx = torch.arange(n_c)
+    x_ego = actors.gather(idx, torch.zeros(n_c, dtype=torch.long))  # (C, n)
+    anchor = None
+    if getattr(cfg, "cv_anchor", False):  # as Predictor.forward: constant velocity in the ego's own frame
+        valid = b.hist_valid[0]
+        last = valid.shape[0] - 1 - int(valid.flip(0).float().argmax())
+        speed = b.hist_speed[0, last] * valid.any()
+        t = cfg.step_length * torch.arange(1, cfg.future_steps + 1, dtype=torch.float32)
+        anchor = torch.stack([speed * t, torch.zeros(cfg.future_steps)], -1)[None].expand(n_c, -1, -1)
+    local, logits = model.pred_net(x_ego, anchor)  # (C, K, F, 2), (C, K)
+    best = local[idx, logits.argmax(dim=1)]  # (C, F, 2) in the ego's own frame
+    cy, sy = torch.cos(b.agent_yaw[0]), torch.sin(b.agent_yaw[0])
+    xy = torch.stack([cy * best[..., 0] - sy * best[..., 1], sy * best[..., 0] + cy * best[..., 1]], -1)
+    return (xy + b.agent_pos[0]).numpy().astype(np.float64)
