@@ -5,11 +5,15 @@ Each stage runs as its own ``attnimp`` subprocess. That keeps DESIGN.md's split 
 processes that fork SUMO never hold torch, and the scorer never holds libsumo. Every stage writes its
 outputs atomically, so a stage whose output exists is complete and is skipped on a rerun: a killed
 study resumes where it stopped (the counterfactual stage also resumes inside itself, per task).
+Independent single-core stages (the simulation runs, the scorers of several checkpoints) run side by
+side, up to ``study.workers`` at a time, each logging to ``logs/<stage>.log`` of the study folder.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import os
+import re
 import subprocess
 import sys
 import time
@@ -47,7 +51,8 @@ class StudyConfig:
     checkpoints: shipped checkpoint names (``attnimp_sumo/checkpoints/<name>.pt``) or paths; one scores
         table each.
     train_config: with ``--train``, the ``attnimp train`` config trained first instead of the checkpoints.
-    workers: counterfactual worker processes (0 = the number of cores).
+    workers: counterfactual worker processes, and how many independent single-core stages run at once
+        (0 = the number of cores).
     bootstrap: bootstrap resamples of the report.
     """
 
@@ -141,13 +146,15 @@ class Stage:
     """One step of the chain: a name, the folder or file whose existence means it is done, its argv.
 
     ``resumes_itself``: the stage resumes inside itself (the counterfactual runner), so it always runs
-    and a finished one returns at once.
+    and a finished one returns at once. ``group``: consecutive stages of one non-empty group are
+    independent of each other and may run at the same time.
     """
 
     name: str
     output: Path
     argv: list[str]
     resumes_itself: bool = False
+    group: str = ""
 
 
 def checkpoint_path(name: str) -> Path:
@@ -209,7 +216,7 @@ def later_stages(study: Study, work: Path, train: bool = False) -> list[Stage]:
         argv = ["simulate", str(d), "--seed", str(s.seed), "--config", str(cfgs["simulate"]), "--out", str(run)]
         if end is not None:
             argv += ["--end", repr(float(end))]
-        stages.append(Stage(f"simulate {d.name}", run, argv))
+        stages.append(Stage(f"simulate {d.name}", run, argv, group="simulate"))
     dataset = work / "dataset"
     stages.append(Stage("dataset", dataset, ["dataset", "build", *map(str, run_dirs), "--out", str(dataset),
                                              "--config", str(cfgs["dataset"])]))
@@ -227,7 +234,7 @@ def later_stages(study: Study, work: Path, train: bool = False) -> list[Stage]:
         out = work / f"scores-{name}.parquet"
         scores.append(out)
         stages.append(Stage(f"score {name}", out, ["score", "--checkpoint", str(ck), "--dataset", str(dataset),
-                                                    "--out", str(out), "--threads", "1"]))
+                                                    "--out", str(out), "--threads", "1"], group="score"))
     cf = work / "counterfactuals"
     cf_argv = ["counterfactual", *map(str, run_dirs), "--out", str(cf), "--config", str(cfgs["counterfactual"])]
     if s.scenes_per_run:
@@ -257,6 +264,77 @@ def _run(stage: Stage, log: Callable[[str], None]) -> None:
     log(f"[done] {stage.name} in {time.perf_counter() - t:.1f} s")
 
 
+def _slug(name: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "-", name).strip("-")
+
+
+def _run_side_by_side(stages: list[Stage], at_once: int, logs: Path, log: Callable[[str], None]) -> None:
+    """Run independent stages ``at_once`` at a time, each child's output to ``logs/<stage>.log``; when one
+    fails the others still finish (their outputs stay valid), then StageFailed names it with its last words."""
+    todo = []
+    for st in stages:
+        if st.output.exists() and not st.resumes_itself:
+            log(f"[skip] {st.name}: {st.output} exists")
+        else:
+            todo.append(st)
+    if len(todo) <= 1 or at_once <= 1:
+        for st in todo:
+            _run(st, log)
+        return
+    logs.mkdir(parents=True, exist_ok=True)
+    running: dict[subprocess.Popen, tuple[Stage, float, Path]] = {}
+    failed: list[tuple[Stage, int, Path]] = []
+    queue = list(todo)
+    try:
+        _drive(queue, running, failed, at_once, logs, log)
+    finally:  # interrupted: no orphaned stage keeps running
+        for proc in running:
+            proc.terminate()
+        for proc in running:
+            proc.wait()
+    if failed:
+        st, rc, path = failed[0]
+        tail = path.read_text(errors="replace").replace("\r", "\n").strip().splitlines()[-1:] or [""]
+        print(tail[0], file=sys.stderr)
+        raise StageFailed(f"stage {st.name!r} failed (exit {rc}; its own message is above and in {path}); "
+                          f"rerun the same command to resume after fixing it")
+
+
+def _drive(queue: list[Stage], running: dict[subprocess.Popen, tuple[Stage, float, Path]],
+           failed: list[tuple[Stage, int, Path]], at_once: int, logs: Path, log: Callable[[str], None]) -> None:
+    """Start queued stages while fewer than ``at_once`` run; collect finished ones until none is left."""
+    while queue or running:
+        while queue and len(running) < at_once:
+            st = queue.pop(0)
+            path = logs / f"{_slug(st.name)}.log"
+            log(f"[run ] {st.name} (side by side; log {path}): attnimp {' '.join(st.argv)}")
+            with path.open("wb") as fh:
+                proc = subprocess.Popen([sys.executable, "-m", "attnimp_sumo", *st.argv], stdout=fh,
+                                        stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+            running[proc] = (st, time.perf_counter(), path)
+        time.sleep(0.2)
+        for proc in [p for p in running if p.poll() is not None]:
+            st, t0, path = running.pop(proc)
+            if proc.returncode == 0:
+                log(f"[done] {st.name} in {time.perf_counter() - t0:.1f} s")
+            else:
+                failed.append((st, proc.returncode, path))
+
+
+def _run_all(stages: list[Stage], at_once: int, logs: Path, log: Callable[[str], None]) -> None:
+    """Run stages in order; consecutive stages of one group side by side."""
+    i = 0
+    while i < len(stages):
+        j = i + 1
+        if stages[i].group:
+            while j < len(stages) and stages[j].group == stages[i].group:
+                j += 1
+            _run_side_by_side(stages[i:j], at_once, logs, log)
+        else:
+            _run(stages[i], log)
+        i = j
+
+
 def run_study(study: Study, work: Path, *, train: bool = False, log: Callable[[str], None] = print) -> Path:
     """Run (or resume) every stage; returns the report's index.html."""
     work = work.resolve()
@@ -271,9 +349,8 @@ def run_study(study: Study, work: Path, *, train: bool = False, log: Callable[[s
     for name, sections in STAGE_SECTIONS.items():
         write_config(work / "stage-configs" / f"{name}.toml", study.sections(*sections))
     t = time.perf_counter()
-    for stage in plan(study, work):
-        _run(stage, log)
-    for stage in later_stages(study, work, train):
-        _run(stage, log)
+    at_once = study.study.workers or os.cpu_count() or 1
+    _run_all(plan(study, work), at_once, work / "logs", log)
+    _run_all(later_stages(study, work, train), at_once, work / "logs", log)
     atomic_write_bytes(work / "study-time.txt", f"{time.perf_counter() - t:.1f} s\n".encode())
     return work / "report" / "index.html"

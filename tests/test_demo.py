@@ -80,3 +80,25 @@ def test_a_failing_stage_stops_the_study_with_one_line_and_nothing_after_it_runs
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith("attnimp experiment: stage 'simulate missing' failed")
     assert not (out / "runs" / "x").exists()
+
+
+def test_side_by_side_stages_finish_the_good_one_and_name_the_failed_one(tmp_path: Path, capsys) -> None:
+    import attnimp_sumo.pipeline as pipeline
+
+    tiny = Path(pipeline.__file__).parents[1] / "sumo_scenarios" / "tiny" / "straight"
+    good, bad = tmp_path / "runs" / "good", tmp_path / "runs" / "bad"
+    stages = [
+        pipeline.Stage("simulate missing", bad, ["simulate", str(tmp_path / "no-such-scenario"), "--seed", "1",
+                                                 "--out", str(bad)], group="simulate"),
+        pipeline.Stage("simulate tiny", good, ["simulate", str(tiny), "--seed", "1", "--end", "20", "--out",
+                                               str(good)], group="simulate"),
+        pipeline.Stage("after", tmp_path / "after", ["scenarios", "--help"]),
+    ]
+    lines: list[str] = []
+    with pytest.raises(pipeline.StageFailed, match="stage 'simulate missing' failed"):
+        pipeline._run_all(stages, 2, tmp_path / "logs", lines.append)
+    assert (good / "run.toml").is_file() and not bad.exists()  # the other stage still finished
+    assert any(x.startswith("[done] simulate tiny") for x in lines)
+    assert not any("after" in x for x in lines)  # nothing after the failed group ran
+    log = (tmp_path / "logs" / "simulate-missing.log").read_text()
+    assert "no-such-scenario" in log and log.strip().splitlines()[-1] in capsys.readouterr().err
