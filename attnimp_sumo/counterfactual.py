@@ -17,6 +17,16 @@ through a pipe and leaves with ``os._exit`` (no SUMO output, no Python cleanup).
 restarts the simulation from a state saved with full precision and the random generators
 (``simulation.load``; exact, slower; for machines without fork).
 
+Randomness (measured here, beyond DESIGN.md): ``--thread-rngs`` >= lanes gives each lane its own random
+stream, but the vehicles *on one lane* still share it, drawing in turn each step. Deleting a vehicle
+re-deals the driver noise (sigma) of every vehicle on its lane from the next step on, however far away:
+on Bologna Pasubio the placebo moved the ego in 5 of 30 scenes, and in a traced one (t0 = 145 s) all 11
+vehicles that diverged at once were on the placebo's 483 m lane, 213 m from the ego (those behind it at
+step 1, those ahead at step 2). With ``--deterministic-drivers`` (sigma = 0) the placebo moved the ego in
+0 of 30. So with driver noise, a leave-one-out delta of a vehicle that shares a lane with the ego holds a
+non-causal part; the placebo (often on the ego's own lane) measures its size, and the report's noise
+floor is set from it.
+
 Deltas of a branch B against control C over their common steps n (the ego may arrive before T):
 sim_traj_delta = mean_k |C_k - B_k| [m], sim_final_disp = |C_n - B_n| [m], sim_max_disp [m],
 sim_angular_delta = |angle(C_n - p0) - angle(B_n - p0)| wrapped to [0, pi] [rad],

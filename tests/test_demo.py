@@ -102,3 +102,10 @@ def test_side_by_side_stages_finish_the_good_one_and_name_the_failed_one(tmp_pat
     assert not any("after" in x for x in lines)  # nothing after the failed group ran
     log = (tmp_path / "logs" / "simulate-missing.log").read_text()
     assert "no-such-scenario" in log and log.strip().splitlines()[-1] in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("name", ["experiment", "experiment-pilot", "experiment-deterministic"])
+def test_shipped_study_configs_load_and_hold_only_held_out_scenes(name: str) -> None:
+    study = load_study(Path(__file__).parents[1] / "attnimp_sumo" / "configs" / f"{name}.toml")
+    assert study.study.splits == ("test",) and study.study.checkpoints == ("lanegcn", "transformer")
+    assert study.sim.deterministic_drivers == (name == "experiment-deterministic")
