@@ -24,8 +24,8 @@ on Bologna Pasubio the placebo moved the ego in 5 of 30 scenes, and in a traced 
 vehicles that diverged at once were on the placebo's 483 m lane, 213 m from the ego (those behind it at
 step 1, those ahead at step 2). With ``--deterministic-drivers`` (sigma = 0) the placebo moved the ego in
 0 of 30. So with driver noise, a leave-one-out delta of a vehicle that shares a lane with the ego holds a
-non-causal part; the placebo (often on the ego's own lane) measures its size, and the report's noise
-floor is set from it.
+non-causal part; a placebo that shares the ego's lane measures its size, and the report's noise floor
+is set from the placebos.
 
 Deltas of a branch B against control C over their common steps n (the ego may arrive before T):
 sim_traj_delta = mean_k |C_k - B_k| [m], sim_final_disp = |C_n - B_n| [m], sim_max_disp [m],
