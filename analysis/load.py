@@ -1,5 +1,5 @@
 """Read and join the report's inputs: scores files (``attnimp score``) and counterfactuals folders
-(``attnimp counterfactual``), following the file contracts of HELPERS.md.
+(``attnimp counterfactual``), following their file contracts (README; ``attnimp_sumo.runner.SCHEMA``).
 
 The join: agent rows of a scores file meet the ``loo`` branch whose ``removed_ids == [agent_id]`` of the
 same scene; the scene's ``remove_all`` score row meets the ``remove_all`` branch; the ``control`` branch

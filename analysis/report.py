@@ -101,7 +101,7 @@ def _lanes_for(dataset: str | None, scene_ids: list[str]) -> tuple[dict[str, lis
     if not dataset:
         return {}, "Lanes are not in the scores or counterfactuals files; pass --dataset DIR to draw them."
     try:
-        from attnimp_sumo.scenes import load_shard, read_index
+        from attnimp_sumo.shards import load_shard, read_index
     except ImportError as e:
         return {}, f"Lanes not drawn: attnimp_sumo.scenes is not available ({e})."
     try:  # only the shards that hold gallery scenes are read

@@ -73,7 +73,8 @@ from .config import (
     to_dict,
     write_config,
 )
-from .scenes import LaneGraph, SceneError, Tracks, build_scene, read_lanes, shard_bytes
+from .scenes import LaneGraph, SceneError, Tracks, build_scene, read_lanes
+from .shards import shard_bytes
 from .types import Scene
 
 SCORE_PARTS = "score_parts"
@@ -93,7 +94,7 @@ class CosimConfig:
     branch_workers: holders branching at the same time (0 = the number of cores); the others wait,
         paused, so branches do not crowd out the stepping simulation.
     save_scenes: also write the live scenes of each branch point as a dataset shard
-        (``scene_shards/<scenario>-s<seed>-k<step>.npz``, ``scenes.load_shard`` reads it).
+        (``scene_shards/<scenario>-s<seed>-k<step>.npz``, ``shards.load_shard`` reads it).
     """
 
     scorer: str = "attention_last"

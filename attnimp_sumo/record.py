@@ -249,7 +249,6 @@ def _record(sumocfg: Path, seed: int, end: float, out: Path, tmp_out: Path, fcd:
 
 # ------------------------------------------------------------------------------------ the run folder
 
-RUN_FILES = ("vehicles.parquet", "lanes.parquet", "scenes.parquet", "config.toml", "scenario.toml", "run.toml")
 
 
 def simulate(scenario_dir: str | Path, seed: int, out: str | Path, *, end: float | None = None,
@@ -258,9 +257,10 @@ def simulate(scenario_dir: str | Path, seed: int, out: str | Path, *, end: float
              progress: bool = True) -> dict:
     """``attnimp simulate``: record one run of a scenario folder into the run folder ``out``.
 
-    Writes :data:`RUN_FILES` (contract in HELPERS.md) into a temporary folder beside ``out`` and renames
-    it onto ``out`` when everything is written, so ``out`` is either complete or absent. ``end`` [s]
-    defaults to the scenario's ``[scenario] end``. Refuses an ``out`` that exists and holds other data.
+    Writes ``types.RUN_FILES`` (columns: ``types.VEHICLE_COLUMNS``, ``LANE_COLUMNS``, ``SCENE_COLUMNS``)
+    into a temporary folder beside ``out`` and renames it onto ``out`` when everything is written, so
+    ``out`` is either complete or absent. ``end`` [s] defaults to the scenario's ``[scenario] end``.
+    Refuses an ``out`` that exists and holds other data.
     Returns run.toml's content.
     """
     import shutil

@@ -36,6 +36,9 @@ LANE_COLUMNS = (
     "is_internal", "tl_controlled", "allows_vehicles", "successors", "predecessors", "left", "right",
 )
 SCENE_COLUMNS = ("scene_id", "scenario", "seed", "t0", "ego_id")
+# A run folder (`attnimp simulate`): vehicles (VEHICLE_COLUMNS, 10 Hz), lanes (LANE_COLUMNS), the sampled
+# scenes (SCENE_COLUMNS), the resolved config, the scenario's manifest and the run's own record.
+RUN_FILES = ("vehicles.parquet", "lanes.parquet", "scenes.parquet", "config.toml", "scenario.toml", "run.toml")
 
 # Agent type codes of a scene (from SUMO's vClass); anything else is OTHER.
 VCLASS_CODES: dict[str, int] = {"passenger": 0, "delivery": 1, "truck": 2, "bus": 3, "coach": 3, "trailer": 2,

@@ -55,8 +55,8 @@ def runs(tmp_path_factory):
     summary = run_cosim([CROSS], tmp / "cosim", st, ckpt, end=END, progress=False)
 
     from attnimp_sumo import record
+    from attnimp_sumo.dataset import build_dataset
     from attnimp_sumo.runner import Settings, run_batch, topk_removal_sets
-    from attnimp_sumo.scenes import build_dataset
 
     record.simulate(CROSS, 0, tmp / "run", end=END, sim=st.sim, horizon=st.horizon, sampling=SAMPLING,
                     rec=st.record, progress=False)
@@ -83,7 +83,7 @@ def runs(tmp_path_factory):
 
 
 def test_live_scenes_equal_the_recorded_dataset_scenes_array_for_array(runs):
-    from attnimp_sumo.scenes import load_dataset, load_shard
+    from attnimp_sumo.shards import load_dataset, load_shard
 
     live = {s.scene_id: s for f in sorted((runs["cosim"] / "scene_shards").glob("*.npz")) for s in load_shard(f)}
     recorded = {s.scene_id: s for s in load_dataset(runs["tmp"] / "data")}

@@ -402,7 +402,7 @@ def dataclasses_replace_xy(scene: Scene, k: int, dy: float) -> Scene:
 def write_dataset(folder, scenes: list[Scene]) -> None:
     import pandas as pd
 
-    from attnimp_sumo.scenes import shard_bytes
+    from attnimp_sumo.shards import shard_bytes
 
     folder.mkdir()
     (folder / "shard-00000.npz").write_bytes(shard_bytes(scenes))

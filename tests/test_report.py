@@ -371,7 +371,8 @@ def test_vectorised_scene_metrics_equal_the_per_scene_definitions():
 
 def test_gallery_draws_lanes_from_a_dataset_when_given(tmp_path):
     from attnimp_sumo.config import HorizonConfig, SceneConfig
-    from attnimp_sumo.scenes import build_scene, shard_bytes
+    from attnimp_sumo.scenes import build_scene
+    from attnimp_sumo.shards import shard_bytes
     from tests import scene_fixtures as fx
 
     scene = build_scene(fx.leader_ahead_of_ego(), fx.straight_two_lane_road_with_junction(), "ego", fx.T0,

@@ -227,6 +227,7 @@ def test_counterfactual_config_refuses_unknown_branching() -> None:
 def test_run_folder_scenes_and_agents_agree_with_the_recorder_and_the_scene_builder(
         grid: Path, tmp_path: Path, config_file: Path) -> None:
     from attnimp_sumo import counterfactual as cf
+    from attnimp_sumo import dataset as dataset_mod
     from attnimp_sumo import scenes as scenes_mod
 
     run_dir = tmp_path / "run"
@@ -244,7 +245,7 @@ def test_run_folder_scenes_and_agents_agree_with_the_recorder_and_the_scene_buil
     chosen = recorded[recorded.scene_id.isin([s.scene_id for s in cf.spread(live, 4)])]
     assert len(chosen) == 4 and sorted(got.scene_id.unique()) == sorted(chosen.scene_id)  # 4 spread over time
     assert not got[got.branch == "control"].ego_arrived.any()  # recorded egos stay for the whole horizon
-    run = scenes_mod.load_run(run_dir)
+    run = dataset_mod.load_run(run_dir)
     for r in chosen.itertuples():
         sc = scenes_mod.build_scene(run.tracks, run.lanes, r.ego_id, r.t0, scenario=name, seed=2, horizon=HORIZON,
                                     scene_cfg=SCENE, step_length=SIM.step_length)

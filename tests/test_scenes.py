@@ -11,6 +11,7 @@ import pandas as pd
 import pytest
 
 from attnimp_sumo import scenes as sc
+from attnimp_sumo import shards as sh
 from attnimp_sumo.cli import main as cli_main
 from attnimp_sumo.config import HorizonConfig, SceneConfig
 from attnimp_sumo.types import VCLASS_CODES, Scene, make_scene_id
@@ -258,8 +259,8 @@ def test_save_then_load_is_identical_array_for_array(tmp_path):
     scenes = [build(fx.leader_ahead_of_ego()), build(fx.vehicle_arrives_mid_window()),
               build(fx.vehicle_leaves_mid_window(), t0=fx.T0 + 0.5)]
     p = tmp_path / "shard.npz"
-    p.write_bytes(sc.shard_bytes(scenes))
-    back = sc.load_shard(p)
+    p.write_bytes(sh.shard_bytes(scenes))
+    back = sh.load_shard(p)
     assert len(back) == 3
     for a, b in zip(scenes, back, strict=True):
         assert_scenes_equal(a, b)
@@ -269,19 +270,19 @@ def test_save_then_load_is_identical_array_for_array(tmp_path):
 def test_a_shard_with_mismatched_offsets_or_pickled_objects_is_refused(tmp_path):
     import io
     p = tmp_path / "shard.npz"
-    p.write_bytes(sc.shard_bytes([build(fx.leader_ahead_of_ego())]))
+    p.write_bytes(sh.shard_bytes([build(fx.leader_ahead_of_ego())]))
     d = dict(np.load(p))
     d["agent_offsets"] = d["agent_offsets"] + np.array([0, 1])
     buf = io.BytesIO()
     np.savez(buf, **d)
     p.write_bytes(buf.getvalue())
     with pytest.raises(ValueError, match="corrupt shard"):
-        sc.load_shard(p)
+        sh.load_shard(p)
     d = dict(np.load(tmp_path / "shard.npz"))
     d["scene_id"] = np.array(["x"], dtype=object)
     np.savez(tmp_path / "evil.npz", **d)
     with pytest.raises(ValueError, match="not a readable scene shard"):
-        sc.load_shard(tmp_path / "evil.npz")
+        sh.load_shard(tmp_path / "evil.npz")
 
 
 # ------------------------------------------------------------------------------------ bad input
@@ -347,26 +348,26 @@ def test_dataset_build_writes_shards_index_split_and_counts_skipped_scenes(tmp_p
     out = tmp_path / "ds"
     rc = cli_main(["dataset", "build", str(run_a), str(run_b), "--out", str(out), "--shard-size", "1", "--quiet"])
     assert rc == 0
-    idx = sc.read_index(out)
-    assert list(idx.columns[:6]) == list(sc.INDEX_COLUMNS)
+    idx = sh.read_index(out)
+    assert list(idx.columns[:6]) == list(sh.INDEX_COLUMNS)
     assert list(idx["split"]) == ["train", "train", "test"]
     import json
     rep = json.loads((out / "build_report.json").read_text())
     assert rep["built"] == 3
     assert rep["skipped"] == {"ego_invalid_in_window": 1, "window_outside_recording": 1}  # leaver; ego at 14 s
     assert (out / "config.toml").is_file() and len(list(out.glob("shard-*.npz"))) == 3
-    train = sc.load_dataset(out, split="train")
+    train = sh.load_dataset(out, split="train")
     assert [s.ego_id for s in train] == ["ego", "leader"]
     expected = sc.build_scene(fx.leader_ahead_of_ego(), fx.straight_two_lane_road_with_junction(), "ego", fx.T0,
                               scenario="synth-s1", seed=1, horizon=H, scene_cfg=SceneConfig(), step_length=fx.DT)
     assert_scenes_equal(train[0], expected)
-    assert [len(x) for x in sc.iter_shards(out, split="test")] == [1]
-    assert list(idx["num_agents"]) == [s.num_agents for s in sc.load_dataset(out)]
+    assert [len(x) for x in sh.iter_shards(out, split="test")] == [1]
+    assert list(idx["num_agents"]) == [s.num_agents for s in sh.load_dataset(out)]
     # the dataset's config.toml is a valid --config and rebuilds the same scenes
     again = tmp_path / "ds2"
     assert cli_main(["dataset", "build", str(run_a), str(run_b), "--out", str(again), "--quiet",
                      "--config", str(out / "config.toml")]) == 0
-    for a, b in zip(sc.load_dataset(out), sc.load_dataset(again), strict=True):
+    for a, b in zip(sh.load_dataset(out), sh.load_dataset(again), strict=True):
         assert_scenes_equal(a, b)
 
 
@@ -430,7 +431,7 @@ def test_every_sampled_scene_of_a_real_run_is_built_and_marked_with_the_scenario
     run, ds = cross_dataset
     import json
     wanted = pd.read_parquet(run / "scenes.parquet")
-    idx = sc.read_index(ds)
+    idx = sh.read_index(ds)
     assert len(wanted) >= 8 and list(idx["scene_id"]) == list(wanted["scene_id"])
     assert set(idx["split"]) == {"test"}  # tiny-cross's scenario.toml says split = "test"
     assert json.loads((ds / "build_report.json").read_text())["skipped"] == {}
@@ -441,7 +442,7 @@ def test_real_run_agents_and_ego_future_match_the_recording(cross_dataset):
     veh = pd.read_parquet(run / "vehicles.parquet")
     step = np.rint(veh["t"].to_numpy() / 0.1).astype(int)
     by_step = veh.set_index(["vehicle_id", step]).sort_index()
-    for s in sc.load_dataset(ds):
+    for s in sh.load_dataset(ds):
         k0 = round(s.t0 / 0.1)
         now = veh[step == k0]
         ego = now[now.vehicle_id == s.ego_id].iloc[0]
@@ -470,7 +471,7 @@ def test_real_cross_lane_graph_follows_the_nets_connections(cross_dataset):
     run, ds = cross_dataset
     lanes = pd.read_parquet(run / "lanes.parquet").set_index("lane_id")
     checked = 0
-    for s in sc.load_dataset(ds):
+    for s in sh.load_dataset(ds):
         e = s.suc_edges[1]
         cross = e[s.node_lane[e[:, 0]] != s.node_lane[e[:, 1]]]
         pairs = {(s.node_lane[u], s.node_lane[v]) for u, v in cross}

@@ -13,8 +13,8 @@ import pytest
 from attnimp_sumo import sim as simmod
 from attnimp_sumo.cli import main
 from attnimp_sumo.config import SimConfig
-from attnimp_sumo.record import RUN_FILES
 from attnimp_sumo.sim import SumoSession
+from attnimp_sumo.types import RUN_FILES
 
 TINY = Path(__file__).resolve().parents[1] / "sumo_scenarios" / "tiny"
 

@@ -20,7 +20,7 @@ from attnimp_sumo.evaluate import (
     evaluate_scenes,
 )
 from attnimp_sumo.model import ModelConfig, build_model, collate
-from attnimp_sumo.scenes import shard_bytes
+from attnimp_sumo.shards import shard_bytes
 from attnimp_sumo.train import (
     FORMAT_VERSION,
     TrainConfig,
@@ -217,7 +217,7 @@ def test_shipped_checkpoint_loads_strictly_and_reproduces_its_recorded_metrics(k
     """The committed checkpoint, with the model config of the committed train config, on the committed
     test-split subset: the metrics recorded beside it to 1e-3 m (CPU float round-off only)."""
     from attnimp_sumo import config as cfgmod
-    from attnimp_sumo.scenes import load_shard
+    from attnimp_sumo.shards import load_shard
 
     expected = cfgmod.load_section(ModelConfig, cfgmod.read_toml(SHIPPED.parent / "configs" / f"{kind}.toml"), "model")
     model = load_checkpoint(SHIPPED / f"{kind}.pt", expected=expected)

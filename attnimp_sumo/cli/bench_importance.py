@@ -51,7 +51,7 @@ def _cpu_time(fn: Callable[[], Any]) -> tuple[float, float]:
 
 def _pick_scene(args: argparse.Namespace) -> Any:
     if args.dataset:
-        from ..scenes import iter_shards
+        from ..shards import iter_shards
 
         best = None
         for shard in iter_shards(args.dataset):

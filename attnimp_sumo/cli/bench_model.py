@@ -130,7 +130,7 @@ def run(args: argparse.Namespace) -> int:
     if args.config:
         base = cfgmod.load_section(ModelConfig, cfgmod.read_toml(args.config), "model")
     if args.dataset:
-        from ..scenes import load_dataset
+        from ..shards import load_dataset
 
         scenes = load_dataset(args.dataset, split=args.split)[: args.scenes]
         if not scenes:

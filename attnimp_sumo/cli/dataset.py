@@ -47,7 +47,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _build(args: argparse.Namespace) -> int:
-    from ..scenes import build_dataset
+    from ..dataset import build_dataset
 
     data = read_toml(args.config) if args.config else {}
     horizon = load_section(HorizonConfig, data, "horizon")
@@ -68,7 +68,7 @@ def _build(args: argparse.Namespace) -> int:
 
 
 def _info(args: argparse.Namespace) -> int:
-    from ..scenes import read_index
+    from ..shards import read_index
 
     idx = read_index(args.dataset)
     if idx.empty:

@@ -54,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
 
     from .. import config as cfgmod
     from ..evaluate import evaluate_scenes, format_table
-    from ..scenes import load_dataset
+    from ..shards import load_dataset
     from ..train import read_checkpoint
 
     data = cfgmod.read_toml(args.config) if args.config else {}

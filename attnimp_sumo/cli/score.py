@@ -15,8 +15,8 @@ import numpy as np
 from ..config import load_section, read_toml, write_config
 
 DESCRIPTION = """\
-Score every scene of DATASET_DIR with the predictor of CKPT and write one Parquet table (HELPERS.md,
-scores.parquet): one row per (scene, non-ego agent) with row_kind "agent", plus one row per scene with
+Score every scene of DATASET_DIR with the predictor of CKPT and write one Parquet table
+(scores.parquet; README, "Importance scores"): one row per (scene, non-ego agent) with row_kind "agent", plus one row per scene with
 row_kind "remove_all" (agent_id "").
 
 Per agent: x, y [m] (centre in the ego frame at t0), distance [m]; gamma_l1, gamma_l2 = ||g_l(ego, j)||
@@ -58,7 +58,7 @@ def main(args: argparse.Namespace) -> int:
     import torch
 
     from ..importance import ImportanceConfig
-    from ..scenes import read_index
+    from ..shards import read_index
     from ..train import load_checkpoint
 
     data = read_toml(args.config) if args.config else {}
@@ -96,7 +96,7 @@ def config_path(out: Path) -> Path:
 
 
 def _scene_groups(dataset: str | Path, split: str | None, size: int) -> Iterator[list[Any]]:
-    from ..scenes import iter_shards, read_index
+    from ..shards import iter_shards, read_index
 
     index = read_index(dataset)
     wanted = set(index["scene_id"][index["split"] == split]) if split else None

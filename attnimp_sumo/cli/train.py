@@ -57,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
 
     from .. import config as cfgmod
     from ..model import ModelConfig
-    from ..scenes import load_dataset, read_index
+    from ..shards import load_dataset, read_index
     from ..train import TrainConfig, fit
 
     cfg_path = resolve_config(args.config)

@@ -1,0 +1,140 @@
+"""The scene dataset on disk: ``shard-NNNNN.npz`` files of concatenated scene arrays with offsets (numpy
+only, loaded with ``allow_pickle=False``) and ``index.parquet`` (one row per scene: INDEX_COLUMNS).
+
+Written by :mod:`attnimp_sumo.dataset` (``attnimp dataset build``) and by ``attnimp cosim``; read by the
+model side (train, evaluate, score) and the report's gallery.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from .types import Scene
+
+SHARD_FORMAT = 1
+_AGENT_FIELDS = ("agent_ids", "hist_xy", "hist_yaw", "hist_speed", "hist_valid", "fut_xy", "fut_yaw",
+                 "fut_valid", "agent_size", "agent_type", "agent_lane")
+_NODE_FIELDS = ("node_lane", "node_ctr", "node_vec", "node_width", "node_speed_limit", "node_is_junction",
+                "node_tl_controlled")
+_STR_FIELDS = {"agent_ids", "agent_lane", "node_lane"}
+INDEX_COLUMNS = ("scene_id", "scenario", "split", "shard", "num_agents", "num_nodes")
+
+
+def _offsets(sizes: Sequence[int]) -> np.ndarray:
+    return np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+
+
+def _strings(a: np.ndarray) -> np.ndarray:
+    """Object str array -> fixed-width unicode (storable without pickle)."""
+    return np.asarray(a, dtype=str) if len(a) else np.zeros(0, dtype="<U1")
+
+
+def shard_bytes(scenes: Sequence[Scene]) -> bytes:
+    """Scenes -> one ``.npz`` payload: every field concatenated over scenes, with offsets."""
+    import io
+
+    if not scenes:
+        raise ValueError("shard_bytes: no scenes")
+    scales = sorted(scenes[0].suc_edges)
+    arrays: dict[str, np.ndarray] = {
+        "format": np.array(SHARD_FORMAT), "scales": np.array(scales, dtype=np.int64),
+        "scene_id": _strings(np.array([s.scene_id for s in scenes], dtype=object)),
+        "scenario": _strings(np.array([s.scenario for s in scenes], dtype=object)),
+        "ego_id": _strings(np.array([s.ego_id for s in scenes], dtype=object)),
+        "seed": np.array([s.seed for s in scenes], dtype=np.int64),
+        "t0": np.array([s.t0 for s in scenes], dtype=np.float64),
+        "heading": np.array([s.heading for s in scenes], dtype=np.float64),
+        "origin": np.stack([s.origin for s in scenes]).astype(np.float64),
+        "agent_offsets": _offsets([s.num_agents for s in scenes]),
+        "node_offsets": _offsets([s.num_nodes for s in scenes]),
+    }
+    for name in (*_AGENT_FIELDS, *_NODE_FIELDS):
+        cat = np.concatenate([getattr(s, name) for s in scenes])
+        arrays[name] = _strings(cat) if name in _STR_FIELDS else cat
+    if any(sorted(s.suc_edges) != scales for s in scenes):
+        raise ValueError("shard_bytes: scenes of one shard must share dilation scales")
+    edge_sets = {f"suc_{k}": [s.suc_edges[k] for s in scenes] for k in scales}
+    edge_sets["left"] = [s.left_edges for s in scenes]
+    edge_sets["right"] = [s.right_edges for s in scenes]
+    for key, es in edge_sets.items():
+        arrays[key] = np.concatenate(es).astype(np.int32) if es else np.zeros((0, 2), np.int32)
+        arrays[f"{key}_offsets"] = _offsets([e.shape[0] for e in es])
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    return buf.getvalue()
+
+
+def load_shard(path: str | Path) -> list[Scene]:
+    """The scenes of one shard file (numpy arrays only: loaded with ``allow_pickle=False``)."""
+    p = Path(path)
+    try:
+        z = np.load(p, allow_pickle=False)
+        d = {k: z[k] for k in z.files}
+    except Exception as e:  # noqa: BLE001
+        raise ValueError(f"{p}: not a readable scene shard ({e})") from None
+    if int(d.get("format", -1)) != SHARD_FORMAT:
+        raise ValueError(f"{p}: shard format {d.get('format')}, expected {SHARD_FORMAT}")
+    for name in _STR_FIELDS:
+        d[name] = d[name].astype(object)
+    ao, no = d["agent_offsets"], d["node_offsets"]
+    scales = [int(k) for k in d["scales"]]
+    n_scenes = d["scene_id"].shape[0]
+    groups = [("agent_offsets", _AGENT_FIELDS), ("node_offsets", _NODE_FIELDS),
+              *[(f"{k}_offsets", (k,)) for k in (*(f"suc_{s}" for s in scales), "left", "right")]]
+    for off_key, fields in groups:
+        off = d[off_key]
+        if off.shape != (n_scenes + 1,) or off[0] != 0 or np.any(np.diff(off) < 0) or any(
+                d[f].shape[0] != off[-1] for f in fields):
+            raise ValueError(f"{p}: corrupt shard ({off_key} does not match its arrays)")
+
+    def edges(key: str, i: int) -> np.ndarray:
+        o = d[f"{key}_offsets"]
+        return d[key][o[i]: o[i + 1]].astype(np.int64)
+
+    out = []
+    for i in range(n_scenes):
+        a0, a1, n0, n1 = ao[i], ao[i + 1], no[i], no[i + 1]
+        out.append(Scene(
+            scene_id=str(d["scene_id"][i]), scenario=str(d["scenario"][i]), seed=int(d["seed"][i]),
+            t0=float(d["t0"][i]), ego_id=str(d["ego_id"][i]), origin=d["origin"][i].copy(),
+            heading=float(d["heading"][i]),
+            **{f: d[f][a0:a1] for f in _AGENT_FIELDS}, **{f: d[f][n0:n1] for f in _NODE_FIELDS},
+            suc_edges={k: edges(f"suc_{k}", i) for k in scales},
+            left_edges=edges("left", i), right_edges=edges("right", i),
+        ))
+    return out
+
+
+def read_index(path: str | Path) -> pd.DataFrame:
+    """A dataset's ``index.parquet`` (one row per scene: scene_id, scenario, split, shard, ...)."""
+    p = Path(path) / "index.parquet"
+    if not p.is_file():
+        raise ValueError(f"{Path(path)}: not a dataset folder (no index.parquet)")
+    return pd.read_parquet(p)
+
+
+def _shards_of(path: str | Path, split: str | None) -> list[str]:
+    idx = read_index(path)
+    if split is not None:
+        if split not in {"train", "val", "test"}:
+            raise ValueError(f"split: expected train, val or test, got {split!r}")
+        idx = idx[idx["split"] == split]
+    return list(dict.fromkeys(idx["shard"]))
+
+
+def iter_shards(path: str | Path, split: str | None = None) -> Iterator[list[Scene]]:
+    """The dataset's scenes shard by shard (one list per shard), optionally of one split only."""
+    for name in _shards_of(path, split):
+        yield load_shard(Path(path) / name)
+
+
+def load_dataset(path: str | Path, split: str | None = None) -> list[Scene]:
+    """Every scene of the dataset at ``path`` (or of one ``split``: "train" | "val" | "test")."""
+    return [s for shard in iter_shards(path, split) for s in shard]
+
+
+# =================================================================================== dataset build
