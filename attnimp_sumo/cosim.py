@@ -41,7 +41,6 @@ import math
 import os
 import pickle
 import select
-import signal
 import struct
 import subprocess
 import sys
@@ -57,6 +56,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from . import cosim_holders as hd
 from . import counterfactual as cf
 from . import record
 from . import runner as rn
@@ -222,135 +222,6 @@ class ScorerClient:
             self.proc.stdout.close()
 
 
-# ------------------------------------------------------------------------------------- the holders
-
-
-@dataclasses.dataclass
-class Holder:
-    """A forked copy of the simulation at a branch point (step ``k0``) waiting for its branch orders."""
-
-    k0: int
-    pid: int
-    cmd_w: int
-    res_r: int
-    buf: bytearray = dataclasses.field(default_factory=bytearray)
-    specs: list[cf.SceneSpec] = dataclasses.field(default_factory=list)
-    scenes: dict[str, Scene] = dataclasses.field(default_factory=dict)
-    scores: dict[str, pd.DataFrame] = dataclasses.field(default_factory=dict)
-    built: bool = False
-    ordered: bool = False
-
-
-def _write_all(fd: int, payload: bytes) -> None:
-    view = memoryview(payload)
-    while view:
-        view = view[os.write(fd, view):]
-
-
-def _read_all(fd: int) -> bytes:
-    out = bytearray()
-    while True:
-        chunk = os.read(fd, 1 << 20)
-        if not chunk:
-            return bytes(out)
-        out += chunk
-
-
-def fork_holder(session: simmod.SumoSession, k0: int, st: CosimSettings, v_max: float,
-                others: Sequence[Holder]) -> Holder:
-    """Fork a holder of the simulation now (step ``k0``)."""
-    cmd_r, cmd_w = os.pipe()
-    res_r, res_w = os.pipe()
-    pid = os.fork()
-    if pid == 0:
-        os.close(cmd_w)
-        os.close(res_r)
-        for h in others:  # the other holders' pipes belong to the main process
-            for fd in (h.cmd_w, h.res_r):
-                with contextlib.suppress(OSError):
-                    os.close(fd)
-        _holder_body(session, cmd_r, res_w, st, v_max)
-    os.close(cmd_r)
-    os.close(res_w)
-    return Holder(k0, pid, cmd_w, res_r)
-
-
-def cosim_branches(live: cf.LiveScene, cfg: CounterfactualConfig, loo_ids: Sequence[str],
-                   sets: Sequence[tuple[str, Sequence[str]]]) -> list[cf.Branch]:
-    """control (+ control2), placebo, ``loo`` of ``loo_ids`` only (the top-k), remove_all, the sets."""
-    base = cf.scene_branches(live, dataclasses.replace(cfg, leave_one_out=False, remove_all=False))
-    out = base + [cf.Branch("loo", (a,)) for a in loo_ids]
-    if cfg.remove_all and live.agent_ids:
-        out.append(cf.Branch("remove_all", live.agent_ids))
-    return out + [cf.Branch(f"set:{n}", tuple(ids)) for n, ids in sets]
-
-
-def _holder_body(session: simmod.SumoSession, cmd_r: int, res_w: int, st: CosimSettings, v_max: float) -> None:
-    """A holder: wait for orders [(spec, expected agent ids, loo ids, sets)], branch each, reply, exit."""
-    code = 0
-    try:
-        cf.die_with_parent()
-        session.forget_after_fork()
-        data = _read_all(cmd_r)
-        orders = pickle.loads(data) if data else []
-        steps = st.horizon.future_steps
-        horizon_s = steps * st.sim.step_length
-        outcomes = []
-        cpu: list[float] = []
-        for spec, expected, loo_ids, sets in orders:
-            t = time.perf_counter()
-            try:
-                live = cf.live_scene(session, spec.ego_id, st.scene, horizon_s, v_max)
-            except ValueError as e:
-                outcomes.append(cf.SceneOutcome(spec, [], error=str(e)))
-                continue
-            if tuple(live.agent_ids) != tuple(expected):
-                outcomes.append(cf.SceneOutcome(spec, [], error="the live agents at t0 differ from the scene's "
-                                                f"({len(live.agent_ids)} vs {len(expected)})"))
-                continue
-            branches = cosim_branches(live, st.counterfactual, loo_ids, sets)
-            record_ids = live.agent_ids if st.counterfactual.record_agents else ()
-            try:
-                tracks, secs = cf.run_forked(session, spec, branches, steps, cfg=st.counterfactual,
-                                             agent_ids=record_ids, cpu=cpu)
-            except cf.BranchFailed as e:
-                outcomes.append(cf.SceneOutcome(spec, [], error=str(e), placebo_id=live.placebo_id,
-                                                num_agents=len(live.agent_ids)))
-                continue
-            rows = cf.make_rows(spec, branches, tracks, live.p0, live.yaw0)
-            if st.counterfactual.record_agents:
-                for row, tr in zip(rows, tracks, strict=True):
-                    row.update(cf.agent_columns(tr, live.agent_ids, live.p0, live.yaw0))
-            outcomes.append(cf.SceneOutcome(spec, rows, placebo_id=live.placebo_id, num_agents=len(live.agent_ids),
-                                            seconds=time.perf_counter() - t, branch_seconds=secs))
-        payload = pickle.dumps(("ok", outcomes, float(sum(cpu))), protocol=5)
-    except BaseException as e:  # noqa: BLE001 - everything goes back to the main process as text
-        payload = pickle.dumps(("error", f"{type(e).__name__}: {e}", 0.0))
-        code = 1
-    try:
-        _write_all(res_w, payload)
-    finally:
-        os._exit(code)
-
-
-def _order(h: Holder, orders: list[tuple]) -> None:
-    with contextlib.suppress(OSError):
-        _write_all(h.cmd_w, pickle.dumps(orders, protocol=5) if orders else b"")
-    with contextlib.suppress(OSError):
-        os.close(h.cmd_w)
-    h.ordered = True
-
-
-def _kill_holder(h: Holder) -> None:
-    with contextlib.suppress(ProcessLookupError):
-        os.kill(h.pid, signal.SIGKILL)
-    with contextlib.suppress(ChildProcessError):
-        os.waitpid(h.pid, 0)
-    for fd in (h.cmd_w, h.res_r):
-        with contextlib.suppress(OSError):
-            os.close(fd)
-
-
 # ----------------------------------------------------------------------------------- removal sets
 
 
@@ -447,8 +318,8 @@ def run_source(src: rn.Source, out: str | Path, st: CosimSettings, checkpoint: s
              "branch_seconds": 0.0, "branch_cpu_seconds": 0.0}
     all_specs: list[cf.SceneSpec] = []
     all_sets: dict[str, tuple] = {}
-    holders: dict[int, Holder] = {}   # k0 -> holder still running
-    waiting: dict[int, Holder] = {}   # request id -> holder whose scenes are being scored
+    holders: dict[int, hd.Holder] = {}   # k0 -> holder still running
+    waiting: dict[int, hd.Holder] = {}   # request id -> holder whose scenes are being scored
     static: dict[str, tuple[float, float, str]] = {}
     teleports = record.Teleports()
     buf: deque = deque(maxlen=hh + ff + margin + 2)
@@ -458,7 +329,7 @@ def run_source(src: rn.Source, out: str | Path, st: CosimSettings, checkpoint: s
     queued: deque = deque()  # (holder, orders) waiting for a free branch worker
     cap = cc.branch_workers or os.cpu_count() or 1
 
-    def sets_for(h: Holder) -> None:
+    def sets_for(h: hd.Holder) -> None:
         """All scores of a holder's scenes are in: write the branch orders."""
         orders = []
         for spec in h.specs:
@@ -470,7 +341,7 @@ def run_source(src: rn.Source, out: str | Path, st: CosimSettings, checkpoint: s
             orders.append((spec, tuple(str(a) for a in h.scenes[spec.scene_id].agent_ids[1:]), loo_ids, sets))
         if not orders:
             _finish_point(h)
-            _order(h, orders)
+            hd.order_holder(h, orders)
         else:
             queued.append((h, orders))
         release()
@@ -478,14 +349,14 @@ def run_source(src: rn.Source, out: str | Path, st: CosimSettings, checkpoint: s
     def release() -> None:
         """Let queued holders branch, at most ``branch_workers`` at a time (the rest stay paused)."""
         while queued and sum(1 for x in holders.values() if x.ordered) < cap:
-            _order(*queued.popleft())
+            hd.order_holder(*queued.popleft())
 
-    def _finish_point(h: Holder) -> None:
+    def _finish_point(h: hd.Holder) -> None:
         if all(rn.part_path(out, rn.scene_key(s, all_sets[s.scene_id])).exists() for s in h.specs):
             atomic_write_bytes(_point_file(out, src.scenario, src.seed, h.k0),
                                json.dumps([[s.scenario, s.seed, s.t0, s.ego_id] for s in h.specs]).encode())
 
-    def build(h: Holder) -> None:
+    def build(h: hd.Holder) -> None:
         """The window of ``h.k0`` is complete: its scenes, by the recorder's and the dataset's code."""
         t = time.perf_counter()
         h.built = True
@@ -618,7 +489,7 @@ def run_source(src: rn.Source, out: str | Path, st: CosimSettings, checkpoint: s
                     if pf.exists():
                         replay_done(json.loads(pf.read_text()))
                     else:
-                        holders[k] = fork_holder(s, k, st, v_max, list(holders.values()))
+                        holders[k] = hd.fork_holder(s, k, st, v_max, list(holders.values()))
                         stats["holders"] += 1
                 for k0 in [k0 for k0 in list(holders) if not holders[k0].built and k0 + ff + margin <= k]:
                     build(holders[k0])
@@ -652,7 +523,7 @@ def run_source(src: rn.Source, out: str | Path, st: CosimSettings, checkpoint: s
         raise
     finally:
         for h in list(holders.values()):
-            _kill_holder(h)
+            hd.kill_holder(h)
         scorer.close()
 
     wall = time.perf_counter() - t_wall

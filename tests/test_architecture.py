@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-SIM_SIDE = ["sim", "record", "counterfactual", "runner", "cosim", "lanegraph", "scenes", "shards", "dataset",
+SIM_SIDE = ["sim", "record", "counterfactual", "runner", "cosim", "cosim_holders", "lanegraph", "scenes", "shards", "dataset",
             "baselines", "pipeline", "cli"]
 MODEL_SIDE = ["model", "train", "evaluate", "importance", "shared_removal", "cosim_scorer"]
 ANALYSIS = ["analysis.report", "analysis.load", "analysis.tables", "analysis.figures", "analysis.stats"]
