@@ -4,8 +4,8 @@ A *scene key* is (scenario, seed, t0, ego, removal sets of the scene); its resul
 ``parts/<key-hash>.parquet`` (the scene's rows, written atomically) or, when it failed in this run,
 ``parts/<key-hash>.failed.json`` (its error). A *task* is one scenario and seed's simulation run forward
 through up to ``runner.chunk_scenes`` of its scenes that have no part yet (in time order), so a rerun with
-the same ``--out`` does only what is missing and work spreads across scenarios and across a long scenario. When all tasks are done the parts are merged into
-``counterfactuals.parquet`` and ``summary.json``.
+the same ``--out`` does only what is missing and work spreads across scenarios and across a long scenario.
+When all tasks are done the parts are merged into ``counterfactuals.parquet`` and ``summary.json``.
 
 Failure handling: a branch child that dies or hangs is retried inside its task (counterfactual.py); a
 worker process that dies or outlives ``runner.task_timeout`` is replaced and its task resubmitted for
