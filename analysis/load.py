@@ -1,5 +1,5 @@
 """Read and join the report's inputs: scores files (``attnimp score``) and counterfactuals folders
-(``attnimp counterfactual``), following their file contracts (README; ``attnimp_sumo.runner.SCHEMA``).
+(``attnimp counterfactual``), following their file contracts (README; ``attnimp_sumo.sim.runner.batch.SCHEMA``).
 
 The join: agent rows of a scores file meet the ``loo`` branch whose ``removed_ids == [agent_id]`` of the
 same scene; the scene's ``remove_all`` score row meets the ``remove_all`` branch; the ``control`` branch
@@ -206,7 +206,7 @@ def load_inputs(scores_paths: list[str | Path], cf_dirs: list[str | Path]) -> In
 
     for df in (agents, ra):
         df["family"] = df["scenario"].map(family_of)
-    # a derived baseline from DESIGN.md's Performance section: the nearest vehicle ahead (x > 0) first,
+    # a derived baseline from docs/DESIGN.md's Performance section: the nearest vehicle ahead (x > 0) first,
     # then every vehicle behind, nearer first
     dist, ahead = agents["distance"].to_numpy(float), agents["x"].to_numpy(float) > 0
     agents["score_nearest_ahead"] = np.where(ahead, -dist, -1e6 - dist)

@@ -21,7 +21,7 @@ import pandas as pd
 from analysis import figures, stats
 from analysis import tables as T
 from analysis.load import Inputs, load_inputs
-from attnimp_sumo.config import write_config
+from attnimp_sumo.common.config import ReportConfig, write_config
 
 REPORT_FILES = {"index.html", "report.md", "figures", "tables", "config.toml"}
 
@@ -35,42 +35,6 @@ PAPER_NOTE = ("The paper's own values (Hazard et al. 2022, Tables 1-3) are shown
               "2204.09121) held only its abstract and introduction, and no number is filled in from memory.")
 
 
-@dataclasses.dataclass(frozen=True)
-class ReportConfig:
-    """Settings of ``attnimp report`` (section ``[report]`` of a config file).
-
-    bootstrap: resamples of scenes for every 95% interval (0 = no intervals).
-    seed: seed of the bootstrap.
-    attention: the layer aggregation used outside Table 3 ("attention_last" | "attention_max" |
-        "attention_mean").
-    relevant_attention: normalised attention at or above which an agent counts as relevant (Table 2).
-    placebo_quantile [%]: the noise floor is this percentile of the placebo branches' sim traj delta...
-    min_floor [m]: ...but never below this (used alone when every placebo is 0 or there is none).
-    cell [m]: side of the cells of the ego-frame maps; map_extent [m]: the maps cover +-this.
-    gallery: number of scenes drawn in the gallery (half large effects, half small).
-    """
-
-    bootstrap: int = 1000
-    seed: int = 0
-    attention: str = "attention_last"
-    relevant_attention: float = 0.1
-    placebo_quantile: float = 99.0
-    min_floor: float = 0.001
-    cell: float = 4.0
-    map_extent: float = 60.0
-    gallery: int = 4
-
-    def __post_init__(self) -> None:
-        if self.bootstrap < 0:
-            raise ValueError(f"report.bootstrap: expected >= 0 resamples, got {self.bootstrap}")
-        if self.attention not in ("attention_last", "attention_max", "attention_mean"):
-            raise ValueError(f"report.attention: expected attention_last|attention_max|attention_mean, got {self.attention!r}")
-        if not (0 < self.placebo_quantile <= 100):
-            raise ValueError(f"report.placebo_quantile: expected a percentile in (0, 100], got {self.placebo_quantile}")
-        if self.min_floor <= 0 or self.cell <= 0 or self.map_extent <= 0:
-            raise ValueError("report.min_floor, report.cell and report.map_extent must be > 0 m")
-        if self.gallery < 0:
-            raise ValueError(f"report.gallery: expected >= 0 scenes, got {self.gallery}")
 
 
 def noise_floor(placebo: np.ndarray, cfg: ReportConfig) -> tuple[float, str]:
@@ -101,9 +65,9 @@ def _lanes_for(dataset: str | None, scene_ids: list[str]) -> tuple[dict[str, lis
     if not dataset:
         return {}, "Lanes are not in the scores or counterfactuals files; pass --dataset DIR to draw them."
     try:
-        from attnimp_sumo.shards import load_shard, read_index
+        from attnimp_sumo.scenes.shards import load_shard, read_index
     except ImportError as e:
-        return {}, f"Lanes not drawn: attnimp_sumo.scenes is not available ({e})."
+        return {}, f"Lanes not drawn: attnimp_sumo.scenes.build is not available ({e})."
     try:  # only the shards that hold gallery scenes are read
         idx = read_index(dataset)
         shards = list(dict.fromkeys(idx.loc[idx["scene_id"].isin(scene_ids), "shard"]))

@@ -1,7 +1,7 @@
 """A synthetic ``scores.parquet`` + ``counterfactuals/`` pair with known relationships.
 
 For tests of the report and for a demo fixture: the files follow the contracts of ``attnimp score`` and
-``attnimp counterfactual`` (README and ``attnimp_sumo.runner.SCHEMA``), and the relationships the report must recover are built in:
+``attnimp counterfactual`` (README and ``attnimp_sumo.sim.runner.batch.SCHEMA``), and the relationships the report must recover are built in:
 
 - per scene, the most attended agent T (``attention_last``) has normalised attention
   ``a = 0.35 + 0.06 z1`` and sim traj delta ``d = 2.0 + 0.5 z2`` [m], with corr(z1, z2) = ``rho_sim``
@@ -11,7 +11,7 @@ For tests of the report and for a demo fixture: the files follow the contracts o
 - one agent per scene is the ego's leader (ahead, same lane, 8-30 m): it is T with probability
   ``p_attention_leader`` (0.6) and has the highest ``score_lane_relation`` with probability
   ``p_lane_leader`` (0.85); its deletion moves the ego most, so precision@1 is about 0.6 for attention
-  and 0.85 for the lane-relation baseline (the baseline is better, as DESIGN.md says it is on Pasubio);
+  and 0.85 for the lane-relation baseline (the baseline is better, as docs/DESIGN.md says it is on Pasubio);
 - the other deletions are sparse and heavy-tailed: 80% exactly 0, the rest log-normal (median 1 cm);
 - placebo branches carry noise: 30% of them a half-normal delta of sd 3 mm, the rest 0;
 - a ``set:top2_attention_last`` branch removes the two most attended agents together.
@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from attnimp_sumo.types import make_scene_id
+from attnimp_sumo.common.scene import make_scene_id
 
 SCENARIOS = ("grid-s1", "grid-s2", "spider-s1", "rand-s1", "arterial-s1", "bologna-pasubio")
 SCORERS = ("attention_last", "attention_max", "attention_mean", "distance", "ttc", "closest_approach",

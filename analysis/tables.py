@@ -241,7 +241,7 @@ def joint_removals(agents: pd.DataFrame, cf: pd.DataFrame, ctx: Ctx) -> list[dic
 
 
 def sparsity(cf: pd.DataFrame, floor: float) -> list[dict]:
-    """How sparse the sim ground truth is (DESIGN.md, Performance): shares of the leave-one-out deletions
+    """How sparse the sim ground truth is (docs/DESIGN.md, Performance): shares of the leave-one-out deletions
     that moved the ego by more than a threshold, and the exactness of control vs control2."""
     loo = cf[cf["branch"] == "loo"]
     d = loo["sim_traj_delta"].to_numpy(float)

@@ -1,7 +1,7 @@
 """The whole study as a chain of ``attnimp`` stages: scenarios -> simulate -> dataset -> (train) -> score
 -> counterfactual -> report. Used by ``attnimp demo`` and ``attnimp experiment``.
 
-Each stage runs as its own ``attnimp`` subprocess. That keeps DESIGN.md's split by construction: the
+Each stage runs as its own ``attnimp`` subprocess. That keeps docs/DESIGN.md's split by construction: the
 processes that fork SUMO never hold torch, and the scorer never holds libsumo. Every stage writes its
 outputs atomically, so a stage whose output exists is complete and is skipped on a rerun: a killed
 study resumes where it stopped (the counterfactual stage also resumes inside itself, per task).
@@ -23,65 +23,23 @@ from pathlib import Path
 
 import tomli_w
 
-from .config import (
+from attnimp_sumo.common.config import (
     HorizonConfig,
     SamplingConfig,
     SceneConfig,
     SimConfig,
-    atomic_write_bytes,
+    StudyConfig,
     from_dict,
+    read_config,
     read_toml,
     to_dict,
     write_config,
 )
+from attnimp_sumo.common.files import atomic_write_bytes
 
 SHIPPED_CHECKPOINTS = Path(__file__).parent / "checkpoints"
 
 
-@dataclasses.dataclass(frozen=True)
-class StudyConfig:
-    """What one study runs.
-
-    suite_preset: the generated scenarios (``attnimp scenarios suite --preset``): "demo" or "default".
-    splits: which splits of the suite are simulated and studied (the held-out ones by default).
-    pasubio: also import the embedded Bologna Pasubio scenario; pasubio_begin / pasubio_end [s] the
-        stretch simulated (its demand starts at 0 s and the network fills over the first minutes).
-    seed: simulation seed of every run.
-    scenes_per_run: counterfactual scenes per run (the first N of its scenes.parquet; 0 = all).
-    checkpoints: shipped checkpoint names (``attnimp_sumo/checkpoints/<name>.pt``) or paths; one scores
-        table each.
-    train_config: with ``--train``, the ``attnimp train`` config trained first instead of the checkpoints.
-    workers: counterfactual worker processes, and how many independent single-core stages run at once
-        (0 = the number of cores).
-    bootstrap: bootstrap resamples of the report.
-    """
-
-    suite_preset: str = "demo"
-    splits: tuple[str, ...] = ("train", "val", "test")
-    pasubio: bool = True
-    pasubio_begin: float = 0.0
-    pasubio_end: float = 420.0
-    seed: int = 1
-    scenes_per_run: int = 20
-    checkpoints: tuple[str, ...] = ("lanegcn", "transformer")
-    train_config: str = "demo"
-    workers: int = 0
-    bootstrap: int = 1000
-
-    def __post_init__(self) -> None:
-        if self.pasubio_end <= self.pasubio_begin:
-            raise ValueError("study.pasubio_end: expected a time after study.pasubio_begin")
-        if self.scenes_per_run < 0 or self.workers < 0 or self.bootstrap < 10:
-            raise ValueError("study: scenes_per_run and workers must be >= 0, bootstrap >= 10")
-        if not self.checkpoints:
-            raise ValueError("study.checkpoints: expected at least one checkpoint")
-        from sumo_scenarios.suites import PRESETS as SUITE_PRESETS
-
-        if self.suite_preset not in SUITE_PRESETS:
-            raise ValueError(f"study.suite_preset: expected one of {sorted(SUITE_PRESETS)}, got {self.suite_preset!r}")
-        bad = sorted(set(self.splits) - {"train", "val", "test"})
-        if not self.splits or bad:
-            raise ValueError(f"study.splits: expected some of ['test', 'train', 'val'], got {list(self.splits)}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -126,10 +84,7 @@ def load_study(path: str | Path) -> Study:
     """A study TOML: [study] [sim] [horizon] [sampling] [scene]; a preset name is also accepted."""
     if str(path) in PRESETS:
         return PRESETS[str(path)]
-    data = read_toml(path)
-    unknown = sorted(set(data) - {f.name for f in dataclasses.fields(Study)})
-    if unknown:
-        raise ValueError(f"{path}: unknown section(s) {unknown}")
+    data = read_config(path, tuple(f.name for f in dataclasses.fields(Study)))
     kwargs = {f.name: from_dict(type(f.default), data.get(f.name, {}), f.name) for f in dataclasses.fields(Study)}
     return Study(**kwargs)
 

@@ -13,7 +13,7 @@ import math
 import numpy as np
 import pandas as pd
 
-from attnimp_sumo.types import LANE_COLUMNS, VEHICLE_COLUMNS
+from attnimp_sumo.common.schemas import LANE_COLUMNS, VEHICLE_COLUMNS
 
 ROAD_ANGLE = math.radians(30.0)  # [rad] direction of travel on e0 in the world
 ROAD_OFFSET = np.array([1000.0, -500.0])  # [m]

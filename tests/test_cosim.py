@@ -12,7 +12,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from attnimp_sumo.config import (
+from attnimp_sumo.common.config import (
+    CosimConfig,
     CounterfactualConfig,
     HorizonConfig,
     RecordConfig,
@@ -21,7 +22,7 @@ from attnimp_sumo.config import (
     SceneConfig,
     SimConfig,
 )
-from attnimp_sumo.cosim import CosimConfig, CosimSettings, ScorerDied, deletions, run_cosim
+from attnimp_sumo.sim.cosim.run import CosimSettings, ScorerDied, deletions, run_cosim
 
 CROSS = Path(__file__).resolve().parents[1] / "sumo_scenarios" / "tiny" / "cross"
 END = 95.0
@@ -39,7 +40,7 @@ def _settings(**cosim) -> CosimSettings:
 def _checkpoint(path: Path) -> Path:
     """A small randomly initialised predictor, written by train's checkpoint writer in a subprocess
     (torch stays out of this process, which forks SUMO)."""
-    code = ("from attnimp_sumo.model import ModelConfig, build_model; from attnimp_sumo.train import save_checkpoint; "
+    code = ("from attnimp_sumo.model.network import ModelConfig, build_model; from attnimp_sumo.model.train import save_checkpoint; "
             f"save_checkpoint({str(path)!r}, build_model(ModelConfig(hidden=16, actor_channels=(8, 16), num_modes=2), seed=0))")
     subprocess.run([sys.executable, "-c", code], check=True)
     return path
@@ -54,9 +55,9 @@ def runs(tmp_path_factory):
     st = _settings()
     summary = run_cosim([CROSS], tmp / "cosim", st, ckpt, end=END, progress=False)
 
-    from attnimp_sumo import record
-    from attnimp_sumo.dataset import build_dataset
-    from attnimp_sumo.runner import Settings, run_batch, topk_removal_sets
+    from attnimp_sumo.scenes.dataset import build_dataset
+    from attnimp_sumo.sim import recorder as record
+    from attnimp_sumo.sim.runner.batch import Settings, run_batch, topk_removal_sets
 
     record.simulate(CROSS, 0, tmp / "run", end=END, sim=st.sim, horizon=st.horizon, sampling=SAMPLING,
                     rec=st.record, progress=False)
@@ -83,7 +84,7 @@ def runs(tmp_path_factory):
 
 
 def test_live_scenes_equal_the_recorded_dataset_scenes_array_for_array(runs):
-    from attnimp_sumo.shards import load_dataset, load_shard
+    from attnimp_sumo.scenes.shards import load_dataset, load_shard
 
     live = {s.scene_id: s for f in sorted((runs["cosim"] / "scene_shards").glob("*.npz")) for s in load_shard(f)}
     recorded = {s.scene_id: s for s in load_dataset(runs["tmp"] / "data")}

@@ -9,9 +9,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from attnimp_sumo import counterfactual as cf
-from attnimp_sumo import sim as simmod
-from attnimp_sumo.config import CounterfactualConfig, HorizonConfig, SamplingConfig, SceneConfig, SimConfig
+from attnimp_sumo.common.config import (
+    CounterfactualConfig,
+    HorizonConfig,
+    SamplingConfig,
+    SceneConfig,
+    SimConfig,
+)
+from attnimp_sumo.sim import counterfactual as cf
+from attnimp_sumo.sim import session as simmod
 
 SIM = SimConfig()
 HORIZON = HorizonConfig(history_steps=20, future_steps=30)

@@ -52,7 +52,7 @@ def test_smallest_demo_runs_end_to_end_and_a_rerun_only_resumes(tmp_path: Path, 
 def test_a_study_folder_of_another_config_is_refused(tmp_path: Path) -> None:
     out = tmp_path / "study"
     out.mkdir()
-    from attnimp_sumo.config import write_config
+    from attnimp_sumo.common.config import write_config
 
     write_config(out / "study.toml", PRESETS["demo"].sections())
     with pytest.raises(ValueError, match="another config"):

@@ -1,4 +1,4 @@
-"""Importance scores, model-side removal and baselines (attnimp_sumo.importance)."""
+"""Importance scores, model-side removal and baselines (attnimp_sumo.model.importance)."""
 
 from __future__ import annotations
 
@@ -8,10 +8,12 @@ import warnings
 import numpy as np
 import pytest
 
-from attnimp_sumo import baselines as bl
-from attnimp_sumo import importance as imp
-from attnimp_sumo.scenes import dilated_successors
-from attnimp_sumo.types import Scene
+from attnimp_sumo.common.geometry import angle_between
+from attnimp_sumo.common.scene import Scene
+from attnimp_sumo.model import importance as imp
+from attnimp_sumo.scenes.build import dilated_successors
+from attnimp_sumo.scoring import attention as att
+from attnimp_sumo.scoring import baselines as bl
 
 H, F = 21, 80
 
@@ -112,42 +114,49 @@ def junction_scene() -> Scene:
 def test_normalised_scores_plus_self_share_sum_to_one() -> None:
     rng = np.random.default_rng(0)
     gamma = rng.random((2, 7))
-    hat, self_share = imp.normalise_gamma(gamma)
+    hat, self_share = att.normalise_gamma(gamma)
     assert hat.shape == (2, 6) and self_share.shape == (2,)
     np.testing.assert_allclose(hat.sum(axis=1) + self_share, 1.0, atol=1e-12)
     np.testing.assert_allclose(self_share, gamma[:, 0] / gamma.sum(axis=1))
 
 
 def test_ego_only_scene_has_no_scores_and_whole_self_share() -> None:
-    hat, self_share = imp.normalise_gamma(np.array([[3.0], [0.5]]))
+    hat, self_share = att.normalise_gamma(np.array([[3.0], [0.5]]))
     assert hat.shape == (2, 0)
     np.testing.assert_allclose(self_share, 1.0)
-    assert imp.table2_quantities(hat) == {"highest_attention": 0.0, "relevant_agents": 0, "max_attention_shift": 0.0}
 
 
 def test_layer_with_no_attention_into_ego_is_undefined_not_a_division_by_zero() -> None:
-    hat, self_share = imp.normalise_gamma(np.array([[0.0, 0.0], [1.0, 1.0]]))
+    hat, self_share = att.normalise_gamma(np.array([[0.0, 0.0], [1.0, 1.0]]))
     assert np.isnan(hat[0]).all() and np.isnan(self_share[0])
     np.testing.assert_allclose(hat[1], [0.5])
 
 
-def test_aggregations_and_table2_on_hand_computed_values() -> None:
+def test_aggregations_and_the_reports_table2_on_hand_computed_values() -> None:
+    import pandas as pd
+
+    from analysis import tables
+
     hat = np.array([[0.5, 0.05, 0.2], [0.1, 0.3, 0.15]])
-    np.testing.assert_allclose(imp.aggregate(hat, "last"), [0.1, 0.3, 0.15])
-    np.testing.assert_allclose(imp.aggregate(hat, "max"), [0.5, 0.3, 0.2])
-    np.testing.assert_allclose(imp.aggregate(hat, "mean"), [0.3, 0.175, 0.175])
-    q = imp.table2_quantities(hat, "last", 0.1)
-    assert q["highest_attention"] == pytest.approx(0.3)
-    assert q["relevant_agents"] == 3
-    assert q["max_attention_shift"] == pytest.approx(0.4)
+    np.testing.assert_allclose(att.aggregate(hat, "last"), [0.1, 0.3, 0.15])
+    np.testing.assert_allclose(att.aggregate(hat, "max"), [0.5, 0.3, 0.2])
+    np.testing.assert_allclose(att.aggregate(hat, "mean"), [0.3, 0.175, 0.175])
+    # the same scene as the report's agents table reads it: Table 2's median over one scene is its value
+    agents = pd.DataFrame({"scene_id": "s", "gamma_l1": hat[0], "gamma_l2": hat[1],
+                           "attention_last": att.aggregate(hat, "last"), "pred_angular_delta": 0.0})
+    ctx = tables.Ctx(n_boot=10, rng=np.random.default_rng(0), attention="attention_last", floor=0.0, relevant=0.1)
+    q = {r["quantity"].split(" ")[0] + r["quantity"].split(" ")[1]: r["q50"] for r in tables.table2(agents, ctx)}
+    assert q["highestattention"] == pytest.approx(0.3)
+    assert q["relevantagents"] == 3
+    assert q["maxattention"] == pytest.approx(0.4)
     with pytest.raises(ValueError, match="aggregation"):
-        imp.aggregate(hat, "median")
+        att.aggregate(hat, "median")
 
 
 def test_ranks_exclude_ego_and_break_ties_by_distance() -> None:
     score = np.array([0.2, 0.5, 0.2, np.nan])
     dist = np.array([30.0, 10.0, 5.0, 1.0])
-    rank = imp.rank_scores(score, dist)
+    rank = att.rank_scores(score, dist)
     assert rank.tolist() == [3, 1, 2, 0]  # 0 = null (undefined score)
 
 
@@ -156,7 +165,7 @@ def test_ego_gamma_from_edges_sums_edges_into_each_copys_ego() -> None:
     dst = np.array([0, 0, 0, 1, 3, 3, 4])
     src = np.array([0, 1, 2, 0, 3, 4, 3])
     val = np.array([1.0, 2.0, 3.0, 9.0, 4.0, 5.0, 9.0])
-    out = imp.ego_gamma_from_edges(dst, src, val, np.array([0, 3, 5]))
+    out = att.ego_gamma_from_edges(dst, src, val, np.array([0, 3, 5]))
     np.testing.assert_allclose(out[0], [1.0, 2.0, 3.0])
     np.testing.assert_allclose(out[1], [4.0, 5.0])
 
@@ -172,12 +181,12 @@ def test_rollout_on_hand_written_attention_equals_the_formula() -> None:
     expected = h2 @ h1  # rows already sum to 1
     # by hand, row 0 (the ego): h2[0] = [.75, 0, .25]; h1 rows 0 and 2 = [.8,.2,0], [.05,.05,.9]
     np.testing.assert_allclose(expected[0], [0.75 * 0.8 + 0.25 * 0.05, 0.75 * 0.2 + 0.25 * 0.05, 0.25 * 0.9])
-    np.testing.assert_allclose(imp.rollout(np.stack([a1, a2])), expected, atol=1e-12)
+    np.testing.assert_allclose(att.rollout(np.stack([a1, a2])), expected, atol=1e-12)
 
 
 def test_rollout_renormalises_rows_that_do_not_sum_to_one() -> None:
     a = np.array([[[2.0, 2.0], [0.0, 0.0]]])
-    r = imp.rollout(a)
+    r = att.rollout(a)
     # 0.5 [2, 2] + 0.5 [1, 0] = [1.5, 1] -> / 2.5; the empty row keeps only the residual
     np.testing.assert_allclose(r, [[0.6, 0.4], [0.0, 1.0]])
 
@@ -190,7 +199,7 @@ def test_removal_deltas_on_hand_computed_trajectories() -> None:
     before = np.hstack([t * 1.0, np.zeros_like(t)])  # straight +x
     after = np.stack([before + [0.0, 2.0], np.hstack([np.zeros_like(t), t * 1.0])])  # shifted; turned to +y
     gt = before + [0.0, 1.0]
-    traj, err, ang = imp.removal_deltas(before, after, gt, np.ones(F, bool))
+    traj, err, ang = att.removal_deltas(before, after, gt, np.ones(F, bool))
     assert traj[0] == pytest.approx(2.0)
     assert err[0] == pytest.approx(0.0)  # 1 m off either way
     assert ang[0] == pytest.approx(math.atan2(2.0, F), abs=1e-9)
@@ -198,10 +207,10 @@ def test_removal_deltas_on_hand_computed_trajectories() -> None:
 
 
 def test_angular_delta_wraps_to_pi_and_is_null_for_a_standing_ego() -> None:
-    assert imp.wrap_angle(np.array([3 * math.pi / 2]))[0] == pytest.approx(math.pi / 2)
-    assert imp.wrap_angle(np.array([-math.pi]))[0] == pytest.approx(math.pi)
+    assert angle_between(np.array([3 * math.pi / 2]))[0] == pytest.approx(math.pi / 2)
+    assert angle_between(np.array([-math.pi]))[0] == pytest.approx(math.pi)
     still = np.full((F, 2), 0.01)
-    _, _, ang = imp.removal_deltas(still, still[None] * -1, still, np.ones(F, bool), min_disp=0.5)
+    _, _, ang = att.removal_deltas(still, still[None] * -1, still, np.ones(F, bool), min_disp=0.5)
     assert np.isnan(ang[0])
 
 
@@ -214,7 +223,7 @@ def test_lane_relation_rule_ranks_the_same_lane_leader_first() -> None:
     by_id = dict(zip(scene.agent_ids[1:], levels.tolist(), strict=True))
     assert by_id == {"leader": 5, "crossing": 4, "beside": 3, "far_ahead": 2, "follower": 1, "unrelated": 0}
     score = bl.score_lane_relation(scene)
-    rank = imp.rank_scores(score, np.hypot(*bl.agent_xy(scene).T))
+    rank = att.rank_scores(score, np.hypot(*bl.agent_xy(scene).T))
     assert scene.agent_ids[1:][rank == 1][0] == "leader"
 
 
@@ -257,18 +266,19 @@ def test_distance_score_is_minus_the_distance() -> None:
 
 def test_drop_agents_keeps_the_ego_and_the_map() -> None:
     scene = junction_scene()
-    sub = imp.drop_agents(scene, [0, 2, 5])
+    sub = att.drop_agents(scene, [0, 2, 5])
     assert sub.agent_ids.tolist() == ["ego", "beside", "unrelated"]
     assert sub.num_nodes == scene.num_nodes
     sub.validate()
     with pytest.raises(ValueError, match="ego"):
-        imp.drop_agents(scene, [1, 2])
+        att.drop_agents(scene, [1, 2])
 
 
 # ------------------------------------------------------------------------------ model side
 
 torch = pytest.importorskip("torch")
-from attnimp_sumo.model import ModelConfig, build_model, collate  # noqa: E402
+from attnimp_sumo.common.config import ModelConfig  # noqa: E402
+from attnimp_sumo.model.network import build_model, collate  # noqa: E402
 
 SMALL = dict(hidden=16, actor_channels=(8, 16), num_modes=3, mapnet_blocks=1, m2m_blocks=1, heads=2,
              dilation_scales=(1, 2, 4))
@@ -307,7 +317,7 @@ def several_scenes() -> list[Scene]:
 
 
 def rebuilt_ego_prediction(model: torch.nn.Module, scene: Scene, keep: list[int]) -> np.ndarray:
-    batch = collate([imp.drop_agents(scene, keep)])
+    batch = collate([att.drop_agents(scene, keep)])
     with torch.no_grad():
         return imp.ego_top_mode(model(batch), batch)[0]
 
@@ -402,7 +412,7 @@ def dataclasses_replace_xy(scene: Scene, k: int, dy: float) -> Scene:
 def write_dataset(folder, scenes: list[Scene]) -> None:
     import pandas as pd
 
-    from attnimp_sumo.shards import shard_bytes
+    from attnimp_sumo.scenes.shards import shard_bytes
 
     folder.mkdir()
     (folder / "shard-00000.npz").write_bytes(shard_bytes(scenes))
@@ -417,7 +427,7 @@ def test_score_cli_writes_the_contract_table_without_nan(tmp_path, kind: str) ->
     import pandas as pd
 
     from attnimp_sumo.cli import main
-    from attnimp_sumo.train import save_checkpoint
+    from attnimp_sumo.model.train import save_checkpoint
 
     scenes = [junction_scene(), make_scene([EGO], scene_id="synthetic/s0/t1/ego"),
               make_scene([EGO, ("only_other", 12.0, 0.0, 0.0, 9.0, "e_in_0")], scene_id="synthetic/s0/t2/ego"),
@@ -458,7 +468,7 @@ def test_shared_removal_is_exact_through_several_a2m_m2m_and_m2a_layers(kind: st
     cfg = dict(SMALL, m2m_blocks=2, a2m_layers=2, m2a_layers=2, a2a_layers=3)
     model = build_model(ModelConfig(a2a_kind=kind, **cfg), seed=1).eval()
     scene = random_scene(7, 6)
-    keep = np.stack([m for _, m in imp.removal_copies(scene.num_agents)])
+    keep = np.stack([m for _, m in att.removal_copies(scene.num_agents)])
     got = imp.shared_removals(model, scene, keep)
     for c, m in enumerate(keep):
         expected = rebuilt_ego_prediction(model, scene, np.flatnonzero(m).tolist())
@@ -517,7 +527,7 @@ def test_score_cli_refuses_an_unknown_importance_key_in_one_line(tmp_path, capsy
 def test_saliency_of_a_scene_does_not_depend_on_the_other_scenes_of_its_batch() -> None:
     # The live co-simulation batches scenes by branch point, `attnimp score` by file order: a scene's
     # saliency must be the same either way.
-    from attnimp_sumo.importance import saliency
+    from attnimp_sumo.model.importance import saliency
 
     model = small_model("lanegcn")
     a, b, c = random_scene(1, 4), random_scene(2, 3), random_scene(3, 5)

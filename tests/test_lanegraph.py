@@ -8,8 +8,9 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from attnimp_sumo.lanegraph import LANE_SCHEMA, load_lanes, read_lanes, write_lanes
-from attnimp_sumo.types import LANE_COLUMNS
+from attnimp_sumo.common import schemas
+from attnimp_sumo.common.schemas import LANE_COLUMNS
+from attnimp_sumo.scenes.lanegraph import load_lanes, read_lanes, write_lanes
 
 TINY = Path(__file__).resolve().parents[1] / "sumo_scenarios" / "tiny"
 CROSS_NET = TINY / "cross" / "cross.net.xml"
@@ -108,7 +109,7 @@ def test_sidewalks_and_crossings_do_not_allow_vehicles(tmp_path):
 
 def test_written_lanes_parquet_has_the_contract_types_and_reads_back(tmp_path):
     df = write_lanes(CROSS_NET, tmp_path / "lanes.parquet")
-    assert pq.read_schema(tmp_path / "lanes.parquet").equals(LANE_SCHEMA, check_metadata=False)
+    assert pq.read_schema(tmp_path / "lanes.parquet").equals(schemas.LANES, check_metadata=False)
     back = load_lanes(tmp_path)
     assert list(back.lane_id) == list(df.lane_id)
     assert [list(s) for s in back.successors] == [list(s) for s in df.successors]

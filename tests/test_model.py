@@ -10,8 +10,9 @@ import pytest
 import torch
 
 from attnimp_sumo.cli.bench_model import synthetic_scene
-from attnimp_sumo.model import Att, Edges, ModelConfig, TransformerA2A, build_model, collate
-from attnimp_sumo.types import Scene
+from attnimp_sumo.common.config import ModelConfig
+from attnimp_sumo.common.scene import Scene
+from attnimp_sumo.model.network import Att, Edges, TransformerA2A, build_model, collate
 
 # one thread: the tiny tensors here gain nothing from two, and the CPU is shared
 torch.set_num_threads(1)

@@ -10,10 +10,12 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from attnimp_sumo.config import HorizonConfig, RecordConfig, SamplingConfig, SimConfig
-from attnimp_sumo.record import record, sample_scenes
-from attnimp_sumo.sim import SumoSession
-from attnimp_sumo.types import VEHICLE_COLUMNS, make_scene_id, sumo_angle_to_yaw
+from attnimp_sumo.common.config import HorizonConfig, RecordConfig, SamplingConfig, SimConfig
+from attnimp_sumo.common.geometry import sumo_angle_to_yaw
+from attnimp_sumo.common.scene import make_scene_id
+from attnimp_sumo.common.schemas import VEHICLE_COLUMNS
+from attnimp_sumo.sim.recorder import record, sample_scenes
+from attnimp_sumo.sim.session import SumoSession
 
 TINY = Path(__file__).resolve().parents[1] / "sumo_scenarios" / "tiny"
 PASUBIO = Path(__file__).resolve().parents[2] / "shared" / "scenarios" / "bologna-pasubio"

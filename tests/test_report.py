@@ -17,9 +17,10 @@ import pytest
 from analysis import stats as st
 from analysis import tables as T
 from analysis.load import family_of, load_inputs
-from analysis.report import ReportConfig, build_report, noise_floor
+from analysis.report import build_report, noise_floor
 from analysis.synthetic import make_synthetic, write_synthetic
 from attnimp_sumo import cli
+from attnimp_sumo.common.config import ReportConfig
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 FAST = ReportConfig(bootstrap=200, gallery=2)
@@ -370,9 +371,9 @@ def test_vectorised_scene_metrics_equal_the_per_scene_definitions():
 
 
 def test_gallery_draws_lanes_from_a_dataset_when_given(tmp_path):
-    from attnimp_sumo.config import HorizonConfig, SceneConfig
-    from attnimp_sumo.scenes import build_scene
-    from attnimp_sumo.shards import shard_bytes
+    from attnimp_sumo.common.config import HorizonConfig, SceneConfig
+    from attnimp_sumo.scenes.build import build_scene
+    from attnimp_sumo.scenes.shards import shard_bytes
     from tests import scene_fixtures as fx
 
     scene = build_scene(fx.leader_ahead_of_ego(), fx.straight_two_lane_road_with_junction(), "ego", fx.T0,

@@ -12,8 +12,9 @@ from pathlib import Path
 
 import pytest
 
-from analysis.report import ReportConfig, build_report
+from analysis.report import build_report
 from analysis.synthetic import write_synthetic
+from attnimp_sumo.common.config import ReportConfig
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 

@@ -15,9 +15,9 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from attnimp_sumo import runner
 from attnimp_sumo.cli import main as cli_main
-from attnimp_sumo.config import CounterfactualConfig, RunnerConfig
+from attnimp_sumo.common.config import CounterfactualConfig, RunnerConfig
+from attnimp_sumo.sim.runner import batch as runner
 from tests.test_counterfactual import CF, HORIZON, SAMPLING, SCENE, SIM, make_grid
 
 SETTINGS = runner.Settings(SIM, HORIZON, SCENE, SAMPLING, CF, RunnerConfig(workers=2, task_retries=1))
@@ -89,7 +89,7 @@ def test_scenes_split_into_one_task_each_give_the_one_task_table(grid: Path, tmp
 
 
 def test_chunk_scenes_splits_in_time_order_into_near_equal_chunks() -> None:
-    from attnimp_sumo.counterfactual import SceneSpec
+    from attnimp_sumo.sim.counterfactual import SceneSpec
 
     specs = [SceneSpec("a", 1, float(t), f"v{t % 3}") for t in (50, 10, 40, 20, 30, 60, 70)]
     chunks = runner.chunk_scenes(specs, 3)
@@ -226,9 +226,9 @@ def test_counterfactual_config_refuses_unknown_branching() -> None:
 
 def test_run_folder_scenes_and_agents_agree_with_the_recorder_and_the_scene_builder(
         grid: Path, tmp_path: Path, config_file: Path) -> None:
-    from attnimp_sumo import counterfactual as cf
-    from attnimp_sumo import dataset as dataset_mod
-    from attnimp_sumo import scenes as scenes_mod
+    from attnimp_sumo.scenes import build as scenes_mod
+    from attnimp_sumo.scenes import dataset as dataset_mod
+    from attnimp_sumo.sim import counterfactual as cf
 
     run_dir = tmp_path / "run"
     assert cli_main(["simulate", str(grid), "--seed", "2", "--out", str(run_dir), "--config", str(config_file),

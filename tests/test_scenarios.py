@@ -226,7 +226,7 @@ def test_builtin_pasubio_is_an_unchanged_copy_with_license_and_source() -> None:
 
 
 def test_imported_pasubio_runs_with_buses_and_writes_nothing_into_its_folder(tmp_path: Path) -> None:
-    from attnimp_sumo.sim import SumoSession
+    from attnimp_sumo.sim.session import SumoSession
 
     src = PASUBIO if PASUBIO.is_file() else sumo_scenarios.builtin_scenario_cfg("bologna-pasubio")
     out = sumo_scenarios.import_scenario(src, tmp_path / "pasubio", end=600)

@@ -10,13 +10,13 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from attnimp_sumo import scenes as sc
-from attnimp_sumo import shards as sh
 from attnimp_sumo.cli import main as cli_main
-from attnimp_sumo.config import HorizonConfig, SceneConfig
-from attnimp_sumo.types import VCLASS_CODES, Scene, make_scene_id
-
-from . import scene_fixtures as fx
+from attnimp_sumo.common import schemas
+from attnimp_sumo.common.config import HorizonConfig, SceneConfig
+from attnimp_sumo.common.scene import VCLASS_CODES, Scene, make_scene_id
+from attnimp_sumo.scenes import build as sc
+from attnimp_sumo.scenes import shards as sh
+from tests import scene_fixtures as fx
 
 REPO = Path(__file__).resolve().parents[1]
 H = HorizonConfig()
@@ -349,7 +349,7 @@ def test_dataset_build_writes_shards_index_split_and_counts_skipped_scenes(tmp_p
     rc = cli_main(["dataset", "build", str(run_a), str(run_b), "--out", str(out), "--shard-size", "1", "--quiet"])
     assert rc == 0
     idx = sh.read_index(out)
-    assert list(idx.columns[:6]) == list(sh.INDEX_COLUMNS)
+    assert tuple(idx.columns) == schemas.INDEX_COLUMNS
     assert list(idx["split"]) == ["train", "train", "test"]
     import json
     rep = json.loads((out / "build_report.json").read_text())

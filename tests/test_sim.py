@@ -10,11 +10,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from attnimp_sumo import sim as simmod
 from attnimp_sumo.cli import main
-from attnimp_sumo.config import SimConfig
-from attnimp_sumo.sim import SumoSession
-from attnimp_sumo.types import RUN_FILES
+from attnimp_sumo.common.config import SimConfig
+from attnimp_sumo.common.schemas import RUN_FILES
+from attnimp_sumo.sim import session as simmod
+from attnimp_sumo.sim.session import SumoSession
 
 TINY = Path(__file__).resolve().parents[1] / "sumo_scenarios" / "tiny"
 

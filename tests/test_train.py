@@ -13,23 +13,23 @@ import torch
 
 from attnimp_sumo.cli import main
 from attnimp_sumo.cli.bench_model import synthetic_scene
-from attnimp_sumo.evaluate import (
+from attnimp_sumo.common.config import ModelConfig, TrainConfig
+from attnimp_sumo.model.evaluate import (
     constant_acceleration,
     constant_velocity,
     constant_velocity_along_lane,
     evaluate_scenes,
 )
-from attnimp_sumo.model import ModelConfig, build_model, collate
-from attnimp_sumo.shards import shard_bytes
-from attnimp_sumo.train import (
+from attnimp_sumo.model.network import build_model, collate
+from attnimp_sumo.model.train import (
     FORMAT_VERSION,
-    TrainConfig,
     fit,
     load_checkpoint,
     prediction_loss,
     read_checkpoint,
     save_checkpoint,
 )
+from attnimp_sumo.scenes.shards import shard_bytes
 
 torch.set_num_threads(1)
 
@@ -216,8 +216,8 @@ SHIPPED = Path(__file__).resolve().parent.parent / "attnimp_sumo" / "checkpoints
 def test_shipped_checkpoint_loads_strictly_and_reproduces_its_recorded_metrics(kind):
     """The committed checkpoint, with the model config of the committed train config, on the committed
     test-split subset: the metrics recorded beside it to 1e-3 m (CPU float round-off only)."""
-    from attnimp_sumo import config as cfgmod
-    from attnimp_sumo.shards import load_shard
+    from attnimp_sumo.common import config as cfgmod
+    from attnimp_sumo.scenes.shards import load_shard
 
     expected = cfgmod.load_section(ModelConfig, cfgmod.read_toml(SHIPPED.parent / "configs" / f"{kind}.toml"), "model")
     model = load_checkpoint(SHIPPED / f"{kind}.pt", expected=expected)

@@ -68,16 +68,16 @@ def main(args: argparse.Namespace) -> int:
 def _bench(args: argparse.Namespace, work: Path) -> dict[str, Any]:
     import pandas as pd
 
-    from attnimp_sumo.cosim import deletions
+    from attnimp_sumo.sim.cosim.run import deletions
 
     py = [sys.executable, "-m", "attnimp_sumo"]
     ckpt = args.checkpoint
     if not ckpt:
         ckpt = str(work / "random.pt")
-        code = ("from attnimp_sumo.model import ModelConfig, build_model; from attnimp_sumo.train import "
+        code = ("from attnimp_sumo.model.network import ModelConfig, build_model; from attnimp_sumo.model.train import "
                 f"save_checkpoint; save_checkpoint({ckpt!r}, build_model(ModelConfig(), seed=0))")
         subprocess.run([sys.executable, "-c", code], check=True)
-    from attnimp_sumo.config import read_toml
+    from attnimp_sumo.common.config import read_toml
 
     seed_v = args.seed if args.seed is not None else int(
         read_toml(Path(args.scenario) / "scenario.toml").get("scenario", {}).get("seed", 0))

@@ -30,13 +30,13 @@ from pathlib import Path
 
 import numpy as np
 
-from attnimp_sumo.config import (
+from attnimp_sumo.common.config import (
     CounterfactualConfig,
     HorizonConfig,
     SceneConfig,
     SimConfig,
     load_section,
-    read_toml,
+    read_config,
 )
 
 
@@ -59,11 +59,11 @@ def _ms(x: float) -> str:
 
 
 def main(args: argparse.Namespace) -> int:
-    from attnimp_sumo import counterfactual as cf
-    from attnimp_sumo import sim as simmod
-    from attnimp_sumo.runner import resolve_source
+    from attnimp_sumo.sim import counterfactual as cf
+    from attnimp_sumo.sim import session as simmod
+    from attnimp_sumo.sim.runner.batch import resolve_source
 
-    data = read_toml(args.config) if args.config else {}
+    data = read_config(args.config, ("sim", "horizon", "scene", "counterfactual"))
     sim = load_section(SimConfig, data, "sim")
     horizon = load_section(HorizonConfig, data, "horizon")
     scene_cfg = load_section(SceneConfig, data, "scene")

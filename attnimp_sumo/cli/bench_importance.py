@@ -51,7 +51,7 @@ def _cpu_time(fn: Callable[[], Any]) -> tuple[float, float]:
 
 def _pick_scene(args: argparse.Namespace) -> Any:
     if args.dataset:
-        from ..shards import iter_shards
+        from attnimp_sumo.scenes.shards import iter_shards
 
         best = None
         for shard in iter_shards(args.dataset):
@@ -63,7 +63,7 @@ def _pick_scene(args: argparse.Namespace) -> Any:
         if best is None:
             raise ValueError(f"{args.dataset}: the dataset holds no scene")
         return best
-    from .bench_model import synthetic_scene
+    from attnimp_sumo.cli.bench_model import synthetic_scene
 
     return synthetic_scene(0, num_agents=args.agents, lanes_per_direction=3)
 
@@ -71,14 +71,15 @@ def _pick_scene(args: argparse.Namespace) -> Any:
 def main(args: argparse.Namespace) -> int:
     import torch
 
-    from ..model import ModelConfig, build_model
+    from attnimp_sumo.common.config import ModelConfig
+    from attnimp_sumo.model.network import build_model
 
     if args.agents < 2 or args.repeats < 1:
         raise ValueError("--agents: expected >= 2; --repeats: expected >= 1")
     torch.set_num_threads(args.threads)
     scene = _pick_scene(args)
     if args.checkpoint:
-        from ..train import load_checkpoint
+        from attnimp_sumo.model.train import load_checkpoint
 
         models = [load_checkpoint(args.checkpoint)]
     else:
@@ -98,8 +99,9 @@ def _bench_one(model: Any, scene: Any, repeats: int) -> dict[str, float]:
     import numpy as np
     import torch
 
-    from ..importance import drop_agents, ego_gamma_from_edges, normalise_gamma, removal_copies, run_removals
-    from ..model import collate
+    from attnimp_sumo.model.importance import run_removals
+    from attnimp_sumo.scoring.attention import drop_agents, ego_gamma_from_edges, normalise_gamma, removal_copies
+    from attnimp_sumo.model.network import collate
 
     a, kind = scene.num_agents, model.cfg.a2a_kind
     copies = removal_copies(a)

@@ -1,6 +1,6 @@
 """``attnimp bench model``: training throughput and inference latency of both A2A kinds, side by side.
 
-Also home of :func:`synthetic_scene`, a small valid :class:`~attnimp_sumo.types.Scene` (a straight
+Also home of :func:`synthetic_scene`, a small valid :class:`~attnimp_sumo.common.scene.Scene` (a straight
 two-way road, constant-velocity traffic) used by this benchmark when no dataset is given and by the tests.
 """
 
@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 
-from ..types import Scene, make_scene_id
+from attnimp_sumo.common.scene import Scene, make_scene_id
 
 LANE_WIDTH = 3.2  # [m]
 
@@ -120,17 +120,18 @@ def register(bsub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from .. import config as cfgmod
-    from ..model import ModelConfig, build_model, collate, num_parameters
-    from ..train import TrainConfig, prediction_loss
+    from attnimp_sumo.common import config as cfgmod
+    from attnimp_sumo.common.config import ModelConfig, TrainConfig
+    from attnimp_sumo.model.network import build_model, collate, num_parameters
+    from attnimp_sumo.model.train import prediction_loss
 
     if args.scenes < 1 or args.batch_size < 1 or args.repeats < 1:
         raise ValueError("bench model: --scenes, --batch-size and --repeats must be >= 1")
     base = ModelConfig()
     if args.config:
-        base = cfgmod.load_section(ModelConfig, cfgmod.read_toml(args.config), "model")
+        base = cfgmod.load_section(ModelConfig, cfgmod.read_config(args.config, ("model", "train")), "model")
     if args.dataset:
-        from ..shards import load_dataset
+        from attnimp_sumo.scenes.shards import load_dataset
 
         scenes = load_dataset(args.dataset, split=args.split)[: args.scenes]
         if not scenes:

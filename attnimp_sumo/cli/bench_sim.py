@@ -31,7 +31,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from ..config import RecordConfig, SimConfig, load_section, read_toml
+from attnimp_sumo.common.config import RecordConfig, SimConfig, load_section, read_config
 
 RUNS = ("binary", "libsumo", "fcd", "poll", "subscribe", "naive")
 _ABOUT = {
@@ -71,7 +71,7 @@ def _child(conn: Any, kind: str, sumocfg: str, seed: int, end: float, sim: SimCo
 
 def _measure(kind: str, sumocfg: str, seed: int, end: float, sim: SimConfig, rec: RecordConfig,
              tmp: str) -> dict[str, float]:
-    from .. import sim as simmod
+    from attnimp_sumo.sim import session as simmod
 
     if kind == "binary":
         cmd = simmod.sumo_command(sumocfg, seed, sim, ["--end", repr(end)])
@@ -84,7 +84,7 @@ def _measure(kind: str, sumocfg: str, seed: int, end: float, sim: SimConfig, rec
         r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
         return {"wall": wall, "cpu": (r1.ru_utime + r1.ru_stime) - (r0.ru_utime + r0.ru_stime)}
     if kind in ("fcd", "poll"):
-        from ..record import record
+        from attnimp_sumo.sim.recorder import record
 
         w0, c0 = time.perf_counter(), time.process_time()
         res = record(sumocfg, seed, end, Path(tmp) / f"vehicles-{kind}.parquet", sim=sim,
@@ -126,7 +126,7 @@ def _run_one(kind: str, sumocfg: str, seed: int, end: float, sim: SimConfig, rec
 
 
 def _bench(args: argparse.Namespace) -> int:
-    from ..record import check_sumocfg
+    from attnimp_sumo.sim.recorder import check_sumocfg
 
     runs = [r.strip() for r in args.runs.split(",") if r.strip()]
     bad = [r for r in runs if r not in RUNS]
@@ -137,7 +137,7 @@ def _bench(args: argparse.Namespace) -> int:
     folder = Path(args.scenario)
     sumocfg = folder / "scenario.sumocfg" if folder.is_dir() else folder
     check_sumocfg(sumocfg)
-    data = read_toml(args.config) if args.config else {}
+    data = read_config(args.config, ("sim", "record"))
     sim = load_section(SimConfig, data, "sim")
     rec = load_section(RecordConfig, data, "record")
     if "libsumo" not in runs:

@@ -8,14 +8,14 @@ import sys
 from pathlib import Path
 
 from attnimp_sumo.cli.sim_options import add_pool_options, add_run_options, runner_from, sim_from
-from attnimp_sumo.config import (
+from attnimp_sumo.common.config import (
     CounterfactualConfig,
     HorizonConfig,
     RecordConfig,
     SamplingConfig,
     SceneConfig,
     load_section,
-    read_toml,
+    read_config,
 )
 
 DESCRIPTION = """\
@@ -60,9 +60,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def settings_from(args: argparse.Namespace):  # noqa: ANN201 - cosim.CosimSettings, imported lazily
-    from attnimp_sumo.cosim import CosimConfig, CosimSettings
+    from attnimp_sumo.common.config import CosimConfig
+    from attnimp_sumo.sim.cosim.run import CosimSettings
 
-    data = read_toml(args.config) if args.config else {}  # sections of other stages are ignored
+    data = read_config(args.config, ("sim", "horizon", "scene", "sampling", "counterfactual", "record", "cosim", "importance", "runner"))
     sim = sim_from(data, args)
     sampling = load_section(SamplingConfig, data, "sampling")
     if args.every is not None:
@@ -85,7 +86,7 @@ def settings_from(args: argparse.Namespace):  # noqa: ANN201 - cosim.CosimSettin
 
 
 def main(args: argparse.Namespace) -> int:
-    from attnimp_sumo.cosim import ScorerDied, run_cosim
+    from attnimp_sumo.sim.cosim.run import ScorerDied, run_cosim
 
     st = settings_from(args)
     try:

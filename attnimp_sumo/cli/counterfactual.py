@@ -8,13 +8,13 @@ import sys
 from pathlib import Path
 
 from attnimp_sumo.cli.sim_options import add_pool_options, add_run_options, runner_from, sim_from
-from attnimp_sumo.config import (
+from attnimp_sumo.common.config import (
     CounterfactualConfig,
     HorizonConfig,
     SamplingConfig,
     SceneConfig,
     load_section,
-    read_toml,
+    read_config,
 )
 
 DESCRIPTION = """\
@@ -62,9 +62,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def settings_from(args: argparse.Namespace):  # noqa: ANN201 - runner.Settings, imported lazily
-    from attnimp_sumo.runner import Settings
+    from attnimp_sumo.sim.runner.batch import Settings
 
-    data = read_toml(args.config) if args.config else {}  # sections of other stages are ignored
+    data = read_config(args.config, ("sim", "horizon", "scene", "sampling", "counterfactual", "runner"))
     sim = sim_from(data, args)
     cf = load_section(CounterfactualConfig, data, "counterfactual")
     if args.branching:
@@ -77,7 +77,7 @@ def settings_from(args: argparse.Namespace):  # noqa: ANN201 - runner.Settings, 
 
 
 def main(args: argparse.Namespace) -> int:
-    from attnimp_sumo.runner import run_batch
+    from attnimp_sumo.sim.runner.batch import run_batch
 
     settings = settings_from(args)
     summary = run_batch(args.inputs, Path(args.out), settings, scenes_n=args.scenes, scenes_file=args.scenes_file,

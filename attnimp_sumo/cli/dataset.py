@@ -6,7 +6,13 @@ import argparse
 import json
 import sys
 
-from ..config import HorizonConfig, SceneConfig, load_section, read_toml, to_dict
+from attnimp_sumo.common.config import (
+    HorizonConfig,
+    SceneConfig,
+    load_section,
+    read_config,
+    to_dict,
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -47,9 +53,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _build(args: argparse.Namespace) -> int:
-    from ..dataset import build_dataset
+    from attnimp_sumo.scenes.dataset import build_dataset
 
-    data = read_toml(args.config) if args.config else {}
+    data = read_config(args.config, ("horizon", "scene", "dataset"))
     horizon = load_section(HorizonConfig, data, "horizon")
     scene_cfg = load_section(SceneConfig, data, "scene")
     ds = data.get("dataset", {})
@@ -68,7 +74,7 @@ def _build(args: argparse.Namespace) -> int:
 
 
 def _info(args: argparse.Namespace) -> int:
-    from ..shards import read_index
+    from attnimp_sumo.scenes.shards import read_index
 
     idx = read_index(args.dataset)
     if idx.empty:

@@ -8,25 +8,7 @@ import json
 import sys
 from pathlib import Path
 
-
-@dataclasses.dataclass(frozen=True)
-class EvaluateConfig:
-    """``[evaluate]`` settings. split: dataset split; max_scenes: first N scenes of it (0 = all);
-    batch_size: scenes per forward pass; baselines: any of cv, ca, cv_lane."""
-
-    split: str = "test"
-    max_scenes: int = 0
-    batch_size: int = 32
-    baselines: tuple[str, ...] = ("cv", "ca", "cv_lane")
-
-    def __post_init__(self) -> None:
-        from ..evaluate import BASELINES
-
-        if self.max_scenes < 0 or self.batch_size < 1:
-            raise ValueError("evaluate: max_scenes must be >= 0 and batch_size >= 1")
-        bad = sorted(set(self.baselines) - set(BASELINES))
-        if bad:
-            raise ValueError(f"evaluate.baselines: unknown {bad}; expected some of {list(BASELINES)}")
+from attnimp_sumo.common.config import EvaluateConfig
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -52,12 +34,12 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from .. import config as cfgmod
-    from ..evaluate import evaluate_scenes, format_table
-    from ..shards import load_dataset
-    from ..train import read_checkpoint
+    from attnimp_sumo.common import config as cfgmod
+    from attnimp_sumo.model.evaluate import evaluate_scenes, format_table
+    from attnimp_sumo.model.train import read_checkpoint
+    from attnimp_sumo.scenes.shards import load_dataset
 
-    data = cfgmod.read_toml(args.config) if args.config else {}
+    data = cfgmod.read_config(args.config, ("evaluate",))
     cfg = cfgmod.load_section(EvaluateConfig, data, "evaluate")
     if args.split is not None:
         cfg = dataclasses.replace(cfg, split=args.split)

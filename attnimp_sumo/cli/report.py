@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from attnimp_sumo import config
+from attnimp_sumo.common import config
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -31,9 +31,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from analysis.report import ReportConfig, build_report
+    from analysis.report import build_report
+    from attnimp_sumo.common.config import ReportConfig
 
-    data = config.read_toml(args.config) if args.config else {}
+    data = config.read_config(args.config, ("report",))
     cfg = config.load_section(ReportConfig, data, "report")
     over = {k: v for k, v in (("bootstrap", args.bootstrap), ("seed", args.seed)) if v is not None}
     if over:

@@ -12,7 +12,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from attnimp_sumo.config import read_toml
+from attnimp_sumo.common.config import read_toml
 
 
 def register(sub: argparse._SubParsersAction) -> None:

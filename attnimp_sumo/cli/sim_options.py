@@ -7,7 +7,7 @@ import dataclasses
 from collections.abc import Iterable, Mapping
 from typing import Any
 
-from attnimp_sumo.config import RunnerConfig, SimConfig, load_section
+from attnimp_sumo.common.config import RunnerConfig, SimConfig, load_section
 
 
 def add_pool_options(p: argparse.ArgumentParser, *, backend_help: str, workers_help: str) -> None:

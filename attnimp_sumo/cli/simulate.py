@@ -6,7 +6,14 @@ from __future__ import annotations
 import argparse
 import sys
 
-from ..config import HorizonConfig, RecordConfig, SamplingConfig, SimConfig, load_section, read_toml
+from attnimp_sumo.common.config import (
+    HorizonConfig,
+    RecordConfig,
+    SamplingConfig,
+    SimConfig,
+    load_section,
+    read_config,
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -48,11 +55,11 @@ def _float(text: str, option: str) -> float:
 
 
 def _simulate(args: argparse.Namespace) -> int:
-    from ..record import simulate
+    from attnimp_sumo.sim.recorder import simulate
 
     seed = _int(args.seed, "--seed")
     end = None if args.end is None else _float(args.end, "--end")
-    data = read_toml(args.config) if args.config else {}
+    data = read_config(args.config, ("sim", "horizon", "sampling", "record"))
     run = simulate(args.scenario, seed, args.out, end=end, sim=load_section(SimConfig, data, "sim"),
                    horizon=load_section(HorizonConfig, data, "horizon"),
                    sampling=load_section(SamplingConfig, data, "sampling"),

@@ -55,16 +55,13 @@ def run(args: argparse.Namespace) -> int:
 
     import torch
 
-    from .. import config as cfgmod
-    from ..model import ModelConfig
-    from ..shards import load_dataset, read_index
-    from ..train import TrainConfig, fit
+    from attnimp_sumo.common import config as cfgmod
+    from attnimp_sumo.common.config import ModelConfig, TrainConfig
+    from attnimp_sumo.model.train import fit
+    from attnimp_sumo.scenes.shards import load_dataset, read_index
 
     cfg_path = resolve_config(args.config)
-    data = cfgmod.read_toml(cfg_path)
-    unknown = sorted(set(data) - {"model", "train"})
-    if unknown:
-        raise ValueError(f"{cfg_path}: unknown section(s) {unknown}; expected [model] and [train]")
+    data = cfgmod.read_config(cfg_path, ("model", "train"))
     model_cfg = cfgmod.load_section(ModelConfig, data, "model")
     train_cfg = cfgmod.load_section(TrainConfig, data, "train")
     if args.dataset:

@@ -1,6 +1,6 @@
 """Model-free importance baselines: numpy only, one score per non-ego agent, higher = more important.
 
-Same interface as every scorer of :mod:`attnimp_sumo.importance`: ``scorer(scene, view=None) -> (A-1,) float64``.
+Same interface as every scorer of :mod:`attnimp_sumo.model.importance`: ``scorer(scene, view=None) -> (A-1,) float64``.
 
 Lane-relation rule (:func:`score_lane_relation`), levels from the scene's lane graph (``node_lane``,
 ``agent_lane``, ``suc_edges``, ``left_edges``, ``right_edges``), score = level + 1 / (1 + distance [m]) so that
@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from .types import Scene
+from attnimp_sumo.common.scene import Scene
 
 
 def agent_xy(scene: Scene) -> np.ndarray:

@@ -15,7 +15,7 @@ Agents: every vehicle with a row at t0 (SUMO's vehicles present then, a teleport
 invalid steps masked) within the radius, chosen by :func:`types.select_agents` after ordering the
 candidates by vehicle id, so ties in distance do not depend on row order.
 
-The dataset on disk is :mod:`attnimp_sumo.shards`; building it from run folders, :mod:`attnimp_sumo.dataset`.
+The dataset on disk is :mod:`attnimp_sumo.scenes.shards`; building it from run folders, :mod:`attnimp_sumo.scenes.dataset`.
 """
 
 from __future__ import annotations
@@ -30,11 +30,12 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from . import types
-from .config import HorizonConfig, SceneConfig
-from .types import LANE_COLUMNS, VCLASS_CODES, VCLASS_OTHER, VEHICLE_COLUMNS, Scene
+from attnimp_sumo.common import scene as types
+from attnimp_sumo.common.config import HorizonConfig, SceneConfig
+from attnimp_sumo.common.scene import VCLASS_CODES, VCLASS_OTHER, Scene
+from attnimp_sumo.common.schemas import LANE_COLUMNS, VEHICLE_COLUMNS
 
-# The columns of types.VEHICLE_COLUMNS a scene uses (accel, lane_pos, signals are not read).
+# The columns of schemas.VEHICLE_COLUMNS a scene uses (accel, lane_pos, signals are not read).
 TRACK_COLUMNS = ("t", "vehicle_id", "x", "y", "yaw", "speed", "length", "width", "vclass", "lane_id", "valid")
 
 
@@ -106,7 +107,7 @@ class Tracks:
 
     @classmethod
     def from_frame(cls, df: pd.DataFrame, step_length: float) -> Tracks:
-        """Tracks from a vehicles table (columns :data:`types.VEHICLE_COLUMNS`; categorical string
+        """Tracks from a vehicles table (columns :data:`schemas.VEHICLE_COLUMNS`; categorical string
         columns, as :func:`read_vehicles` gives, are used without decoding)."""
         missing = [c for c in TRACK_COLUMNS if c not in df.columns]
         if missing:
@@ -272,7 +273,7 @@ class LaneGraph:
 
     @classmethod
     def from_frame(cls, lanes: pd.DataFrame, segment_length: float) -> LaneGraph:
-        """Resample every lane that allows vehicles (columns :data:`types.LANE_COLUMNS`) into segments
+        """Resample every lane that allows vehicles (columns :data:`schemas.LANE_COLUMNS`) into segments
         of about ``segment_length`` [m] (at least one per lane)."""
         missing = [c for c in LANE_COLUMNS if c not in lanes.columns]
         if missing:
@@ -421,11 +422,11 @@ def dilated_successors(suc: np.ndarray, n: int, scales: Sequence[int]) -> dict[i
 def build_scene(tracks: Tracks | pd.DataFrame, lanes: LaneGraph | pd.DataFrame, ego_id: str, t0: float, *,
                 scenario: str, seed: int, horizon: HorizonConfig, scene_cfg: SceneConfig,
                 step_length: float) -> Scene:
-    """The ego-centric scene of ``ego_id`` at ``t0`` [s] (DESIGN.md, Scene), validated.
+    """The ego-centric scene of ``ego_id`` at ``t0`` [s] (docs/DESIGN.md, Scene), validated.
 
     ``tracks`` covers at least the window [t0 - H dt, t0 + F dt] (more is fine: the window is sliced by
     step); a DataFrame is indexed on the fly (index a whole run once with :meth:`Tracks.from_frame`).
-    ``lanes`` is the lane graph (a DataFrame of :data:`types.LANE_COLUMNS` is resampled on the fly).
+    ``lanes`` is the lane graph (a DataFrame of :data:`schemas.LANE_COLUMNS` is resampled on the fly).
     Raises :class:`SceneError` (a ValueError with a ``reason``) when the ego is unknown, absent at t0 or
     not valid over the whole window.
     """

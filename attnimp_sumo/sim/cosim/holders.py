@@ -2,7 +2,7 @@
 
 A holder waits on a pipe for its branch orders (known only once the scorer ranked t0's scenes), then
 branches each scene from its t0 state with the counterfactual harness and sends the rows back
-(:mod:`attnimp_sumo.cosim` explains the co-simulation; no torch here).
+(:mod:`attnimp_sumo.sim.cosim.run` explains the co-simulation; no torch here).
 """
 
 from __future__ import annotations
@@ -18,13 +18,13 @@ from typing import TYPE_CHECKING
 
 import pandas as pd
 
-from . import counterfactual as cf
-from . import sim as simmod
-from .config import CounterfactualConfig
-from .types import Scene
+from attnimp_sumo.common.config import CounterfactualConfig
+from attnimp_sumo.common.scene import Scene
+from attnimp_sumo.sim import counterfactual as cf
+from attnimp_sumo.sim import session as simmod
 
 if TYPE_CHECKING:
-    from .cosim import CosimSettings
+    from attnimp_sumo.sim.cosim.run import CosimSettings
 
 @dataclasses.dataclass
 class Holder:

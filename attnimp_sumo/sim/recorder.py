@@ -1,13 +1,13 @@
 """The recorder: one SUMO run -> ``vehicles.parquet``; and the branch-point sampler -> ``scenes.parquet``.
 
-Talks to SUMO only through :class:`attnimp_sumo.sim.SumoSession` (this module does not import libsumo).
+Talks to SUMO only through :class:`attnimp_sumo.sim.session.SumoSession` (this module does not import libsumo).
 
 **What a row is.** One vehicle at one step: ``t`` [s] is libsumo's simulation time after the step
 (``SumoSession.time``, the time the live co-simulation polls at), x, y [m] the vehicle's centre (SUMO's
 front-bumper position shifted back by length / 2 along the heading), yaw = radians(90 - SUMO angle)
 [rad], and SUMO's own speed, acceleration, lane, lane position and signal bits. Length, width and vClass
 are queried once per vehicle, when it departs. Rows are in time order, vehicles of one step sorted by id
-(SUMO's order). Columns and types: :data:`attnimp_sumo.types.VEHICLE_COLUMNS`, :data:`VEHICLE_SCHEMA`.
+(SUMO's order). Columns and types: :data:`attnimp_sumo.common.scene.VEHICLE_COLUMNS`, :data:`schemas.VEHICLES`.
 
 **Two ways to get the values** (``RecordConfig.method``), measured side by side by ``attnimp bench sim``:
 
@@ -36,7 +36,7 @@ it left the road to that long after the step at which it came back have ``valid 
 that never ends, because the vehicle arrived while jumping or the run ended, invalidates the rest of the
 vehicle's rows). The margin keeps any finite difference or history window from straddling the jump.
 
-**Branch points** (:func:`sample_scenes`): the rule of :class:`attnimp_sumo.config.SamplingConfig`,
+**Branch points** (:func:`sample_scenes`): the rule of :class:`attnimp_sumo.common.config.SamplingConfig`,
 applied to the recorded table after the run; see the function.
 """
 
@@ -56,22 +56,15 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from .config import HorizonConfig, RecordConfig, SamplingConfig, SimConfig
-from .sim import SumoSession, read_sumocfg
-from .types import SCENE_COLUMNS, VEHICLE_COLUMNS, make_scene_id, sumo_angle_to_yaw
+from attnimp_sumo.common import schemas
+from attnimp_sumo.common.config import HorizonConfig, RecordConfig, SamplingConfig, SimConfig
+from attnimp_sumo.common.geometry import sumo_angle_to_yaw
+from attnimp_sumo.common.scene import make_scene_id
+from attnimp_sumo.common.schemas import SCENE_COLUMNS
+from attnimp_sumo.sim.session import SumoSession, read_sumocfg
 
 #: SUMO FCD attributes the recorder asks for (besides the time and the vehicle id SUMO always writes).
 FCD_ATTRIBUTES = "x,y,angle,speed,acceleration,lane,pos,signals"
-
-#: Arrow schema of vehicles.parquet (column order = VEHICLE_COLUMNS).
-VEHICLE_SCHEMA = pa.schema([
-    ("t", pa.float64()), ("vehicle_id", pa.string()), ("x", pa.float64()), ("y", pa.float64()),
-    ("yaw", pa.float64()), ("speed", pa.float32()), ("accel", pa.float32()), ("length", pa.float32()),
-    ("width", pa.float32()), ("vclass", pa.string()), ("lane_id", pa.string()), ("lane_pos", pa.float32()),
-    ("signals", pa.int32()), ("valid", pa.bool_()),
-])
-if tuple(VEHICLE_SCHEMA.names) != VEHICLE_COLUMNS:  # two constants that must agree
-    raise ImportError("record.VEHICLE_SCHEMA and types.VEHICLE_COLUMNS disagree")
 
 #: Steps of the poll recorder buffered before they are converted and written (bounds memory).
 _POLL_FLUSH_STEPS = 600
@@ -107,7 +100,7 @@ def _writer(path: Path, compression: str) -> pq.ParquetWriter:
     """vehicles.parquet's writer. Dictionary encoding only for the string columns: pyarrow's default tries
     it on every column, and on millions of distinct float positions that attempt costs more than the
     whole conversion (0.9 -> 0.4 s CPU per 870k rows, and a smaller file)."""
-    return pq.ParquetWriter(path, VEHICLE_SCHEMA, compression=compression,
+    return pq.ParquetWriter(path, schemas.VEHICLES, compression=compression,
                             use_dictionary=["vehicle_id", "vclass", "lane_id"])
 
 
@@ -257,7 +250,7 @@ def simulate(scenario_dir: str | Path, seed: int, out: str | Path, *, end: float
              progress: bool = True) -> dict:
     """``attnimp simulate``: record one run of a scenario folder into the run folder ``out``.
 
-    Writes ``types.RUN_FILES`` (columns: ``types.VEHICLE_COLUMNS``, ``LANE_COLUMNS``, ``SCENE_COLUMNS``)
+    Writes ``schemas.RUN_FILES`` (columns: ``schemas.VEHICLE_COLUMNS``, ``LANE_COLUMNS``, ``SCENE_COLUMNS``)
     into a temporary folder beside ``out`` and renames it onto ``out`` when everything is written, so
     ``out`` is either complete or absent. ``end`` [s] defaults to the scenario's ``[scenario] end``.
     Refuses an ``out`` that exists and holds other data.
@@ -265,10 +258,9 @@ def simulate(scenario_dir: str | Path, seed: int, out: str | Path, *, end: float
     """
     import shutil
 
+    from attnimp_sumo.common.config import write_config
+    from attnimp_sumo.scenes.lanegraph import write_lanes
     from sumo_scenarios.folder import MANIFEST, SUMOCFG, StagingDir, read_manifest
-
-    from .config import write_config
-    from .lanegraph import write_lanes
 
     if not isinstance(seed, int) or isinstance(seed, bool):
         raise ValueError(f"--seed: expected an integer, got {seed!r}")
@@ -294,7 +286,7 @@ def simulate(scenario_dir: str | Path, seed: int, out: str | Path, *, end: float
         scenes = sample_scenes(tmp / "vehicles.parquet", str(meta["name"]), seed, step_length=sim.step_length,
                                horizon=horizon, sampling=sampling)
         sink = pa.BufferOutputStream()
-        pq.write_table(pa.Table.from_pandas(scenes, schema=SCENE_SCHEMA, preserve_index=False), sink)
+        pq.write_table(pa.Table.from_pandas(scenes, schema=schemas.SCENES, preserve_index=False), sink)
         (tmp / "scenes.parquet").write_bytes(sink.getvalue().to_pybytes())
         write_config(tmp / "config.toml", {"sim": sim, "horizon": horizon, "sampling": sampling, "record": rec})
         shutil.copyfile(folder / MANIFEST, tmp / "scenario.toml")
@@ -307,9 +299,6 @@ def simulate(scenario_dir: str | Path, seed: int, out: str | Path, *, end: float
             f.chmod(0o644)  # atomic_write_bytes' temporary files are private (0600)
     return run
 
-
-SCENE_SCHEMA = pa.schema([("scene_id", pa.string()), ("scenario", pa.string()), ("seed", pa.int64()),
-                          ("t0", pa.float64()), ("ego_id", pa.string())])
 
 
 # ------------------------------------------------------------------------------------ input checks
@@ -447,7 +436,7 @@ def vehicles_table(raw: dict[str, pa.Array], static: dict[str, tuple[float, floa
         "lane_pos": pc.cast(raw["lane_pos"], pa.float32()), "signals": pc.cast(raw["signals"], pa.int32()),
         "valid": pa.array(valid),
     }
-    return pa.Table.from_pydict(cols, schema=VEHICLE_SCHEMA)
+    return pa.Table.from_pydict(cols, schema=schemas.VEHICLES)
 
 
 # ------------------------------------------------------------------------------------ branch points
@@ -455,7 +444,7 @@ def vehicles_table(raw: dict[str, pa.Array], static: dict[str, tuple[float, floa
 
 def sample_scenes(vehicles: str | Path | pd.DataFrame, scenario: str, seed: int, *, step_length: float,
                   horizon: HorizonConfig | None = None, sampling: SamplingConfig | None = None) -> pd.DataFrame:
-    """The branch points of a recording (``scenes.parquet`` rows, columns :data:`types.SCENE_COLUMNS`).
+    """The branch points of a recording (``scenes.parquet`` rows, columns :data:`schemas.SCENE_COLUMNS`).
 
     Rule (:class:`config.SamplingConfig`): candidate times t0 = warmup, warmup + spacing, ... [s]
     (absolute simulation time). At a t0, an ego candidate is a vehicle of an allowed vClass with a valid

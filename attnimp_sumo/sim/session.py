@@ -4,7 +4,7 @@ libsumo runs SUMO inside this process (no socket, unlike TraCI) and holds one si
 process, so :class:`SumoSession` refuses a second live session. Everything else in the project talks
 to SUMO through a session object: explicit seed, explicit close, no environment read at import.
 
-Conventions (DESIGN.md): step 0.1 s; positions are vehicle *centres* (SUMO reports the front bumper;
+Conventions (docs/DESIGN.md): step 0.1 s; positions are vehicle *centres* (SUMO reports the front bumper;
 we shift back by length/2 along the heading); yaw = radians(90 - SUMO angle), counter-clockwise from +x.
 """
 
@@ -20,8 +20,8 @@ from typing import NamedTuple
 import libsumo
 import numpy as np
 
-from .config import SimConfig
-from .types import sumo_angle_to_yaw
+from attnimp_sumo.common.config import SimConfig
+from attnimp_sumo.common.geometry import sumo_angle_to_yaw
 
 _LIVE_SESSION: SumoSession | None = None
 
@@ -220,7 +220,7 @@ class SumoSession:
             valid[i] = True
         return {"x": x, "y": y, "yaw": yaw, "speed": speed, "lane_id": lane, "valid": valid}
 
-    # ------------------------------------------------------------------ recorder (attnimp_sumo.record)
+    # ------------------------------------------------------------------ recorder (attnimp_sumo.sim.recorder)
     def events(self) -> StepEvents:
         """What happened in the last step: departures, arrivals, teleports starting and ending."""
         sim = libsumo.simulation
@@ -295,10 +295,10 @@ def sumo_binary() -> str:
 
 
 # ---- branching (counterfactual harness)
-# Owned by the counterfactual harness (attnimp_sumo.counterfactual). Only libsumo calls live here; the
+# Owned by the counterfactual harness (attnimp_sumo.sim.counterfactual). Only libsumo calls live here; the
 # branching logic (fork, pipes, timeouts) is in counterfactual.py.
 
-#: SUMO options that make a saved state reload exactly (DESIGN.md, Exactness of branches).
+#: SUMO options that make a saved state reload exactly (docs/DESIGN.md, Exactness of branches).
 EXACT_STATE_OPTIONS = ("--save-state.rng", "true", "--save-state.precision", "17")
 
 
@@ -362,5 +362,5 @@ def reload_from_state(session: SumoSession, path: str | Path, t0: float) -> None
 
 
 def load_state_in_process(path: str | Path) -> None:
-    """``simulation.loadState``: fast but NOT exact with random drivers (DESIGN.md); benchmarks only."""
+    """``simulation.loadState``: fast but NOT exact with random drivers (docs/DESIGN.md); benchmarks only."""
     libsumo.simulation.loadState(str(path))

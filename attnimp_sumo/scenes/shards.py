@@ -1,7 +1,7 @@
 """The scene dataset on disk: ``shard-NNNNN.npz`` files of concatenated scene arrays with offsets (numpy
-only, loaded with ``allow_pickle=False``) and ``index.parquet`` (one row per scene: INDEX_COLUMNS).
+only, loaded with ``allow_pickle=False``) and ``index.parquet`` (one row per scene: ``common.schemas.DATASET_INDEX``).
 
-Written by :mod:`attnimp_sumo.dataset` (``attnimp dataset build``) and by ``attnimp cosim``; read by the
+Written by :mod:`attnimp_sumo.scenes.dataset` (``attnimp dataset build``) and by ``attnimp cosim``; read by the
 model side (train, evaluate, score) and the report's gallery.
 """
 
@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .types import Scene
+from attnimp_sumo.common.scene import Scene
 
 SHARD_FORMAT = 1
 _AGENT_FIELDS = ("agent_ids", "hist_xy", "hist_yaw", "hist_speed", "hist_valid", "fut_xy", "fut_yaw",
@@ -21,7 +21,6 @@ _AGENT_FIELDS = ("agent_ids", "hist_xy", "hist_yaw", "hist_speed", "hist_valid",
 _NODE_FIELDS = ("node_lane", "node_ctr", "node_vec", "node_width", "node_speed_limit", "node_is_junction",
                 "node_tl_controlled")
 _STR_FIELDS = {"agent_ids", "agent_lane", "node_lane"}
-INDEX_COLUMNS = ("scene_id", "scenario", "split", "shard", "num_agents", "num_nodes")
 
 
 def _offsets(sizes: Sequence[int]) -> np.ndarray:

@@ -23,13 +23,14 @@ from typing import Any
 import numpy as np
 import torch
 
-from .model import Batch, Predictor, collate
-from .train import displacement_metrics
-from .types import Scene
+from attnimp_sumo.common.config import EVAL_BASELINES
+from attnimp_sumo.common.scene import Scene
+from attnimp_sumo.model.network import Batch, Predictor, collate
+from attnimp_sumo.model.train import displacement_metrics
 
 HORIZONS_S = (3.0, 8.0)
 METRICS = ("minADE", "minFDE", "ADE1", "FDE1", "miss")
-BASELINES = ("cv", "ca", "cv_lane")
+BASELINES = EVAL_BASELINES
 
 
 def constant_velocity(batch: Batch, dt: float = 0.1) -> torch.Tensor:

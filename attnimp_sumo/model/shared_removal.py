@@ -1,7 +1,7 @@
 """Shared-prefix evaluation of a scene's removal copies (the fast path of
-:func:`attnimp_sumo.importance.run_removals`).
+:func:`attnimp_sumo.model.importance.run_removals`).
 
-The masked batch of :mod:`attnimp_sumo.importance` recomputes everything for every copy, although most of
+The masked batch of :mod:`attnimp_sumo.model.importance` recomputes everything for every copy, although most of
 it cannot depend on which agent is removed: ActorNet (per agent), MapNet (map only), the edge geometry,
 every edge MLP of the edge features. Here the same network is evaluated once on the scene, and for each
 removal copy only the rows whose inputs differ from the factual pass are recomputed (an "overlay" of changed
@@ -21,8 +21,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from .model import Predictor, collate
-from .types import Scene
+from attnimp_sumo.common.scene import Scene
+from attnimp_sumo.model.network import Predictor, collate
 
 
 @dataclasses.dataclass
@@ -100,7 +100,7 @@ def _transformer_rows(layer: Any, x: _Overlay, e: Any, rk: torch.Tensor, rv: tor
                       affected: torch.Tensor, keep: torch.Tensor, record: list[Any] | None = None) -> _Overlay:
     """model.TransformerA2A on the affected (copy, agent) rows only (``record``: as :func:`_att_rows`, with
     g(i, j) = W_o (sum_h a_h v_h) per edge and the softmax weights)."""
-    from .model import scatter_softmax
+    from attnimp_sumo.model.network import scatter_softmax
 
     h, d = layer.heads, layer.d
     c, i, rowid = _rows_of(affected)
@@ -168,7 +168,7 @@ def shared_removals(model: Predictor, scene: Scene, keep: np.ndarray, records: l
     on the scene without the agents whose mask is False, by the shared-prefix evaluation (section comment).
 
     ``records``, if given, receives the factual pass's A2A attention, one record per layer (dst, src,
-    vectors, weights as :class:`attnimp_sumo.model.AttentionRecord`)."""
+    vectors, weights as :class:`attnimp_sumo.model.network.AttentionRecord`)."""
     cfg = model.cfg
     b = collate([scene])
     keep_t = torch.from_numpy(np.asarray(keep, dtype=bool))

@@ -1,7 +1,7 @@
 """The lane graph of a SUMO net: ``*.net.xml`` -> the ``lanes.parquet`` table (no libsumo).
 
 One row per ``<lane>`` of the net, internal junction lanes included, with the columns of
-:data:`attnimp_sumo.types.LANE_COLUMNS` (schema in the docstring of :mod:`attnimp_sumo.types`).
+:data:`attnimp_sumo.common.scene.LANE_COLUMNS` (schema in the docstring of :mod:`attnimp_sumo.common.scene`).
 
 Relations, as SUMO drives them:
 
@@ -32,8 +32,9 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from .config import atomic_write_bytes
-from .types import LANE_COLUMNS
+from attnimp_sumo.common import schemas
+from attnimp_sumo.common.files import atomic_write_bytes
+from attnimp_sumo.common.schemas import LANE_COLUMNS
 
 #: SUMO's default lane width [m] (a lane without a ``width`` attribute has it).
 DEFAULT_LANE_WIDTH = 3.2
@@ -43,18 +44,6 @@ ROAD_VEHICLE_CLASSES = frozenset({
     "private", "emergency", "authority", "army", "vip", "passenger", "hov", "taxi", "bus", "coach",
     "delivery", "truck", "trailer", "motorcycle", "moped", "evehicle", "custom1", "custom2",
 })
-
-#: Arrow schema of lanes.parquet (column order = LANE_COLUMNS).
-LANE_SCHEMA = pa.schema([
-    ("lane_id", pa.string()), ("edge_id", pa.string()), ("index", pa.int32()),
-    ("shape_x", pa.list_(pa.float64())), ("shape_y", pa.list_(pa.float64())),
-    ("width", pa.float64()), ("speed_limit", pa.float64()), ("length", pa.float64()),
-    ("is_internal", pa.bool_()), ("tl_controlled", pa.bool_()), ("allows_vehicles", pa.bool_()),
-    ("successors", pa.list_(pa.string())), ("predecessors", pa.list_(pa.string())),
-    ("left", pa.string()), ("right", pa.string()),
-])
-assert tuple(LANE_SCHEMA.names) == LANE_COLUMNS  # noqa: S101 - import-time consistency of two constants
-
 
 def _allows_vehicles(allow: str | None, disallow: str | None) -> bool:
     """Whether a lane with SUMO ``allow`` / ``disallow`` attributes admits a road motor vehicle."""
@@ -83,7 +72,7 @@ def _shape(text: str, where: str) -> tuple[list[float], list[float]]:
 
 
 def read_lanes(net_file: str | Path) -> pd.DataFrame:
-    """The lane table of a SUMO net (columns :data:`~attnimp_sumo.types.LANE_COLUMNS`, one row per lane).
+    """The lane table of a SUMO net (columns :data:`~attnimp_sumo.common.scene.LANE_COLUMNS`, one row per lane).
 
     Rows are in the net file's order. Raises ValueError naming the file when it is missing, not XML, or
     not a SUMO net (no lanes).
@@ -167,11 +156,11 @@ def _edge_rows(edge: ET.Element, net: Path) -> list[dict]:
 
 
 def lanes_table(df: pd.DataFrame) -> pa.Table:
-    """The lane frame as an Arrow table with the contract's types (:data:`LANE_SCHEMA`)."""
+    """The lane frame as an Arrow table with the contract's types (:data:`schemas.LANES`)."""
     missing = [c for c in LANE_COLUMNS if c not in df.columns]
     if missing:
         raise ValueError(f"lanes: missing column(s) {missing}; expected {list(LANE_COLUMNS)}")
-    return pa.Table.from_pandas(df[list(LANE_COLUMNS)], schema=LANE_SCHEMA, preserve_index=False)
+    return pa.Table.from_pandas(df[list(LANE_COLUMNS)], schema=schemas.LANES, preserve_index=False)
 
 
 def write_lanes(net_file: str | Path, out: str | Path) -> pd.DataFrame:

@@ -1,7 +1,7 @@
-"""``attnimp dataset build``: run folders (``attnimp simulate``) -> a scene dataset (:mod:`attnimp_sumo.shards`).
+"""``attnimp dataset build``: run folders (``attnimp simulate``) -> a scene dataset (:mod:`attnimp_sumo.scenes.shards`).
 
 Each run folder's tables are read and indexed once (:func:`load_run`); every recorded scene is built with
-:func:`attnimp_sumo.scenes.build_scene` and written in shards with ``index.parquet`` and ``config.toml``.
+:func:`attnimp_sumo.scenes.build.build_scene` and written in shards with ``index.parquet`` and ``config.toml``.
 """
 
 from __future__ import annotations
@@ -18,16 +18,17 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from . import types
-from .config import HorizonConfig, SceneConfig
-from .scenes import LaneGraph, SceneError, Tracks, build_scene, read_lanes, read_vehicles
-from .shards import INDEX_COLUMNS, shard_bytes
-from .types import RUN_FILES, Scene
+from attnimp_sumo.common import schemas
+from attnimp_sumo.common.config import HorizonConfig, SceneConfig
+from attnimp_sumo.common.scene import Scene
+from attnimp_sumo.common.schemas import RUN_FILES
+from attnimp_sumo.scenes.build import LaneGraph, SceneError, Tracks, build_scene, read_lanes, read_vehicles
+from attnimp_sumo.scenes.shards import shard_bytes
 
 
 @dataclasses.dataclass(frozen=True)
 class RunInputs:
-    """A run folder's tables, each indexed once (the run folder of ``types.RUN_FILES``)."""
+    """A run folder's tables, each indexed once (the run folder of ``schemas.RUN_FILES``)."""
 
     path: Path
     scenario: str
@@ -51,7 +52,7 @@ def check_run_dir(path: str | Path) -> Path:
 
 def run_split(path: str | Path) -> tuple[str, str]:
     """(scenario name, split) from a run folder's ``scenario.toml`` (split "test" when absent)."""
-    from .config import read_toml
+    from attnimp_sumo.common.config import read_toml
 
     p = Path(path) / "scenario.toml"
     sc = read_toml(p).get("scenario", {})
@@ -66,15 +67,15 @@ def run_split(path: str | Path) -> tuple[str, str]:
 
 def load_run(path: str | Path) -> RunInputs:
     """Read and index one run folder (vehicles sorted by time once)."""
-    from .config import SimConfig, read_toml
+    from attnimp_sumo.common.config import SimConfig, read_toml
 
     p = check_run_dir(path)
     scenario, split = run_split(p)
     step_length = float(read_toml(p / "config.toml").get("sim", {}).get("step_length", SimConfig().step_length))
     scenes = pd.read_parquet(p / "scenes.parquet")
-    missing = [c for c in types.SCENE_COLUMNS if c not in scenes.columns]
+    missing = [c for c in schemas.SCENE_COLUMNS if c not in scenes.columns]
     if missing:
-        raise ValueError(f"{p / 'scenes.parquet'}: missing column(s) {missing}; expected {list(types.SCENE_COLUMNS)}")
+        raise ValueError(f"{p / 'scenes.parquet'}: missing column(s) {missing}; expected {list(schemas.SCENE_COLUMNS)}")
     tracks = Tracks.from_frame(read_vehicles(p / "vehicles.parquet"), step_length)
     return RunInputs(p, scenario, split, step_length, tracks, read_lanes(p / "lanes.parquet"), scenes)
 
@@ -98,7 +99,7 @@ def build_dataset(run_dirs: Sequence[str | Path], out: str | Path, *, horizon: H
 
     from tqdm import tqdm
 
-    from .config import write_config
+    from attnimp_sumo.common.config import write_config
 
     if shard_size < 1:
         raise ValueError(f"dataset.shard_size: expected >= 1, got {shard_size}")
@@ -129,7 +130,7 @@ def build_dataset(run_dirs: Sequence[str | Path], out: str | Path, *, horizon: H
 
 def _build_into(tmp: Path, run_dirs: Sequence[str | Path], horizon: HorizonConfig, scene_cfg: SceneConfig,
                 shard_size: int, progress: bool, tqdm: Any, time: Any) -> dict[str, Any]:
-    from .config import atomic_write_bytes
+    from attnimp_sumo.common.files import atomic_write_bytes
 
     index_rows: list[dict[str, Any]] = []
     skipped: dict[str, int] = {}
@@ -203,7 +204,7 @@ def _build_into(tmp: Path, run_dirs: Sequence[str | Path], horizon: HorizonConfi
         runs_report.append({"run": str(run.path.resolve()), "scenario": run.scenario, "split": run.split,
                             "scenes": int(len(run.scenes)), "built": n_built, "skipped": run_skipped})
     bar.close()
-    idx = pd.DataFrame(index_rows, columns=[*INDEX_COLUMNS, "seed", "t0", "ego_id"])
+    idx = pd.DataFrame(index_rows, columns=list(schemas.INDEX_COLUMNS))
     idx = idx.astype({"num_agents": np.int64, "num_nodes": np.int64, "seed": np.int64, "t0": np.float64})
     atomic_write_bytes(tmp / "index.parquet", idx.to_parquet(index=False))
     stats = {}

@@ -28,66 +28,15 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from . import config as cfgmod
-from .model import Batch, ModelConfig, ModelOutput, Predictor, build_model, collate
-from .types import Scene
+from attnimp_sumo.common import config as cfgmod
+from attnimp_sumo.common.config import ModelConfig, TrainConfig
+from attnimp_sumo.common.scene import Scene
+from attnimp_sumo.model.network import Batch, ModelOutput, Predictor, build_model, collate
 
 FORMAT = "attnimp-predictor"
 FORMAT_VERSION = 1
-LR_SCHEDULES = ("cosine", "step", "constant")
 
 
-@dataclasses.dataclass(frozen=True)
-class TrainConfig:
-    """How the predictor is trained (``[train]`` of a train config).
-
-    dataset: dataset folder (``attnimp dataset build``); ``--dataset`` overrides it.
-    train_split, val_split: splits of its index.parquet used for fitting and for per-epoch validation.
-    epochs, batch_size: passes over the training split; scenes per step.
-    lr: Adam learning rate; lr_schedule: ``cosine`` (to lr * lr_final_factor), ``step`` (x 0.1 at
-        ``lr_step_epochs``) or ``constant``; weight_decay: Adam's L2 term.
-    grad_clip: max gradient norm (0 = none).
-    cls_margin, cls_threshold [m], cls_ignore [m]: LaneGCN's max-margin mode classification.
-    cls_weight, reg_weight: weights of the two loss terms.
-    seed: fixes the initial weights and the order of the scenes in every epoch.
-    max_train_scenes, max_val_scenes: use at most this many scenes of each split (0 = all), evenly spaced
-        in index order so that every scenario is represented (for quick runs).
-    time_limit [s]: stop after the epoch during which this much wall time has passed (0 = none); the
-        checkpoint says so.
-    """
-
-    dataset: str = ""
-    train_split: str = "train"
-    val_split: str = "val"
-    epochs: int = 20
-    batch_size: int = 16
-    lr: float = 1e-3
-    lr_schedule: str = "cosine"
-    lr_final_factor: float = 0.05
-    lr_step_epochs: tuple[int, ...] = ()
-    weight_decay: float = 0.0
-    grad_clip: float = 5.0
-    cls_margin: float = 1.0
-    cls_threshold: float = 2.0
-    cls_ignore: float = 0.2
-    cls_weight: float = 1.0
-    reg_weight: float = 1.0
-    seed: int = 0
-    max_train_scenes: int = 0
-    max_val_scenes: int = 0
-    time_limit: float = 0.0
-
-    def __post_init__(self) -> None:
-        if self.epochs < 1 or self.batch_size < 1:
-            raise ValueError(f"train: expected epochs >= 1 and batch_size >= 1, got {self.epochs}, {self.batch_size}")
-        if not (self.lr > 0):
-            raise ValueError(f"train.lr: expected > 0, got {self.lr}")
-        if self.lr_schedule not in LR_SCHEDULES:
-            raise ValueError(f"train.lr_schedule: expected one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
-        if min(self.grad_clip, self.weight_decay, self.cls_threshold, self.cls_ignore, self.time_limit) < 0:
-            raise ValueError("train: grad_clip, weight_decay, cls_threshold, cls_ignore, time_limit must be >= 0")
-        if min(self.max_train_scenes, self.max_val_scenes) < 0:
-            raise ValueError("train: max_train_scenes and max_val_scenes must be >= 0")
 
 
 # ------------------------------------------------------------------------------------------------- loss

@@ -1,6 +1,6 @@
 """The model side of the co-simulation: a process that scores batches of scenes (torch, no libsumo).
 
-Started by :class:`attnimp_sumo.cosim.ScorerClient` as ``python -m attnimp_sumo.cosim_scorer`` (a
+Started by :class:`attnimp_sumo.sim.cosim.run.ScorerClient` as ``python -m attnimp_sumo.model.scorer_process`` (a
 subprocess, so it also runs under a pebble or Ray worker, whose processes may not start
 ``multiprocessing`` children). Messages are length-prefixed pickles: requests on stdin, replies on the
 process's original stdout (fd 1 is pointed at stderr at start, so a stray print cannot corrupt the stream).
@@ -8,7 +8,7 @@ process's original stdout (fd 1 is pointed at stderr at start, so a stray print 
 Requests: ``("score", request_id, [Scene, ...])``; ``None`` = finish. Replies:
 ``("ready", {"a2a_kind", "names", "layers", "load_seconds"})`` once, then per request
 ``("scores", request_id, arrow_ipc_bytes, busy_seconds)`` where the Arrow table is exactly what
-``attnimp score`` writes for those scenes (``cli.score.scores_table``), or ``("error", request_id, text)``.
+``attnimp score`` writes for those scenes (``scoring.table.scores_table``), or ``("error", request_id, text)``.
 
 A reader thread drains stdin while the model computes, so the simulation process never blocks on a full
 pipe while the scorer is busy.
@@ -70,10 +70,10 @@ def serve(checkpoint: str, importance: dict[str, Any], threads: int, die_after: 
     import pyarrow as pa
     import torch
 
-    from .cli.score import scores_table
-    from .config import from_dict
-    from .importance import ImportanceConfig, score_scenes, scorers
-    from .train import load_checkpoint
+    from attnimp_sumo.common.config import ImportanceConfig, from_dict
+    from attnimp_sumo.model.importance import score_scenes, scorers
+    from attnimp_sumo.model.train import load_checkpoint
+    from attnimp_sumo.scoring.table import scores_table
 
     if threads > 0:
         torch.set_num_threads(threads)
@@ -110,7 +110,7 @@ def serve(checkpoint: str, importance: dict[str, Any], threads: int, die_after: 
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m attnimp_sumo.cosim_scorer", description=__doc__)
+    p = argparse.ArgumentParser(prog="python -m attnimp_sumo.model.scorer_process", description=__doc__)
     p.add_argument("--checkpoint", required=True)
     p.add_argument("--importance", default="{}", help="the [importance] section as JSON")
     p.add_argument("--threads", type=int, default=1)

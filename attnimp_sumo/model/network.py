@@ -6,7 +6,7 @@ successor / predecessor, left / right) -> ``A2M`` -> ``M2M`` -> ``M2A`` -> ``A2A
 layers, kind ``lanegcn`` or ``transformer``) -> ``PredNet`` (K modes of full F-step trajectories +
 mode scores) for every agent, the ego included.
 
-Frames. The map lives in the scene frame (the ego's frame at t0, see :class:`attnimp_sumo.types.Scene`).
+Frames. The map lives in the scene frame (the ego's frame at t0, see :class:`attnimp_sumo.common.scene.Scene`).
 Each agent is encoded and predicted in *its own* frame at t0 (origin = its centre, +x = its heading),
 which makes the actor features invariant to where and which way an agent drives; relative positions on
 the agent side (M2A, A2A) are rotated into the receiving agent's frame. :class:`ModelOutput` ``traj``
@@ -31,71 +31,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .types import NUM_VCLASS_CODES, Scene
+from attnimp_sumo.common.config import ModelConfig
+from attnimp_sumo.common.scene import NUM_VCLASS_CODES, Scene
 
-A2A_KINDS = ("lanegcn", "transformer")
 NODE_META_DIM = 4  # width / 4 [m], speed limit / 15 [m/s], junction flag, traffic-light flag
 EDGE_DIM = 4  # relative position (x, y) [m] + a heading or direction (cos, sin)
 
 
-@dataclasses.dataclass(frozen=True)
-class ModelConfig:
-    """Architecture of the predictor (``[model]`` of a train config).
-
-    a2a_kind: ``lanegcn`` (the paper's summed edge messages) or ``transformer`` (multi-head softmax
-        attention with relative positions in keys and values).
-    hidden: feature width of every agent and lane node.
-    actor_channels: ActorNet channels per FPN level (strides 1, 2, 2, ...).
-    num_modes: K trajectories per agent.
-    history_steps: H, steps of history *including* t0 (21 = 2.0 s at 0.1 s).
-    future_steps: F, predicted steps after t0 (80 = 8.0 s).
-    dilation_scales: successor / predecessor hop counts used by MapNet and M2M (scales a scene lacks
-        contribute no edges).
-    mapnet_blocks, m2m_blocks: lane-graph convolution blocks before and after A2M.
-    a2m_layers, m2a_layers, a2a_layers: attention layers of A2M, M2A, A2A (the study uses 2 A2A layers).
-    a2m_dist, m2a_dist, a2a_dist [m]: an edge exists when the two centres are at most this far apart.
-    heads: attention heads of the transformer kind (must divide ``hidden``).
-    cv_anchor: the head predicts offsets from constant velocity (t0 speed along the agent's own +x), so
-        an untrained model starts at the constant-velocity baseline.
-    step_length [s]: the time between steps (for the constant-velocity anchor).
-    """
-
-    a2a_kind: str = "lanegcn"
-    hidden: int = 64
-    actor_channels: tuple[int, ...] = (32, 64, 64)
-    num_modes: int = 6
-    history_steps: int = 21
-    future_steps: int = 80
-    dilation_scales: tuple[int, ...] = (1, 2, 4, 8, 16, 32)
-    mapnet_blocks: int = 2
-    m2m_blocks: int = 2
-    a2m_layers: int = 1
-    m2a_layers: int = 1
-    a2a_layers: int = 2
-    a2m_dist: float = 10.0
-    m2a_dist: float = 10.0
-    a2a_dist: float = 100.0
-    heads: int = 4
-    cv_anchor: bool = True
-    step_length: float = 0.1
-
-    def __post_init__(self) -> None:
-        if self.a2a_kind not in A2A_KINDS:
-            raise ValueError(f"model.a2a_kind: expected one of {A2A_KINDS}, got {self.a2a_kind!r}")
-        if self.hidden < 4 or self.num_modes < 1 or self.history_steps < 2 or self.future_steps < 1:
-            raise ValueError("model: expected hidden >= 4, num_modes >= 1, history_steps >= 2, future_steps >= 1")
-        if not self.actor_channels or min(self.actor_channels) < 1:
-            raise ValueError(f"model.actor_channels: expected positive widths, got {self.actor_channels}")
-        if not self.dilation_scales or min(self.dilation_scales) < 1:
-            raise ValueError(f"model.dilation_scales: expected positive hop counts, got {self.dilation_scales}")
-        if min(self.mapnet_blocks, self.m2m_blocks, self.a2m_layers, self.m2a_layers) < 0 or self.a2a_layers < 1:
-            raise ValueError("model: block / layer counts must be >= 0 (a2a_layers >= 1)")
-        if min(self.a2m_dist, self.m2a_dist, self.a2a_dist) <= 0:
-            raise ValueError("model: a2m_dist, m2a_dist, a2a_dist must be > 0 m")
-        if not (0 < self.step_length <= 1):
-            raise ValueError(f"model.step_length: expected a step in (0, 1] s, got {self.step_length}")
-        if self.heads < 1 or self.hidden % self.heads:
-            raise ValueError(f"model.heads: expected a divisor of hidden={self.hidden}, got {self.heads}")
 
 
 # ------------------------------------------------------------------------------------------------ batch
@@ -487,7 +429,7 @@ class PredNet(nn.Module):
 class AttentionRecord:
     """One A2A layer's attention, edges j -> i (i = dst), global agent indices.
 
-    dst, src (E,) long; vectors (E, hidden) = g(i, j) as DESIGN.md defines it; weights (E, heads)
+    dst, src (E,) long; vectors (E, hidden) = g(i, j) as docs/DESIGN.md defines it; weights (E, heads)
     softmax weights (transformer) or None (lanegcn); aggregate (A, hidden) = sum_j g(i, j), the layer's
     aggregated message (lanegcn) / attention output before the residual (transformer).
     """

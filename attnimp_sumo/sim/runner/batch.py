@@ -33,36 +33,23 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from .config import (
+from attnimp_sumo.common import schemas
+from attnimp_sumo.common.config import (
     CounterfactualConfig,
     HorizonConfig,
     RunnerConfig,
     SamplingConfig,
     SceneConfig,
     SimConfig,
-    atomic_write_bytes,
     to_dict,
     write_config,
 )
-from .types import make_scene_id
+from attnimp_sumo.common.files import atomic_write_bytes
+from attnimp_sumo.common.scene import make_scene_id
 
 # Sections of config.toml whose values change results (a results folder is refused when they differ).
 RESULT_SECTIONS = ("sim", "horizon", "scene", "sampling", "counterfactual", "inputs")
 NON_RESULT_KEYS = {"counterfactual": ("branch_timeout", "branch_retries")}
-
-SCHEMA = pa.schema([
-    ("scene_id", pa.string()), ("scenario", pa.string()), ("seed", pa.int64()), ("t0", pa.float64()),
-    ("ego_id", pa.string()), ("branch", pa.string()), ("removed_ids", pa.list_(pa.string())),
-    ("sim_traj_delta", pa.float64()), ("sim_final_disp", pa.float64()), ("sim_max_disp", pa.float64()),
-    ("sim_angular_delta", pa.float64()), ("sim_speed_mad", pa.float64()), ("lane_seq_changed", pa.bool_()),
-    ("common_steps", pa.int64()), ("ego_arrived", pa.bool_()), ("identical_to_control", pa.bool_()),
-    ("ego_x", pa.list_(pa.float32())), ("ego_y", pa.list_(pa.float32())), ("ego_yaw", pa.list_(pa.float32())),
-    ("ego_speed", pa.list_(pa.float32())), ("ego_lanes", pa.list_(pa.string())),
-])
-# With counterfactual.record_agents: the scene's agents over the branch, ego frame (absent steps invalid).
-AGENT_FIELDS = [("agent_ids", pa.list_(pa.string())), ("agent_x", pa.list_(pa.list_(pa.float32()))),
-                ("agent_y", pa.list_(pa.list_(pa.float32()))), ("agent_valid", pa.list_(pa.list_(pa.bool_())))]
-
 
 @dataclasses.dataclass(frozen=True)
 class Settings:
@@ -135,7 +122,7 @@ def resolve_source(path: str | Path, seed: int | None = None) -> Source:
     A run folder brings its recorded scenes (``scenes.parquet``); a scenario folder needs
     ``--scenes N`` or ``--scenes-file``. Raises ValueError naming the path and what was expected.
     """
-    from .counterfactual import SceneSpec
+    from attnimp_sumo.sim.counterfactual import SceneSpec
 
     p = Path(path)
     if not p.is_dir():
@@ -208,7 +195,7 @@ def read_scenes_file(path: str | Path) -> list[Any]:
 
     Each scene_id must equal ``types.make_scene_id(scenario, seed, t0, ego_id)``.
     """
-    from .counterfactual import SceneSpec
+    from attnimp_sumo.sim.counterfactual import SceneSpec
 
     df = _read_table(path, ("scene_id", "scenario", "seed", "t0", "ego_id"))
     out = []
@@ -285,7 +272,7 @@ def run_task(task: Task, settings: Settings) -> dict[str, Any]:
     Progress goes to ``progress/<task>.json`` (scene in progress, branches done / known) so the parent
     can show it and knows which scene a dead worker was on. Returns counts and timings.
     """
-    from . import counterfactual as cf
+    from attnimp_sumo.sim import counterfactual as cf
 
     prog_path = Path(task.out) / "progress" / f"{task.name}.json"
     state = {"current": "", "branches_done": 0, "branches_known": 0, "scenes_done": 0}
@@ -327,7 +314,7 @@ def run_task(task: Task, settings: Settings) -> dict[str, Any]:
 
 def sample_task(source: Source, settings: Settings, n: int | None) -> list[tuple[str, int, float, str]]:
     """Worker body: the scenes ``attnimp simulate`` would sample from ``source`` (n evenly spread)."""
-    from . import counterfactual as cf
+    from attnimp_sumo.sim import counterfactual as cf
 
     specs = cf.sample_scenes(source.sumocfg, source.scenario, source.seed, source.end, sim=settings.sim,
                              horizon=settings.horizon, sampling=settings.sampling, n=n)
@@ -342,9 +329,7 @@ def write_outcome(out: str | Path, o: Any, sets: Sequence[tuple[str, Sequence[st
     if o.error:
         atomic_write_bytes(failed_path(out, key), json.dumps({**info, "error": o.error}).encode())
         return
-    schema = SCHEMA
-    if o.rows and "agent_ids" in o.rows[0]:
-        schema = pa.schema(list(SCHEMA) + [pa.field(n, t) for n, t in AGENT_FIELDS])
+    schema = schemas.counterfactuals(record_agents=bool(o.rows) and "agent_ids" in o.rows[0])
     rows = [{k: r[k] for k in schema.names} for r in o.rows]
     table = pa.Table.from_pylist(rows, schema=schema).replace_schema_metadata({"attnimp": json.dumps(info)})
     sink = pa.BufferOutputStream()
@@ -482,7 +467,7 @@ def _sha(path: str | Path | None) -> str:
 def _scenes_of(sources: Sequence[Source], file_specs: list[Any] | None, scenes_n: int | None,
                settings: Settings, executor: Executor, out: Path) -> list[list[Any]]:
     """The scenes of each source: from the scenes file, the run folder, or sampled (cached in plans/)."""
-    from .counterfactual import SceneSpec
+    from attnimp_sumo.sim.counterfactual import SceneSpec
 
     result: list[list[Any] | None] = [None] * len(sources)
     to_sample = []
@@ -490,7 +475,7 @@ def _scenes_of(sources: Sequence[Source], file_specs: list[Any] | None, scenes_n
         if file_specs is not None:
             result[i] = [x for x in file_specs if (x.scenario, x.seed) == (s.scenario, s.seed)]
         elif s.scenes is not None:
-            from .counterfactual import spread
+            from attnimp_sumo.sim.counterfactual import spread
 
             result[i] = spread(sorted(s.scenes, key=lambda x: (x.t0, x.ego_id)), scenes_n)
         elif scenes_n is None:
@@ -656,7 +641,7 @@ def _after_failure(task: Task, err: str, attempts: dict[str, int], retries: int,
                    sets: Mapping[str, Sequence[tuple[str, Sequence[str]]]]) -> Task | None:
     """The task to resubmit for the scenes still missing, or None; fails the current scene when its
     retries are used up."""
-    from .counterfactual import SceneOutcome
+    from attnimp_sumo.sim.counterfactual import SceneOutcome
 
     prog = Path(out) / "progress" / f"{task.name}.json"
     current = ""
@@ -725,7 +710,7 @@ def merge(out: str | Path, specs: Sequence[Any], sets: Mapping[str, Sequence[tup
             failed.append(json.loads(failed_path(out, key).read_text()))
         else:
             failed.append({"scene_id": s.scene_id, "error": "not run"})
-    table = pa.concat_tables(tables) if tables else SCHEMA.empty_table()
+    table = pa.concat_tables(tables) if tables else schemas.COUNTERFACTUALS.empty_table()
     sink = pa.BufferOutputStream()
     pq.write_table(table, sink)
     atomic_write_bytes(out / "counterfactuals.parquet", sink.getvalue().to_pybytes())

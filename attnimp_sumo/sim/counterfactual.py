@@ -1,7 +1,7 @@
 """Counterfactual re-simulation: one scene -> branches of the live simulation -> ego deltas (no torch).
 
 One simulation process per scenario runs forward through that scenario's scenes in time order. At each
-scene's t0 it branches (DESIGN.md, Simulation-side removal; Exactness of branches):
+scene's t0 it branches (docs/DESIGN.md, Simulation-side removal; Exactness of branches):
 
 - ``control`` and ``control2``: nothing removed (their deltas must be exactly 0: the proof of exactness);
 - ``placebo``: one vehicle that cannot reach the ego's neighbourhood within the horizon at the network's
@@ -17,7 +17,7 @@ through a pipe and leaves with ``os._exit`` (no SUMO output, no Python cleanup).
 restarts the simulation from a state saved with full precision and the random generators
 (``simulation.load``; exact, slower; for machines without fork).
 
-Randomness (measured here, beyond DESIGN.md): ``--thread-rngs`` >= lanes gives each lane its own random
+Randomness (measured here, beyond docs/DESIGN.md): ``--thread-rngs`` >= lanes gives each lane its own random
 stream, but the vehicles *on one lane* still share it, drawing in turn each step. Deleting a vehicle
 re-deals the driver noise (sigma) of every vehicle on its lane from the next step on, however far away:
 on Bologna Pasubio the placebo moved the ego in 5 of 30 scenes, and in a traced one (t0 = 145 s) all 11
@@ -51,18 +51,18 @@ from typing import Any
 
 import numpy as np
 
-from . import sim as simmod
-from .config import CounterfactualConfig, HorizonConfig, SamplingConfig, SceneConfig, SimConfig
-from .types import make_scene_id, select_agents
+from attnimp_sumo.common.config import (
+    CounterfactualConfig,
+    HorizonConfig,
+    SamplingConfig,
+    SceneConfig,
+    SimConfig,
+)
+from attnimp_sumo.common.scene import make_scene_id, select_agents
+from attnimp_sumo.sim import session as simmod
 
 BRANCH_ORDER = ("control", "control2", "placebo", "loo", "remove_all")
 
-ROW_COLUMNS = (
-    "scene_id", "scenario", "seed", "t0", "ego_id", "branch", "removed_ids",
-    "sim_traj_delta", "sim_final_disp", "sim_max_disp", "sim_angular_delta", "sim_speed_mad",
-    "lane_seq_changed", "common_steps", "ego_arrived", "identical_to_control",
-    "ego_x", "ego_y", "ego_yaw", "ego_speed", "ego_lanes",
-)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -116,7 +116,7 @@ class Track:
 
 @dataclasses.dataclass
 class SceneOutcome:
-    """What one scene produced: rows (one per branch, :data:`ROW_COLUMNS`) or an error.
+    """What one scene produced: rows (one per branch, :data:`common.schemas.COUNTERFACTUALS`) or an error.
 
     placebo_id: the placebo vehicle ("" when none was far enough). seconds: wall time of the scene's
     branches [s]. branch_seconds: wall time per branch [s].
@@ -198,7 +198,7 @@ def agent_columns(track: Track, agent_ids: Sequence[str], p0: np.ndarray, yaw0: 
 
 def make_rows(spec: SceneSpec, branches: Sequence[Branch], tracks: Sequence[Track],
               p0: np.ndarray, yaw0: float) -> list[dict[str, Any]]:
-    """One row per branch (:data:`ROW_COLUMNS`); ``branches[0]`` must be the control."""
+    """One row per branch (:data:`common.schemas.COUNTERFACTUALS`); ``branches[0]`` must be the control."""
     control = tracks[0]
     rows = []
     for b, tr in zip(branches, tracks, strict=True):

@@ -3,7 +3,7 @@
 One simulation process per scenario and seed steps SUMO forward and polls every vehicle each step (the
 recorder's "poll" values, with SUMO's angle rounded to float32 as its FCD file stores it, so the rows are
 the rows ``attnimp simulate`` records). The model runs in its own process
-(:mod:`attnimp_sumo.cosim_scorer`, torch, no libsumo), fed batches of scenes through a pipe.
+(:mod:`attnimp_sumo.model.scorer_process`, torch, no libsumo), fed batches of scenes through a pipe.
 
 **What the scene at t0 contains, and when it is built.** The model needs only the history and the map,
 but a scene of the dataset also holds the ego's factual 8 s future (``Scene.validate``, and the scores'
@@ -56,12 +56,9 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from . import cosim_holders as hd
-from . import counterfactual as cf
-from . import record
-from . import runner as rn
-from . import sim as simmod
-from .config import (
+from attnimp_sumo.common import schemas
+from attnimp_sumo.common.config import (
+    CosimConfig,
     CounterfactualConfig,
     HorizonConfig,
     RecordConfig,
@@ -69,49 +66,23 @@ from .config import (
     SamplingConfig,
     SceneConfig,
     SimConfig,
-    atomic_write_bytes,
     to_dict,
     write_config,
 )
-from .scenes import LaneGraph, SceneError, Tracks, build_scene, read_lanes
-from .shards import shard_bytes
-from .types import Scene
+from attnimp_sumo.common.files import atomic_write_bytes
+from attnimp_sumo.common.scene import Scene
+from attnimp_sumo.scenes.build import LaneGraph, SceneError, Tracks, build_scene, read_lanes
+from attnimp_sumo.scenes.shards import shard_bytes
+from attnimp_sumo.sim import counterfactual as cf
+from attnimp_sumo.sim import recorder as record
+from attnimp_sumo.sim import session as simmod
+from attnimp_sumo.sim.cosim import holders as hd
+from attnimp_sumo.sim.runner import batch as rn
 
 SCORE_PARTS = "score_parts"
 POINTS = "points"
 
 
-@dataclasses.dataclass(frozen=True)
-class CosimConfig:
-    """Settings of ``attnimp cosim`` (section ``[cosim]``).
-
-    scorer: the scores column whose ranks choose the deletions (``rank_<scorer>`` of scores.parquet).
-    top_k: the k most important agents are deleted each alone and together.
-    bottom_k: also delete the k lowest ranked together (a contrast).
-    threads: torch CPU threads of the scorer process.
-    reply_timeout [s]: the simulation, done stepping, waits at most this long for a reply of the scorer
-        or a holder before the run is stopped.
-    branch_workers: holders branching at the same time (0 = the number of cores); the others wait,
-        paused, so branches do not crowd out the stepping simulation.
-    save_scenes: also write the live scenes of each branch point as a dataset shard
-        (``scene_shards/<scenario>-s<seed>-k<step>.npz``, ``shards.load_shard`` reads it).
-    """
-
-    scorer: str = "attention_last"
-    top_k: int = 3
-    bottom_k: bool = True
-    threads: int = 1
-    reply_timeout: float = 900.0
-    branch_workers: int = 0
-    save_scenes: bool = False
-
-    def __post_init__(self) -> None:
-        if self.top_k < 1:
-            raise ValueError(f"cosim.top_k: expected >= 1, got {self.top_k}")
-        if self.threads < 0 or self.branch_workers < 0 or self.reply_timeout <= 0:
-            raise ValueError("cosim.threads and cosim.branch_workers must be >= 0, cosim.reply_timeout > 0 s")
-        if not self.scorer or not self.scorer.replace("_", "").isalnum():
-            raise ValueError(f"cosim.scorer: expected a scorer name such as attention_last, got {self.scorer!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -137,7 +108,7 @@ class ScorerDied(RuntimeError):
 
 
 class ScorerClient:
-    """The scorer process (``python -m attnimp_sumo.cosim_scorer``) seen from the simulation side.
+    """The scorer process (``python -m attnimp_sumo.model.scorer_process``) seen from the simulation side.
 
     ``send`` never blocks for long (the scorer drains its input on a thread); ``poll`` reads whatever
     replies are complete. ``busy_seconds`` sums the scorer's own compute time per batch [s].
@@ -145,7 +116,7 @@ class ScorerClient:
 
     def __init__(self, checkpoint: str | Path, importance: Mapping[str, Any], threads: int,
                  die_after: int = 0) -> None:
-        cmd = [sys.executable, "-m", "attnimp_sumo.cosim_scorer", "--checkpoint", str(checkpoint),
+        cmd = [sys.executable, "-m", "attnimp_sumo.model.scorer_process", "--checkpoint", str(checkpoint),
                "--importance", json.dumps(dict(importance)), "--threads", str(int(threads))]
         if die_after:
             cmd += ["--die-after", str(int(die_after))]
@@ -306,7 +277,7 @@ def run_source(src: rn.Source, out: str | Path, st: CosimSettings, checkpoint: s
     hh, ff = hz.history_steps, hz.future_steps
     margin = int(math.ceil(rec.teleport_margin / dt - 1e-9)) + 1
     lanes_file = out / "lanes" / f"{src.scenario}-s{src.seed}.parquet"
-    from .lanegraph import write_lanes
+    from attnimp_sumo.scenes.lanegraph import write_lanes
 
     write_lanes(simmod.net_file_of(src.sumocfg), lanes_file)
     graph = LaneGraph.from_frame(read_lanes(lanes_file), st.scene.lane_segment_length)
@@ -619,8 +590,6 @@ def run_cosim(inputs: Sequence[str | Path], out: str | Path, st: CosimSettings, 
 
 def finish(out: Path, results: Sequence[dict[str, Any]], wall: float) -> dict[str, Any]:
     """Merge the parts of ``results`` (the scenes of each task) into the run's tables and ``cosim.json``."""
-    from .cli.score import scores_schema
-
     specs = [cf.SceneSpec(*x) for r in results for x in r["scenes"]]
     sets = {k: tuple((n, tuple(v)) for n, v in s) for r in results for k, s in r["sets"].items()}
     cf_summary = rn.merge(out, specs, sets, wall_seconds=wall)
@@ -630,7 +599,7 @@ def finish(out: Path, results: Sequence[dict[str, Any]], wall: float) -> dict[st
     if tables:
         scores = pa.concat_tables([t.replace_schema_metadata(None) for t in tables])
     elif info:
-        scores = scores_schema(info["score_names"], info["layers"]).empty_table()
+        scores = schemas.scores(info["score_names"], info["layers"]).empty_table()
     else:
         scores = None
     if scores is not None:
@@ -638,7 +607,7 @@ def finish(out: Path, results: Sequence[dict[str, Any]], wall: float) -> dict[st
     scene_rows = sorted(((s.scene_id, s.scenario, s.seed, s.t0, s.ego_id) for s in specs), key=lambda r: (r[3], r[4]))
     atomic_write_bytes(out / "scenes.parquet", _table_bytes(pa.Table.from_pylist(
         [dict(zip(("scene_id", "scenario", "seed", "t0", "ego_id"), r, strict=True)) for r in scene_rows],
-        schema=record.SCENE_SCHEMA)))
+        schema=schemas.SCENES)))
     tm = [r["timings"] for r in results]
     sum_ = {k: float(sum(t.get(k) or 0.0 for t in tm)) for k in
             ("wall_seconds", "sim_step_seconds", "sim_build_seconds", "sim_io_seconds", "sim_wait_seconds",

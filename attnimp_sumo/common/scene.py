@@ -1,44 +1,14 @@
-"""Hand-off types between stages: the file schemas and the ego-centric scene.
+"""The ego-centric scene, the hand-off type between the dataset, the model and the scorers; the scene id;
+the agent-selection rule the scene builder and the counterfactual harness share; vClass codes.
 
-Numpy only (no torch, no libsumo), so both the simulation side and the model side can import it.
-
-Files of a run folder (written by ``attnimp simulate``):
-
-``vehicles.parquet`` one row per vehicle per step, columns :data:`VEHICLE_COLUMNS`:
-    t [s] float64, vehicle_id str, x, y [m] float64 (the vehicle's *centre*, not SUMO's front bumper),
-    yaw [rad] float64 (counter-clockwise from +x: radians(90 - SUMO angle), wrapped to (-pi, pi]),
-    speed [m/s] float32, accel [m/s^2] float32, length, width [m] float32, vclass str, lane_id str,
-    lane_pos [m] float32 (SUMO's lane position of the front bumper), signals int32 (SUMO's bit set),
-    valid bool (False on the steps around a teleport: never feed those to a model as motion).
-``lanes.parquet`` one row per lane of the net (internal junction lanes included), columns
-    :data:`LANE_COLUMNS`: lane_id, edge_id str, index int32, shape_x, shape_y list<float64> [m]
-    (the centreline), width [m], speed_limit [m/s], length [m], is_internal bool (a junction lane),
-    tl_controlled bool (a traffic light controls a connection leaving or inside it), allows_vehicles
-    bool (False for sidewalks, rail, bicycle-only), successors, predecessors list<str>, left, right str
-    ("" when none; the neighbouring lane of the same edge).
-``scenes.parquet`` the branch points, columns :data:`SCENE_COLUMNS`: scene_id str, scenario str, seed
-    int64, t0 [s] float64, ego_id str.
+Numpy only (no torch, no libsumo). The files the stages exchange are in :mod:`attnimp_sumo.common.schemas`.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import numpy as np
-
-VEHICLE_COLUMNS = (
-    "t", "vehicle_id", "x", "y", "yaw", "speed", "accel", "length", "width",
-    "vclass", "lane_id", "lane_pos", "signals", "valid",
-)
-LANE_COLUMNS = (
-    "lane_id", "edge_id", "index", "shape_x", "shape_y", "width", "speed_limit", "length",
-    "is_internal", "tl_controlled", "allows_vehicles", "successors", "predecessors", "left", "right",
-)
-SCENE_COLUMNS = ("scene_id", "scenario", "seed", "t0", "ego_id")
-# A run folder (`attnimp simulate`): vehicles (VEHICLE_COLUMNS, 10 Hz), lanes (LANE_COLUMNS), the sampled
-# scenes (SCENE_COLUMNS), the resolved config, the scenario's manifest and the run's own record.
-RUN_FILES = ("vehicles.parquet", "lanes.parquet", "scenes.parquet", "config.toml", "scenario.toml", "run.toml")
 
 # Agent type codes of a scene (from SUMO's vClass); anything else is OTHER.
 VCLASS_CODES: dict[str, int] = {"passenger": 0, "delivery": 1, "truck": 2, "bus": 3, "coach": 3, "trailer": 2,
@@ -50,13 +20,6 @@ NUM_VCLASS_CODES = 7
 def make_scene_id(scenario: str, seed: int, t0: float, ego_id: str) -> str:
     """The one scene key every stage uses: ``scenario/seed/t0 in deciseconds/ego``."""
     return f"{scenario}/s{seed}/t{round(t0 * 10):07d}/{ego_id}"
-
-
-def sumo_angle_to_yaw(angle_deg: float | np.ndarray) -> float | np.ndarray:
-    """SUMO angle [deg, clockwise from north] -> yaw [rad, counter-clockwise from +x], in (-pi, pi]."""
-    yaw = np.radians(90.0 - np.asarray(angle_deg, dtype=np.float64))
-    wrapped = -(((-yaw) + math.pi) % (2 * math.pi) - math.pi)
-    return float(wrapped) if np.ndim(wrapped) == 0 else wrapped
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1,6 +1,6 @@
 """Agent importance: attention vectors -> scores, the paper's model-side removals, every scorer.
 
-Definitions (DESIGN.md "Importance" and "Model-side removal", exactly):
+Definitions (docs/DESIGN.md "Importance" and "Model-side removal", exactly):
 
 * Per A2A layer l, gamma_l(j) = ||g_l(ego, j)||_2, normalised over *all* edges into the ego, the self-edge
   included: gamma_hat_l(j) = gamma_l(j) / sum_k gamma_l(k). The ego's own share (the self-edge) is kept as
@@ -29,14 +29,13 @@ row-normalised ||g(i, j)|| (lanegcn), A_hat = 0.5 A + 0.5 I with rows renormalis
 score is R[ego, j]); ``saliency`` (||d ego prediction / d agent j's input||_F, :func:`saliency`);
 ``model_loo`` (the model's own leave-one-out pred traj delta [m]).
 
-The model-free baselines (distance, ttc, closest_approach, lane_relation) are in :mod:`attnimp_sumo.baselines`;
-the shared-prefix evaluation of removal copies in :mod:`attnimp_sumo.shared_removal`.
+The model-free baselines (distance, ttc, closest_approach, lane_relation) are in :mod:`attnimp_sumo.scoring.baselines`;
+the shared-prefix evaluation of removal copies in :mod:`attnimp_sumo.model.shared_removal`.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
 import weakref
 import zlib
 from collections.abc import Callable, Sequence
@@ -45,197 +44,29 @@ from typing import Any
 import numpy as np
 import torch
 
-from .baselines import score_closest_approach, score_distance, score_lane_relation, score_ttc
-from .model import Batch, ModelOutput, Predictor, collate
-from .shared_removal import shared_removals
-from .types import Scene
-
-AGGREGATIONS = ("last", "max", "mean")
-
-
-@dataclasses.dataclass(frozen=True)
-class ImportanceConfig:
-    """Settings of ``attnimp score`` (section ``[importance]``).
-
-    max_copies: masked scene copies per forward pass (the batched removal is chunked to this; memory).
-    relevant_threshold: gamma_hat >= this counts as a relevant agent (Table 2; the paper's 0.1).
-    min_angle_displacement [m]: below this predicted ego displacement the angular delta is null.
-    horizon [s], dt [s]: constant-velocity extrapolation of the TTC / closest-approach baselines.
-    lane_lookahead [m]: how far along the successor chain the lane-relation rule looks for the ego's path.
-    saliency_probes: random output directions of the gradient saliency (Hutchinson estimate of ||J_j||_F).
-    seed: of the saliency probes (a fixed seed gives the same scores).
-    removal_method: ``shared`` (default: the factual pass once, only what a removal can change recomputed
-        per copy) or ``masked`` (every copy through the whole network); the same numbers to round-off.
-    """
-
-    max_copies: int = 256
-    relevant_threshold: float = 0.1
-    min_angle_displacement: float = 0.5
-    horizon: float = 8.0
-    dt: float = 0.1
-    lane_lookahead: float = 60.0
-    saliency_probes: int = 8
-    seed: int = 0
-    removal_method: str = "shared"
-
-    def __post_init__(self) -> None:
-        if self.removal_method not in ("shared", "masked"):
-            raise ValueError(f"importance.removal_method: expected shared or masked, got {self.removal_method!r}")
-        if self.max_copies < 1:
-            raise ValueError(f"importance.max_copies: expected >= 1, got {self.max_copies}")
-        if not (0.0 < self.relevant_threshold <= 1.0):
-            raise ValueError(f"importance.relevant_threshold: expected in (0, 1], got {self.relevant_threshold}")
-        if self.horizon <= 0 or self.dt <= 0 or self.dt > self.horizon:
-            raise ValueError("importance.horizon and importance.dt: expected 0 < dt <= horizon [s]")
-        if self.min_angle_displacement < 0 or self.lane_lookahead < 0:
-            raise ValueError("importance.min_angle_displacement and importance.lane_lookahead must be >= 0 m")
-        if self.saliency_probes < 1:
-            raise ValueError(f"importance.saliency_probes: expected >= 1, got {self.saliency_probes}")
-
-
-# ------------------------------------------------------------------------------ attention -> importance
-
-
-def normalise_gamma(gamma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Raw norms (L, A) into the ego (column 0 = the self-edge) -> (gamma_hat (L, A-1), self_share (L,)).
-
-    A layer whose norms sum to 0 (nothing reached the ego) is undefined: NaN there (written as null).
-    """
-    gamma = np.asarray(gamma, dtype=np.float64)
-    total = gamma.sum(axis=1, keepdims=True)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        hat = np.where(total > 0, gamma / np.where(total > 0, total, 1.0), np.nan)
-    return hat[:, 1:], hat[:, 0]
-
-
-def aggregate(gamma_hat: np.ndarray, how: str = "last") -> np.ndarray:
-    """gamma_hat (L, n) -> (n,): the last layer's, or the max / mean over layers."""
-    if how == "last":
-        return gamma_hat[-1]
-    if how == "max":
-        return gamma_hat.max(axis=0)
-    if how == "mean":
-        return gamma_hat.mean(axis=0)
-    raise ValueError(f"aggregation: expected one of {AGGREGATIONS}, got {how!r}")
-
-
-def table2_quantities(gamma_hat: np.ndarray, how: str = "last", threshold: float = 0.1) -> dict[str, float | int]:
-    """The paper's Table 2 per scene from gamma_hat (L, A-1), ego excluded.
-
-    highest_attention = max_j gamma_hat(j) (0 with no other agent); relevant_agents = #{j: gamma_hat(j) >=
-    threshold}; max_attention_shift = max_j |gamma_hat_2(j) - gamma_hat_1(j)| (the last two layers).
-    """
-    agg = aggregate(gamma_hat, how) if gamma_hat.size else np.zeros(0)
-    agg = np.nan_to_num(agg, nan=0.0)
-    shift = np.abs(gamma_hat[-1] - gamma_hat[-2]) if gamma_hat.shape[0] >= 2 and gamma_hat.size else np.zeros(0)
-    shift = np.nan_to_num(shift, nan=0.0)
-    return {
-        "highest_attention": float(agg.max()) if agg.size else 0.0,
-        "relevant_agents": int((agg >= threshold).sum()),
-        "max_attention_shift": float(shift.max()) if shift.size else 0.0,
-    }
-
-
-def rollout(mats: np.ndarray) -> np.ndarray:
-    """Attention rollout (Abnar & Zuidema 2020) of per-layer attention matrices (L, A, A), row i = into i.
-
-    With the residual: A_hat_l = 0.5 A_l + 0.5 I, each row renormalised to sum 1; R = A_hat_L ... A_hat_1
-    (the last layer on the left: row i of R is how much of each input token reaches output i).
-    """
-    mats = np.asarray(mats, dtype=np.float64)
-    n = mats.shape[-1]
-    out = np.eye(n)
-    for a in mats:
-        a_hat = 0.5 * a + 0.5 * np.eye(n)
-        a_hat = a_hat / a_hat.sum(axis=1, keepdims=True)
-        out = a_hat @ out
-    return out
-
-
-def rank_scores(score: np.ndarray, distance: np.ndarray) -> np.ndarray:
-    """Ranks of non-ego agents, 1 = highest score; ties by distance, then order; NaN score -> rank 0 (null)."""
-    score = np.asarray(score, dtype=np.float64)
-    ok = np.isfinite(score)
-    idx = np.flatnonzero(ok)
-    order = idx[np.lexsort((idx, np.asarray(distance)[idx], -score[idx]))]
-    rank = np.zeros(score.shape[0], dtype=np.int64)
-    rank[order] = np.arange(1, order.size + 1)
-    return rank
-
-
-def ego_gamma_from_edges(dst: np.ndarray, src: np.ndarray, values: np.ndarray, offsets: np.ndarray) -> list[np.ndarray]:
-    """Per copy c of a batch, the per-edge value into its ego summed by local source: list of (A_c,) arrays.
-
-    ``dst``, ``src`` (E,) global agent indices, ``values`` (E,), ``offsets`` (C+1,) agent offsets (the ego of
-    copy c is ``offsets[c]``). Agents with no edge into the ego get 0.
-    """
-    offsets = np.asarray(offsets, dtype=np.int64)
-    into_ego = np.isin(dst, offsets[:-1])
-    total = np.bincount(src[into_ego], weights=values[into_ego], minlength=int(offsets[-1])).astype(np.float64)
-    # an edge into copy c's ego comes from an agent of copy c, so summing by source is per copy
-    return [total[offsets[c]:offsets[c + 1]] for c in range(offsets.size - 1)]
-
-
-def attention_matrix(dst: np.ndarray, src: np.ndarray, values: np.ndarray, lo: int, hi: int,
-                     normalise_rows: bool) -> np.ndarray:
-    """The (n, n) matrix M[i, j] = value of edge j -> i among agents lo:hi (rows normalised if asked)."""
-    n = hi - lo
-    keep = (dst >= lo) & (dst < hi)
-    flat = (dst[keep] - lo) * n + (src[keep] - lo)
-    m = np.bincount(flat, weights=values[keep], minlength=n * n).reshape(n, n).astype(np.float64)
-    if normalise_rows:
-        s = m.sum(axis=1, keepdims=True)
-        m = np.divide(m, s, out=np.zeros_like(m), where=s > 0)
-    return m
-
-
-# ------------------------------------------------------------------------------ removal deltas
-
-
-def wrap_angle(a: np.ndarray) -> np.ndarray:
-    """Absolute angle difference wrapped to [0, pi] [rad]."""
-    return np.abs((np.asarray(a) + math.pi) % (2 * math.pi) - math.pi)
-
-
-def removal_deltas(before: np.ndarray, after: np.ndarray, gt: np.ndarray, gt_valid: np.ndarray,
-                   min_disp: float = 0.5) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """DESIGN.md's model-side deltas for R removals.
-
-    before (F, 2), after (R, F, 2) ego predictions [m] in the ego frame; gt (F, 2) the factual future, gt_valid
-    (F,). Returns (pred_traj_delta [m], pred_error_delta [m], pred_angular_delta [rad]), each (R,); NaN where
-    undefined (no valid ground-truth step; a displacement under ``min_disp``).
-    """
-    before = np.asarray(before, dtype=np.float64)
-    after = np.asarray(after, dtype=np.float64)
-    traj = np.linalg.norm(after - before[None], axis=-1).mean(axis=-1)
-    v = np.asarray(gt_valid, dtype=bool)
-    if v.any():
-        ade_b = np.linalg.norm(before[v] - gt[v], axis=-1).mean()
-        ade_a = np.linalg.norm(after[:, v] - gt[None, v], axis=-1).mean(axis=-1)
-        err = ade_a - ade_b
-    else:
-        err = np.full(after.shape[0], np.nan)
-    d_b, d_a = before[-1], after[:, -1]  # displacement from p_0 = origin (the ego at t0)
-    ang = wrap_angle(np.arctan2(d_b[1], d_b[0]) - np.arctan2(d_a[:, 1], d_a[:, 0]))
-    ok = (np.hypot(*d_b) >= min_disp) & (np.hypot(d_a[:, 0], d_a[:, 1]) >= min_disp)
-    return traj, err, np.where(ok, ang, np.nan)
-
-
-def drop_agents(scene: Scene, keep: Sequence[int] | np.ndarray) -> Scene:
-    """The scene rebuilt with only the agents ``keep`` (indices, the ego 0 first); the map is unchanged."""
-    keep = np.asarray(keep, dtype=np.int64)
-    if keep.size == 0 or keep[0] != 0:
-        raise ValueError(f"scene {scene.scene_id}: drop_agents must keep the ego (index 0) first")
-    names = ("agent_ids", "hist_xy", "hist_yaw", "hist_speed", "hist_valid", "fut_xy", "fut_yaw", "fut_valid",
-             "agent_size", "agent_type", "agent_lane")
-    return dataclasses.replace(scene, **{n: getattr(scene, n)[keep] for n in names})
-
+from attnimp_sumo.common.config import ImportanceConfig
+from attnimp_sumo.common.scene import Scene
+from attnimp_sumo.common.schemas import AGGREGATIONS
+from attnimp_sumo.model.network import Batch, ModelOutput, Predictor, collate
+from attnimp_sumo.model.shared_removal import shared_removals
+from attnimp_sumo.scoring.attention import (
+    ALL_REMOVED,
+    FACTUAL,
+    aggregate,
+    attention_matrix,
+    normalise_gamma,
+    removal_copies,
+    removal_deltas,
+    rollout,
+)
+from attnimp_sumo.scoring.baselines import (
+    score_closest_approach,
+    score_distance,
+    score_lane_relation,
+    score_ttc,
+)
 
 # ------------------------------------------------------------------------------ model side
-
-
-ALL_REMOVED = -1  # the removal index of "remove every other agent"
-FACTUAL = -2  # nothing removed
 
 
 @dataclasses.dataclass(frozen=True)
@@ -265,18 +96,6 @@ class ModelView:
     saliency: np.ndarray | None = None
 
 
-def removal_copies(num_agents: int) -> list[tuple[int, np.ndarray]]:
-    """The masked copies of one scene: (removed, keep mask (A,) bool) for the factual pass, each leave-one-out
-    removal j = 1..A-1, and the removal of all others (``ALL_REMOVED``)."""
-    out = [(FACTUAL, np.ones(num_agents, bool))]
-    for j in range(1, num_agents):
-        m = np.ones(num_agents, bool)
-        m[j] = False
-        out.append((j, m))
-    only_ego = np.zeros(num_agents, bool)
-    only_ego[0] = True
-    out.append((ALL_REMOVED, only_ego))
-    return out
 
 
 def ego_top_mode(out: ModelOutput, batch: Batch) -> np.ndarray:

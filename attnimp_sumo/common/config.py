@@ -1,0 +1,632 @@
+"""Configuration: every config of the project, as frozen dataclasses, one per concern, read from and
+written to TOML. Neither torch nor libsumo: any process can check any config before it starts work.
+
+Every stage writes its resolved config beside its outputs (``config.toml``), with every default
+visible, so that a result folder says exactly how it was made. Checks raise ``ValueError`` (never
+``assert``, which ``python -O`` strips).
+
+Sections of a config file map to dataclasses by name (``[sim]`` -> :class:`SimConfig`, ``[model]`` ->
+:class:`ModelConfig`, ...). A stage reads the sections it needs with :func:`load_section`; which sections
+a stage accepts, and that it refuses the others, is :func:`check_sections`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from pathlib import Path
+from typing import Any, TypeVar
+
+import tomli_w
+
+from attnimp_sumo.common.files import atomic_write_bytes
+
+T = TypeVar("T")
+
+
+@dataclasses.dataclass(frozen=True)
+class SimConfig:
+    """How SUMO is run.
+
+    step_length [s]: simulation step; the project's time grid (history and future are counted in steps).
+    thread_rngs: SUMO's ``--thread-rngs``; 0 = automatic, at least the number of lanes of the net
+        (internal junction lanes included), so that every lane draws from its own random stream and
+        deleting a far vehicle does not shift the driving noise of unrelated vehicles.
+    time_to_teleport [s]: SUMO's ``--time-to-teleport`` (a stuck vehicle jumps ahead; the steps around a
+        jump are recorded as invalid).
+    deterministic_drivers: force every vehicle type's ``sigma`` (driver imperfection) to 0, so that
+        every difference between branches is causal, none is driver noise.
+    extra_args: further SUMO command-line options, passed unchanged.
+    """
+
+    step_length: float = 0.1
+    thread_rngs: int = 0
+    time_to_teleport: float = 300.0
+    deterministic_drivers: bool = False
+    extra_args: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        if not (0.0 < self.step_length <= 1.0):
+            raise ValueError(f"sim.step_length: expected a step in (0, 1] s, got {self.step_length}")
+        if self.thread_rngs < 0:
+            raise ValueError(f"sim.thread_rngs: expected 0 (auto) or a positive count, got {self.thread_rngs}")
+
+
+@dataclasses.dataclass(frozen=True)
+class HorizonConfig:
+    """The time window of a scene, in simulation steps of ``SimConfig.step_length``.
+
+    history_steps: past steps before t0 (the history is these plus the current step: 20 -> 2.0 s).
+    future_steps: steps after t0 (80 -> 8.0 s, the paper's horizon).
+    """
+
+    history_steps: int = 20
+    future_steps: int = 80
+
+    def __post_init__(self) -> None:
+        if self.history_steps < 1 or self.future_steps < 1:
+            raise ValueError(
+                f"horizon: expected history_steps >= 1 and future_steps >= 1, got "
+                f"{self.history_steps}, {self.future_steps}"
+            )
+
+
+@dataclasses.dataclass(frozen=True)
+class SamplingConfig:
+    """Which (t0, ego) branch points ``attnimp simulate`` records.
+
+    Rule: every ``spacing`` seconds from ``warmup`` on, among the vehicles present (and valid) for the
+    whole window [t0 - history, t0 + future], egos are picked greedily in a seeded random order, each at
+    least ``min_ego_separation`` metres from the egos already picked at that t0, up to ``egos_per_t0``.
+    Passenger cars only unless ``ego_vclasses`` says otherwise.
+
+    warmup [s]: no branch point before this time (the network fills up first).
+    spacing [s]: time between branch points.
+    egos_per_t0: at most this many egos per branch point.
+    min_ego_separation [m]: egos of one t0 are at least this far apart (spread over the network).
+    ego_vclasses: SUMO vehicle classes allowed as ego.
+    """
+
+    warmup: float = 60.0
+    spacing: float = 10.0
+    egos_per_t0: int = 4
+    min_ego_separation: float = 150.0
+    ego_vclasses: tuple[str, ...] = ("passenger",)
+
+    def __post_init__(self) -> None:
+        if self.spacing <= 0:
+            raise ValueError(f"sampling.spacing: expected > 0 s, got {self.spacing}")
+        if self.egos_per_t0 < 1:
+            raise ValueError(f"sampling.egos_per_t0: expected >= 1, got {self.egos_per_t0}")
+        if self.warmup < 0 or self.min_ego_separation < 0:
+            raise ValueError("sampling.warmup and sampling.min_ego_separation must be >= 0")
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneConfig:
+    """How a scene is cut out of the recording (see docs/DESIGN.md, Scene).
+
+    radius [m]: agents present at t0 within this distance of the ego; lanes within it.
+    lane_segment_length [m]: lane centrelines are resampled into segments of about this length (the
+        map nodes of the LaneGCN encoder). 6 m keeps a dense urban scene small enough to train on a
+        CPU: Bologna Pasubio at 100 m radius has about 250 nodes (at most ~440).
+    dilation_scales: successor / predecessor hops for the dilated lane-graph convolution.
+    max_agents: a scene keeps at most this many agents (the nearest), the ego included.
+    """
+
+    radius: float = 100.0
+    lane_segment_length: float = 6.0
+    dilation_scales: tuple[int, ...] = (1, 2, 4, 8, 16, 32)
+    max_agents: int = 128
+
+    def __post_init__(self) -> None:
+        if self.radius <= 0 or self.lane_segment_length <= 0:
+            raise ValueError("scene.radius and scene.lane_segment_length must be > 0 m")
+        if not self.dilation_scales or min(self.dilation_scales) < 1:
+            raise ValueError(f"scene.dilation_scales: expected positive hop counts, got {self.dilation_scales}")
+
+
+# --------------------------------------------------------------------------------------------- TOML I/O
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    """A dataclass as a TOML-ready dict (tuples become lists, None values are dropped)."""
+
+    def conv(v: Any) -> Any:
+        if dataclasses.is_dataclass(v) and not isinstance(v, type):
+            return {f.name: conv(getattr(v, f.name)) for f in dataclasses.fields(v) if getattr(v, f.name) is not None}
+        if isinstance(v, dict):
+            return {k: conv(x) for k, x in v.items() if x is not None}
+        if isinstance(v, tuple | list):
+            return [conv(x) for x in v]
+        if isinstance(v, Path):
+            return str(v)
+        return v
+
+    return conv(cfg)
+
+
+def from_dict(cls: type[T], data: dict[str, Any], where: str = "") -> T:
+    """Build dataclass ``cls`` from ``data``, refusing unknown keys with one clear line."""
+    if not isinstance(data, dict):
+        raise ValueError(f"{where or cls.__name__}: expected a table, got {type(data).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise ValueError(f"{where or cls.__name__}: unknown key(s) {unknown}; expected some of {sorted(fields)}")
+    kwargs: dict[str, Any] = {}
+    for name, value in data.items():
+        f = fields[name]
+        default = f.default if f.default is not dataclasses.MISSING else None
+        if dataclasses.is_dataclass(default) and isinstance(value, dict):
+            value = from_dict(type(default), value, f"{where}.{name}" if where else name)
+        elif isinstance(default, tuple) and isinstance(value, list):
+            value = tuple(value)
+        kwargs[name] = value
+    try:
+        return cls(**kwargs)
+    except TypeError as e:
+        raise ValueError(f"{where or cls.__name__}: {e}") from None
+
+
+def read_toml(path: str | Path) -> dict[str, Any]:
+    """Parse a TOML file; a missing or malformed file is one clear ValueError naming it."""
+    p = Path(path)
+    if not p.is_file():
+        raise ValueError(f"{p}: config file not found")
+    try:
+        with p.open("rb") as fh:
+            return tomllib.load(fh)
+    except tomllib.TOMLDecodeError as e:
+        raise ValueError(f"{p}: not valid TOML ({e})") from None
+
+
+def load_section(cls: type[T], data: dict[str, Any], section: str) -> T:
+    """The dataclass for ``[section]`` of a parsed config (defaults where the section is absent)."""
+    return from_dict(cls, data.get(section, {}), section)
+
+
+
+
+def write_config(path: str | Path, sections: dict[str, Any]) -> None:
+    """Write the resolved config: ``{"sim": SimConfig(...), ...}`` -> TOML, atomically."""
+    data = {name: (to_dict(v) if dataclasses.is_dataclass(v) else v) for name, v in sections.items()}
+    atomic_write_bytes(path, tomli_w.dumps(data).encode())
+
+
+@dataclasses.dataclass(frozen=True)
+class CounterfactualConfig:
+    """Which branches the counterfactual harness runs per scene and how (docs/DESIGN.md, Simulation-side
+    removal; Exactness of branches). Every field changes the results, so a results folder is refused
+    when these differ.
+
+    branching: ``fork`` (``os.fork`` of the live simulation: bit-exact, ~5 ms) or ``load``
+        (``simulation.load`` of a state saved with full precision and the generators: exact, slower,
+        for machines without fork).
+    control2: run a second control branch (its deltas against the first must be exactly 0).
+    placebo: run a branch that deletes one vehicle farther than radius + T * network speed limit.
+    leave_one_out: one branch per agent of the scene.
+    remove_all: one branch deleting every agent of the scene.
+    record_agents: children also record the scene's agents (not only the ego).
+    branch_timeout [s]: a branch child still running after this is killed (fork mode).
+    branch_retries: a branch whose child died or hung is run again this many times, then the scene
+        is recorded as failed with the error.
+    """
+
+    branching: str = "fork"
+    control2: bool = True
+    placebo: bool = True
+    leave_one_out: bool = True
+    remove_all: bool = True
+    record_agents: bool = False
+    branch_timeout: float = 120.0
+    branch_retries: int = 1
+
+    def __post_init__(self) -> None:
+        if self.branching not in ("fork", "load"):
+            raise ValueError(f"counterfactual.branching: expected 'fork' or 'load', got {self.branching!r}")
+        if self.branch_timeout <= 0:
+            raise ValueError(f"counterfactual.branch_timeout: expected > 0 s, got {self.branch_timeout}")
+        if self.branch_retries < 0:
+            raise ValueError(f"counterfactual.branch_retries: expected >= 0, got {self.branch_retries}")
+
+
+@dataclasses.dataclass(frozen=True)
+class RunnerConfig:
+    """How batches of counterfactual tasks are executed (does not change results).
+
+    backend: ``local`` (a pebble process pool) or ``ray``.
+    workers: worker processes (0 = the number of cores); with fewer tasks than workers a task forks
+        several branches at once instead.
+    chunk_scenes: at most this many scenes per task (0 = one task per scenario). A scenario's scenes are
+        split in time order into tasks that each simulate from the start to their first scene, so one
+        long scenario spreads over all workers instead of holding one while the others idle.
+    task_timeout [s]: a task (up to ``chunk_scenes`` scenes of one scenario) running longer is killed and retried.
+    task_retries: a task whose worker died or timed out is retried this many times (resuming from the
+        scenes already written), then its remaining scenes are recorded as failed.
+    address: Ray cluster address (``auto``, ``ray://host:port``); empty = start a local Ray.
+    """
+
+    backend: str = "local"
+    workers: int = 0
+    chunk_scenes: int = 40
+    task_timeout: float = 3600.0
+    task_retries: int = 1
+    address: str = ""
+
+    def __post_init__(self) -> None:
+        if self.backend not in ("local", "ray"):
+            raise ValueError(f"runner.backend: expected 'local' or 'ray', got {self.backend!r}")
+        if self.workers < 0 or self.task_retries < 0 or self.task_timeout <= 0 or self.chunk_scenes < 0:
+            raise ValueError("runner.workers, runner.chunk_scenes and runner.task_retries must be >= 0, "
+                             "runner.task_timeout > 0 s")
+
+
+@dataclasses.dataclass(frozen=True)
+class RecordConfig:
+    """How ``attnimp simulate`` records the traffic (``vehicles.parquet``).
+
+    method: "fcd" (SUMO writes its own floating-car data to Parquet while it runs, converted after the
+        run: the fastest faithful option, its values equal libsumo's polled ones to float32 precision) or
+        "poll" (libsumo polls seven values of every vehicle every step; slower, kept as the reference).
+    teleport_margin [s]: around a teleport (a stuck vehicle jumping ahead), the vehicle's rows from this
+        long before the jump starts to this long after it ends get ``valid = False``.
+    compression: Parquet compression of vehicles.parquet (and of SUMO's intermediate FCD file).
+    """
+
+    method: str = "fcd"
+    teleport_margin: float = 1.0
+    compression: str = "zstd"
+
+    def __post_init__(self) -> None:
+        if self.method not in ("fcd", "poll"):
+            raise ValueError(f"record.method: expected 'fcd' or 'poll', got {self.method!r}")
+        if self.teleport_margin < 0:
+            raise ValueError(f"record.teleport_margin: expected >= 0 s, got {self.teleport_margin}")
+        if self.compression not in ("zstd", "snappy", "lz4", "gzip", "uncompressed"):
+            raise ValueError(f"record.compression: expected zstd, snappy, lz4, gzip or uncompressed, got {self.compression!r}")
+
+
+A2A_KINDS = ("lanegcn", "transformer")
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """Architecture of the predictor (``[model]`` of a train config).
+
+    a2a_kind: ``lanegcn`` (the paper's summed edge messages) or ``transformer`` (multi-head softmax
+        attention with relative positions in keys and values).
+    hidden: feature width of every agent and lane node.
+    actor_channels: ActorNet channels per FPN level (strides 1, 2, 2, ...).
+    num_modes: K trajectories per agent.
+    history_steps: H, steps of history *including* t0 (21 = 2.0 s at 0.1 s).
+    future_steps: F, predicted steps after t0 (80 = 8.0 s).
+    dilation_scales: successor / predecessor hop counts used by MapNet and M2M (scales a scene lacks
+        contribute no edges).
+    mapnet_blocks, m2m_blocks: lane-graph convolution blocks before and after A2M.
+    a2m_layers, m2a_layers, a2a_layers: attention layers of A2M, M2A, A2A (the study uses 2 A2A layers).
+    a2m_dist, m2a_dist, a2a_dist [m]: an edge exists when the two centres are at most this far apart.
+    heads: attention heads of the transformer kind (must divide ``hidden``).
+    cv_anchor: the head predicts offsets from constant velocity (t0 speed along the agent's own +x), so
+        an untrained model starts at the constant-velocity baseline.
+    step_length [s]: the time between steps (for the constant-velocity anchor).
+    """
+
+    a2a_kind: str = "lanegcn"
+    hidden: int = 64
+    actor_channels: tuple[int, ...] = (32, 64, 64)
+    num_modes: int = 6
+    history_steps: int = 21
+    future_steps: int = 80
+    dilation_scales: tuple[int, ...] = (1, 2, 4, 8, 16, 32)
+    mapnet_blocks: int = 2
+    m2m_blocks: int = 2
+    a2m_layers: int = 1
+    m2a_layers: int = 1
+    a2a_layers: int = 2
+    a2m_dist: float = 10.0
+    m2a_dist: float = 10.0
+    a2a_dist: float = 100.0
+    heads: int = 4
+    cv_anchor: bool = True
+    step_length: float = 0.1
+
+    def __post_init__(self) -> None:
+        if self.a2a_kind not in A2A_KINDS:
+            raise ValueError(f"model.a2a_kind: expected one of {A2A_KINDS}, got {self.a2a_kind!r}")
+        if self.hidden < 4 or self.num_modes < 1 or self.history_steps < 2 or self.future_steps < 1:
+            raise ValueError("model: expected hidden >= 4, num_modes >= 1, history_steps >= 2, future_steps >= 1")
+        if not self.actor_channels or min(self.actor_channels) < 1:
+            raise ValueError(f"model.actor_channels: expected positive widths, got {self.actor_channels}")
+        if not self.dilation_scales or min(self.dilation_scales) < 1:
+            raise ValueError(f"model.dilation_scales: expected positive hop counts, got {self.dilation_scales}")
+        if min(self.mapnet_blocks, self.m2m_blocks, self.a2m_layers, self.m2a_layers) < 0 or self.a2a_layers < 1:
+            raise ValueError("model: block / layer counts must be >= 0 (a2a_layers >= 1)")
+        if min(self.a2m_dist, self.m2a_dist, self.a2a_dist) <= 0:
+            raise ValueError("model: a2m_dist, m2a_dist, a2a_dist must be > 0 m")
+        if not (0 < self.step_length <= 1):
+            raise ValueError(f"model.step_length: expected a step in (0, 1] s, got {self.step_length}")
+        if self.heads < 1 or self.hidden % self.heads:
+            raise ValueError(f"model.heads: expected a divisor of hidden={self.hidden}, got {self.heads}")
+
+
+LR_SCHEDULES = ("cosine", "step", "constant")
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """How the predictor is trained (``[train]`` of a train config).
+
+    dataset: dataset folder (``attnimp dataset build``); ``--dataset`` overrides it.
+    train_split, val_split: splits of its index.parquet used for fitting and for per-epoch validation.
+    epochs, batch_size: passes over the training split; scenes per step.
+    lr: Adam learning rate; lr_schedule: ``cosine`` (to lr * lr_final_factor), ``step`` (x 0.1 at
+        ``lr_step_epochs``) or ``constant``; weight_decay: Adam's L2 term.
+    grad_clip: max gradient norm (0 = none).
+    cls_margin, cls_threshold [m], cls_ignore [m]: LaneGCN's max-margin mode classification.
+    cls_weight, reg_weight: weights of the two loss terms.
+    seed: fixes the initial weights and the order of the scenes in every epoch.
+    max_train_scenes, max_val_scenes: use at most this many scenes of each split (0 = all), evenly spaced
+        in index order so that every scenario is represented (for quick runs).
+    time_limit [s]: stop after the epoch during which this much wall time has passed (0 = none); the
+        checkpoint says so.
+    """
+
+    dataset: str = ""
+    train_split: str = "train"
+    val_split: str = "val"
+    epochs: int = 20
+    batch_size: int = 16
+    lr: float = 1e-3
+    lr_schedule: str = "cosine"
+    lr_final_factor: float = 0.05
+    lr_step_epochs: tuple[int, ...] = ()
+    weight_decay: float = 0.0
+    grad_clip: float = 5.0
+    cls_margin: float = 1.0
+    cls_threshold: float = 2.0
+    cls_ignore: float = 0.2
+    cls_weight: float = 1.0
+    reg_weight: float = 1.0
+    seed: int = 0
+    max_train_scenes: int = 0
+    max_val_scenes: int = 0
+    time_limit: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.epochs < 1 or self.batch_size < 1:
+            raise ValueError(f"train: expected epochs >= 1 and batch_size >= 1, got {self.epochs}, {self.batch_size}")
+        if not (self.lr > 0):
+            raise ValueError(f"train.lr: expected > 0, got {self.lr}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"train.lr_schedule: expected one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
+        if min(self.grad_clip, self.weight_decay, self.cls_threshold, self.cls_ignore, self.time_limit) < 0:
+            raise ValueError("train: grad_clip, weight_decay, cls_threshold, cls_ignore, time_limit must be >= 0")
+        if min(self.max_train_scenes, self.max_val_scenes) < 0:
+            raise ValueError("train: max_train_scenes and max_val_scenes must be >= 0")
+
+
+@dataclasses.dataclass(frozen=True)
+class ImportanceConfig:
+    """Settings of ``attnimp score`` (section ``[importance]``).
+
+    max_copies: masked scene copies per forward pass (the batched removal is chunked to this; memory).
+    relevant_threshold: gamma_hat >= this counts as a relevant agent (Table 2; the paper's 0.1).
+    min_angle_displacement [m]: below this predicted ego displacement the angular delta is null.
+    horizon [s], dt [s]: constant-velocity extrapolation of the TTC / closest-approach baselines.
+    lane_lookahead [m]: how far along the successor chain the lane-relation rule looks for the ego's path.
+    saliency_probes: random output directions of the gradient saliency (Hutchinson estimate of ||J_j||_F).
+    seed: of the saliency probes (a fixed seed gives the same scores).
+    removal_method: ``shared`` (default: the factual pass once, only what a removal can change recomputed
+        per copy) or ``masked`` (every copy through the whole network); the same numbers to round-off.
+    """
+
+    max_copies: int = 256
+    relevant_threshold: float = 0.1
+    min_angle_displacement: float = 0.5
+    horizon: float = 8.0
+    dt: float = 0.1
+    lane_lookahead: float = 60.0
+    saliency_probes: int = 8
+    seed: int = 0
+    removal_method: str = "shared"
+
+    def __post_init__(self) -> None:
+        if self.removal_method not in ("shared", "masked"):
+            raise ValueError(f"importance.removal_method: expected shared or masked, got {self.removal_method!r}")
+        if self.max_copies < 1:
+            raise ValueError(f"importance.max_copies: expected >= 1, got {self.max_copies}")
+        if not (0.0 < self.relevant_threshold <= 1.0):
+            raise ValueError(f"importance.relevant_threshold: expected in (0, 1], got {self.relevant_threshold}")
+        if self.horizon <= 0 or self.dt <= 0 or self.dt > self.horizon:
+            raise ValueError("importance.horizon and importance.dt: expected 0 < dt <= horizon [s]")
+        if self.min_angle_displacement < 0 or self.lane_lookahead < 0:
+            raise ValueError("importance.min_angle_displacement and importance.lane_lookahead must be >= 0 m")
+        if self.saliency_probes < 1:
+            raise ValueError(f"importance.saliency_probes: expected >= 1, got {self.saliency_probes}")
+
+
+@dataclasses.dataclass(frozen=True)
+class CosimConfig:
+    """Settings of ``attnimp cosim`` (section ``[cosim]``).
+
+    scorer: the scores column whose ranks choose the deletions (``rank_<scorer>`` of scores.parquet).
+    top_k: the k most important agents are deleted each alone and together.
+    bottom_k: also delete the k lowest ranked together (a contrast).
+    threads: torch CPU threads of the scorer process.
+    reply_timeout [s]: the simulation, done stepping, waits at most this long for a reply of the scorer
+        or a holder before the run is stopped.
+    branch_workers: holders branching at the same time (0 = the number of cores); the others wait,
+        paused, so branches do not crowd out the stepping simulation.
+    save_scenes: also write the live scenes of each branch point as a dataset shard
+        (``scene_shards/<scenario>-s<seed>-k<step>.npz``, ``shards.load_shard`` reads it).
+    """
+
+    scorer: str = "attention_last"
+    top_k: int = 3
+    bottom_k: bool = True
+    threads: int = 1
+    reply_timeout: float = 900.0
+    branch_workers: int = 0
+    save_scenes: bool = False
+
+    def __post_init__(self) -> None:
+        if self.top_k < 1:
+            raise ValueError(f"cosim.top_k: expected >= 1, got {self.top_k}")
+        if self.threads < 0 or self.branch_workers < 0 or self.reply_timeout <= 0:
+            raise ValueError("cosim.threads and cosim.branch_workers must be >= 0, cosim.reply_timeout > 0 s")
+        if not self.scorer or not self.scorer.replace("_", "").isalnum():
+            raise ValueError(f"cosim.scorer: expected a scorer name such as attention_last, got {self.scorer!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class StudyConfig:
+    """What one study runs.
+
+    suite_preset: the generated scenarios (``attnimp scenarios suite --preset``): "demo" or "default".
+    splits: which splits of the suite are simulated and studied (the held-out ones by default).
+    pasubio: also import the embedded Bologna Pasubio scenario; pasubio_begin / pasubio_end [s] the
+        stretch simulated (its demand starts at 0 s and the network fills over the first minutes).
+    seed: simulation seed of every run.
+    scenes_per_run: counterfactual scenes per run (the first N of its scenes.parquet; 0 = all).
+    checkpoints: shipped checkpoint names (``attnimp_sumo/checkpoints/<name>.pt``) or paths; one scores
+        table each.
+    train_config: with ``--train``, the ``attnimp train`` config trained first instead of the checkpoints.
+    workers: counterfactual worker processes, and how many independent single-core stages run at once
+        (0 = the number of cores).
+    bootstrap: bootstrap resamples of the report.
+    """
+
+    suite_preset: str = "demo"
+    splits: tuple[str, ...] = ("train", "val", "test")
+    pasubio: bool = True
+    pasubio_begin: float = 0.0
+    pasubio_end: float = 420.0
+    seed: int = 1
+    scenes_per_run: int = 20
+    checkpoints: tuple[str, ...] = ("lanegcn", "transformer")
+    train_config: str = "demo"
+    workers: int = 0
+    bootstrap: int = 1000
+
+    def __post_init__(self) -> None:
+        if self.pasubio_end <= self.pasubio_begin:
+            raise ValueError("study.pasubio_end: expected a time after study.pasubio_begin")
+        if self.scenes_per_run < 0 or self.workers < 0 or self.bootstrap < 10:
+            raise ValueError("study: scenes_per_run and workers must be >= 0, bootstrap >= 10")
+        if not self.checkpoints:
+            raise ValueError("study.checkpoints: expected at least one checkpoint")
+        from sumo_scenarios.suites import PRESETS as SUITE_PRESETS
+
+        if self.suite_preset not in SUITE_PRESETS:
+            raise ValueError(f"study.suite_preset: expected one of {sorted(SUITE_PRESETS)}, got {self.suite_preset!r}")
+        bad = sorted(set(self.splits) - {"train", "val", "test"})
+        if not self.splits or bad:
+            raise ValueError(f"study.splits: expected some of ['test', 'train', 'val'], got {list(self.splits)}")
+
+
+#: The baselines ``attnimp evaluate`` knows (constant velocity, constant acceleration, CV along the lane).
+EVAL_BASELINES = ("cv", "ca", "cv_lane")
+
+
+@dataclasses.dataclass(frozen=True)
+class EvaluateConfig:
+    """``[evaluate]`` settings. split: dataset split; max_scenes: first N scenes of it (0 = all);
+    batch_size: scenes per forward pass; baselines: any of cv, ca, cv_lane."""
+
+    split: str = "test"
+    max_scenes: int = 0
+    batch_size: int = 32
+    baselines: tuple[str, ...] = ("cv", "ca", "cv_lane")
+
+    def __post_init__(self) -> None:
+        if self.max_scenes < 0 or self.batch_size < 1:
+            raise ValueError("evaluate: max_scenes must be >= 0 and batch_size >= 1")
+        bad = sorted(set(self.baselines) - set(EVAL_BASELINES))
+        if bad:
+            raise ValueError(f"evaluate.baselines: unknown {bad}; expected some of {list(EVAL_BASELINES)}")
+
+
+@dataclasses.dataclass(frozen=True)
+class ReportConfig:
+    """Settings of ``attnimp report`` (section ``[report]`` of a config file).
+
+    bootstrap: resamples of scenes for every 95% interval (0 = no intervals).
+    seed: seed of the bootstrap.
+    attention: the layer aggregation used outside Table 3 ("attention_last" | "attention_max" |
+        "attention_mean").
+    relevant_attention: normalised attention at or above which an agent counts as relevant (Table 2).
+    placebo_quantile [%]: the noise floor is this percentile of the placebo branches' sim traj delta...
+    min_floor [m]: ...but never below this (used alone when every placebo is 0 or there is none).
+    cell [m]: side of the cells of the ego-frame maps; map_extent [m]: the maps cover +-this.
+    gallery: number of scenes drawn in the gallery (half large effects, half small).
+    """
+
+    bootstrap: int = 1000
+    seed: int = 0
+    attention: str = "attention_last"
+    relevant_attention: float = 0.1
+    placebo_quantile: float = 99.0
+    min_floor: float = 0.001
+    cell: float = 4.0
+    map_extent: float = 60.0
+    gallery: int = 4
+
+    def __post_init__(self) -> None:
+        if self.bootstrap < 0:
+            raise ValueError(f"report.bootstrap: expected >= 0 resamples, got {self.bootstrap}")
+        if self.attention not in ("attention_last", "attention_max", "attention_mean"):
+            raise ValueError(f"report.attention: expected attention_last|attention_max|attention_mean, got {self.attention!r}")
+        if not (0 < self.placebo_quantile <= 100):
+            raise ValueError(f"report.placebo_quantile: expected a percentile in (0, 100], got {self.placebo_quantile}")
+        if self.min_floor <= 0 or self.cell <= 0 or self.map_extent <= 0:
+            raise ValueError("report.min_floor, report.cell and report.map_extent must be > 0 m")
+        if self.gallery < 0:
+            raise ValueError(f"report.gallery: expected >= 0 scenes, got {self.gallery}")
+
+
+# ------------------------------------------------------------------------------------- config sections
+
+#: Every section name a config file of this project can hold: the dataclass sections, and the sections
+#: that resolved config.toml files write for the record (``inputs``, the run's own inputs; ``dataset`` of
+#: ``dataset build``; ``score`` of ``attnimp score``).
+SECTIONS: dict[str, type | None] = {
+    "sim": SimConfig, "horizon": HorizonConfig, "sampling": SamplingConfig, "scene": SceneConfig,
+    "record": RecordConfig, "counterfactual": CounterfactualConfig, "runner": RunnerConfig,
+    "model": ModelConfig, "train": TrainConfig, "importance": ImportanceConfig, "cosim": CosimConfig,
+    "study": StudyConfig, "evaluate": EvaluateConfig, "report": ReportConfig,
+    "inputs": None, "dataset": None, "score": None,
+}
+
+
+def check_sections(data: dict[str, Any], path: str | Path | None, uses: tuple[str, ...] | list[str],
+                   warn: Any = None) -> None:
+    """The one rule for the sections of a ``--config`` file, the same in every subcommand.
+
+    A section name the project does not know (a typo) is refused in one line naming the known ones. A
+    known section the stage does not use (``uses``) is ignored, so the resolved ``config.toml`` of any
+    stage can be passed to any other; ``warn`` (e.g. ``print`` to stderr) is told which were ignored.
+    """
+    unknown = sorted(set(data) - set(SECTIONS))
+    if unknown:
+        raise ValueError(f"{path}: unknown section(s) {unknown}; this stage reads {sorted(uses)} "
+                         f"(known sections: {sorted(SECTIONS)})")
+    ignored = sorted(set(data) - set(uses))
+    if ignored and warn is not None:
+        warn(f"{path}: section(s) {ignored} are not used by this stage and were ignored")
+    for name in uses:  # a section that is not a table is refused here, not deep inside a stage
+        if name in data and not isinstance(data[name], dict):
+            raise ValueError(f"{path}: [{name}] must be a table, got {type(data[name]).__name__}")
+
+
+def _stderr(line: str) -> None:
+    import sys
+
+    print(f"note: {line}", file=sys.stderr)
+
+
+def read_config(path: str | Path | None, uses: tuple[str, ...] | list[str]) -> dict[str, Any]:
+    """A subcommand's ``--config`` (``{}`` without one), its sections checked by :func:`check_sections`."""
+    data = read_toml(path) if path else {}
+    check_sections(data, path, uses, _stderr)
+    return data

@@ -1,0 +1,142 @@
+"""Every file the stages exchange, defined once: its columns, their Arrow types and units.
+
+Writers build their tables with these schemas and readers check against them (:func:`require`), so a
+file written by one stage is read by the next, and by the report, through one definition. Numpy and
+pyarrow only (neither torch nor libsumo).
+
+Files of a run folder (``attnimp simulate``):
+
+``vehicles.parquet`` (:data:`VEHICLES`) one row per vehicle per step:
+    t [s] float64 (libsumo's clock after the step), vehicle_id str, x, y [m] float64 (the vehicle's
+    *centre*, not SUMO's front bumper), yaw [rad] float64 (counter-clockwise from +x: radians(90 - SUMO
+    angle), wrapped to (-pi, pi]), speed [m/s] float32, accel [m/s^2] float32, length, width [m]
+    float32, vclass str, lane_id str, lane_pos [m] float32 (SUMO's lane position of the front bumper),
+    signals int32 (SUMO's bit set), valid bool (False on the steps around a teleport: never feed those
+    to a model as motion).
+``lanes.parquet`` (:data:`LANES`) one row per lane of the net (internal junction lanes included):
+    lane_id, edge_id str, index int32, shape_x, shape_y list<float64> [m] (the centreline), width [m],
+    speed_limit [m/s], length [m], is_internal bool (a junction lane), tl_controlled bool (a traffic
+    light controls a connection leaving or inside it), allows_vehicles bool (False for sidewalks, rail,
+    bicycle-only), successors, predecessors list<str>, left, right str ("" when none; the neighbouring
+    lane of the same edge).
+``scenes.parquet`` (:data:`SCENES`) the branch points: scene_id str (``scene.make_scene_id``),
+    scenario str, seed int64, t0 [s] float64, ego_id str.
+
+A dataset folder (``attnimp dataset build``): ``index.parquet`` (:data:`DATASET_INDEX`) one row per
+scene: scene_id, scenario, split, shard (file name), num_agents, num_nodes, seed, t0 [s], ego_id.
+
+``scores.parquet`` (``attnimp score``, ``attnimp cosim``; :func:`scores`) one row per scene and non-ego
+agent (``row_kind = "agent"``) plus one ``remove_all`` row per scene: ids, the agent's ego-frame
+position x, y [m] and distance [m] at t0, the normalised attention gamma_l<k> of each A2A layer and the
+self-edge's share self_share_l<k>, attention_last / max / mean, score_<name> and rank_<name> of every
+scorer (rank 1 = most important), and the model-side removal: pred_traj_delta [m], pred_error_delta
+[m], pred_angular_delta [rad], the ego's top-mode prediction before and after (pred_*_x / _y, 80
+float32 each, ego frame). Undefined values are null, never NaN.
+
+``counterfactuals.parquet`` (``attnimp counterfactual``, ``attnimp cosim``; :data:`COUNTERFACTUALS`)
+one row per scene and branch: ids, branch (control, control2, placebo, loo, remove_all, set:<name>),
+removed_ids, the ego's deltas against the control (``sim.counterfactual.deltas``: sim_traj_delta,
+sim_final_disp, sim_max_disp [m], sim_angular_delta [rad], sim_speed_mad [m/s], lane_seq_changed),
+common_steps, ego_arrived, identical_to_control, and the ego over the horizon in the ego frame (ego_x,
+ego_y [m], ego_yaw [rad], ego_speed [m/s], ego_lanes). With ``counterfactual.record_agents`` the
+:data:`COUNTERFACTUAL_AGENT_FIELDS` follow (the scene's agents over the branch; absent steps invalid).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+
+import pyarrow as pa
+
+_f32, _f64, _i32, _i64, _s, _b = pa.float32(), pa.float64(), pa.int32(), pa.int64(), pa.string(), pa.bool_()
+
+VEHICLES = pa.schema([
+    ("t", _f64), ("vehicle_id", _s), ("x", _f64), ("y", _f64), ("yaw", _f64), ("speed", _f32), ("accel", _f32),
+    ("length", _f32), ("width", _f32), ("vclass", _s), ("lane_id", _s), ("lane_pos", _f32), ("signals", _i32),
+    ("valid", _b),
+])
+LANES = pa.schema([
+    ("lane_id", _s), ("edge_id", _s), ("index", _i32), ("shape_x", pa.list_(_f64)), ("shape_y", pa.list_(_f64)),
+    ("width", _f64), ("speed_limit", _f64), ("length", _f64), ("is_internal", _b), ("tl_controlled", _b),
+    ("allows_vehicles", _b), ("successors", pa.list_(_s)), ("predecessors", pa.list_(_s)), ("left", _s),
+    ("right", _s),
+])
+SCENES = pa.schema([("scene_id", _s), ("scenario", _s), ("seed", _i64), ("t0", _f64), ("ego_id", _s)])
+DATASET_INDEX = pa.schema([
+    ("scene_id", _s), ("scenario", _s), ("split", _s), ("shard", _s), ("num_agents", _i64), ("num_nodes", _i64),
+    ("seed", _i64), ("t0", _f64), ("ego_id", _s),
+])
+COUNTERFACTUALS = pa.schema([
+    ("scene_id", _s), ("scenario", _s), ("seed", _i64), ("t0", _f64), ("ego_id", _s), ("branch", _s),
+    ("removed_ids", pa.list_(_s)),
+    ("sim_traj_delta", _f64), ("sim_final_disp", _f64), ("sim_max_disp", _f64), ("sim_angular_delta", _f64),
+    ("sim_speed_mad", _f64), ("lane_seq_changed", _b), ("common_steps", _i64), ("ego_arrived", _b),
+    ("identical_to_control", _b),
+    ("ego_x", pa.list_(_f32)), ("ego_y", pa.list_(_f32)), ("ego_yaw", pa.list_(_f32)), ("ego_speed", pa.list_(_f32)),
+    ("ego_lanes", pa.list_(_s)),
+])
+COUNTERFACTUAL_AGENT_FIELDS = pa.schema([
+    ("agent_ids", pa.list_(_s)), ("agent_x", pa.list_(pa.list_(_f32))), ("agent_y", pa.list_(pa.list_(_f32))),
+    ("agent_valid", pa.list_(pa.list_(_b))),
+])
+
+VEHICLE_COLUMNS: tuple[str, ...] = tuple(VEHICLES.names)
+LANE_COLUMNS: tuple[str, ...] = tuple(LANES.names)
+SCENE_COLUMNS: tuple[str, ...] = tuple(SCENES.names)
+INDEX_COLUMNS: tuple[str, ...] = tuple(DATASET_INDEX.names)
+COUNTERFACTUAL_COLUMNS: tuple[str, ...] = tuple(COUNTERFACTUALS.names)
+
+#: The files of a run folder (``attnimp simulate``).
+RUN_FILES = ("vehicles.parquet", "lanes.parquet", "scenes.parquet", "config.toml", "scenario.toml", "run.toml")
+
+AGGREGATIONS = ("last", "max", "mean")
+#: Model-side removal columns of scores.parquet.
+PRED_COLUMNS = ("pred_traj_delta", "pred_error_delta", "pred_angular_delta")
+PRED_TRACK_COLUMNS = ("pred_after_x", "pred_after_y", "pred_before_x", "pred_before_y")
+
+
+def counterfactuals(record_agents: bool = False) -> pa.Schema:
+    """The schema of counterfactuals.parquet (with the agents' tracks when ``record_agents``)."""
+    if not record_agents:
+        return COUNTERFACTUALS
+    return pa.schema(list(COUNTERFACTUALS) + list(COUNTERFACTUAL_AGENT_FIELDS))
+
+
+def scores(names: Sequence[str], layers: int) -> pa.Schema:
+    """The schema of scores.parquet for these scorer names and A2A layer count."""
+    lst = pa.list_(_f32)
+    fields = [("scene_id", _s), ("scenario", _s), ("row_kind", _s), ("agent_id", _s), ("a2a_kind", _s),
+              ("x", _f64), ("y", _f64), ("distance", _f64)]
+    fields += [(f"gamma_l{k + 1}", _f64) for k in range(layers)]
+    fields += [(f"self_share_l{k + 1}", _f64) for k in range(layers)]
+    fields += [(f"attention_{h}", _f64) for h in AGGREGATIONS]
+    fields += [(f"score_{n}", _f64) for n in names] + [(f"rank_{n}", _i32) for n in names]
+    fields += [(c, _f64) for c in PRED_COLUMNS] + [(c, lst) for c in PRED_TRACK_COLUMNS]
+    return pa.schema(fields)
+
+
+def score_names(columns: Iterable[str]) -> list[str]:
+    """The scorer names of a scores table (its ``rank_<name>`` columns)."""
+    return sorted(c[len("rank_"):] for c in columns if c.startswith("rank_"))
+
+
+def score_layers(columns: Iterable[str]) -> int:
+    """The A2A layer count of a scores table (its ``gamma_l<k>`` columns)."""
+    return sum(1 for c in columns if c.startswith("gamma_l"))
+
+
+#: The columns every scores.parquet has, whatever its scorers (two A2A layers: the shipped predictors).
+SCORES_REQUIRED: tuple[str, ...] = tuple(
+    c for c in scores([], 2).names if not c.startswith("self_share"))
+#: The counterfactuals columns the report needs.
+COUNTERFACTUALS_REQUIRED = ("scene_id", "scenario", "ego_id", "branch", "removed_ids", "sim_traj_delta",
+                            "sim_angular_delta", "common_steps", "ego_x", "ego_y")
+
+
+def require(columns: Iterable[str], required: Iterable[str], path: str | Path, what: str = "") -> None:
+    """Raise one ValueError line naming the file and the missing columns."""
+    have = set(columns)
+    missing = [c for c in required if c not in have]
+    if missing:
+        raise ValueError(f"{path}: missing column(s) {missing}" + (f" ({what})" if what else ""))

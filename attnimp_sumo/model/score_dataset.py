@@ -1,0 +1,73 @@
+"""The ``attnimp score`` stage: a checkpoint's scores of every scene of a dataset -> scores.parquet (torch).
+
+Scenes are scored in groups of ``batch_size`` (``model.importance.score_scenes``) and their rows
+(``scoring.table.scores_table``) streamed into a Parquet file under a temporary name, renamed when
+complete, beside its resolved config (:func:`config_path`).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+from attnimp_sumo.common import schemas
+from attnimp_sumo.scoring.table import scores_table
+
+
+def config_path(out: Path) -> Path:
+    """scores.parquet -> scores.config.toml beside it."""
+    return out.with_name(f"{out.stem}.config.toml")
+
+
+def _scene_groups(dataset: str | Path, split: str | None, size: int) -> Iterator[list[Any]]:
+    from attnimp_sumo.scenes.shards import iter_shards, read_index
+
+    index = read_index(dataset)
+    wanted = set(index["scene_id"][index["split"] == split]) if split else None
+    group: list[Any] = []
+    for shard in iter_shards(dataset, split):
+        for sc in shard:
+            if wanted is not None and sc.scene_id not in wanted:
+                continue
+            group.append(sc)
+            if len(group) == size:
+                yield group
+                group = []
+    if group:
+        yield group
+
+
+def write_scores(model: Any, dataset: str | Path, out: Path, cfg: Any, split: str | None, batch_size: int,
+                 total: int | None = None, progress: bool = True) -> dict[str, int]:
+    """Score the dataset into ``out`` (written to a temporary name, renamed when complete)."""
+    import pyarrow.parquet as pq
+    from tqdm import tqdm
+
+    from attnimp_sumo.model.importance import score_scenes, scorers
+
+    kind = model.cfg.a2a_kind
+    names = list(scorers(kind, cfg))
+    schema = schemas.scores(names, model.cfg.a2a_layers)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
+    counts = {"scenes": 0, "agent_rows": 0}
+    try:
+        with pq.ParquetWriter(tmp, schema) as writer, tqdm(total=total, unit="scene", desc="score",
+                                                           disable=not progress, file=sys.stderr) as bar:
+            for group in _scene_groups(dataset, split, batch_size):
+                results = score_scenes(model, group, cfg)
+                table = scores_table(group, results, kind, names, model.cfg.a2a_layers)
+                writer.write_table(table)
+                counts["scenes"] += len(group)
+                counts["agent_rows"] += sum(sc.num_agents - 1 for sc in group)
+                bar.update(len(group))
+            if counts["scenes"] == 0:
+                writer.write_table(schema.empty_table())
+        os.replace(tmp, out)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return counts
