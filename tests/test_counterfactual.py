@@ -17,6 +17,7 @@ from attnimp_sumo.common.config import (
     SimConfig,
 )
 from attnimp_sumo.sim import counterfactual as cf
+from attnimp_sumo.sim import sampler
 from attnimp_sumo.sim import session as simmod
 
 SIM = SimConfig()
@@ -45,7 +46,7 @@ def grid(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="session")
 def grid_scenes(grid: Path) -> list[cf.SceneSpec]:
-    return cf.sample_scenes(grid / "scenario.sumocfg", "grid", 2, 150.0, sim=SIM, horizon=HORIZON, sampling=SAMPLING)
+    return sampler.sample_live(grid / "scenario.sumocfg", "grid", 2, 150.0, sim=SIM, horizon=HORIZON, sampling=SAMPLING)
 
 
 @pytest.fixture(scope="session")

@@ -17,6 +17,7 @@ import pytest
 
 from attnimp_sumo.cli import main as cli_main
 from attnimp_sumo.common.config import CounterfactualConfig, RunnerConfig
+from attnimp_sumo.sim import sampler
 from attnimp_sumo.sim.runner import batch as runner
 from tests.test_counterfactual import CF, HORIZON, SAMPLING, SCENE, SIM, make_grid
 
@@ -228,21 +229,20 @@ def test_run_folder_scenes_and_agents_agree_with_the_recorder_and_the_scene_buil
         grid: Path, tmp_path: Path, config_file: Path) -> None:
     from attnimp_sumo.scenes import build as scenes_mod
     from attnimp_sumo.scenes import dataset as dataset_mod
-    from attnimp_sumo.sim import counterfactual as cf
 
     run_dir = tmp_path / "run"
     assert cli_main(["simulate", str(grid), "--seed", "2", "--out", str(run_dir), "--config", str(config_file),
                      "--quiet"]) == 0
     recorded = pd.read_parquet(run_dir / "scenes.parquet")
     name = str(recorded.scenario.iloc[0])
-    live = cf.sample_scenes(grid / "scenario.sumocfg", name, 2, 150.0, sim=SIM, horizon=HORIZON, sampling=SAMPLING)
+    live = sampler.sample_live(grid / "scenario.sumocfg", name, 2, 150.0, sim=SIM, horizon=HORIZON, sampling=SAMPLING)
     assert [s.scene_id for s in live] == list(recorded.scene_id)  # the same sampling rule
 
     out = tmp_path / "cf"
     assert cli_main(["counterfactual", str(run_dir), "--scenes", "4", "--out", str(out), "--config",
                      str(config_file), "--no-progress", "--workers", "1"]) == 0
     got = pd.read_parquet(out / "counterfactuals.parquet")
-    chosen = recorded[recorded.scene_id.isin([s.scene_id for s in cf.spread(live, 4)])]
+    chosen = recorded[recorded.scene_id.isin([s.scene_id for s in sampler.spread(live, 4)])]
     assert len(chosen) == 4 and sorted(got.scene_id.unique()) == sorted(chosen.scene_id)  # 4 spread over time
     assert not got[got.branch == "control"].ego_arrived.any()  # recorded egos stay for the whole horizon
     run = dataset_mod.load_run(run_dir)

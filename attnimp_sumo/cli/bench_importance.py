@@ -100,8 +100,13 @@ def _bench_one(model: Any, scene: Any, repeats: int) -> dict[str, float]:
     import torch
 
     from attnimp_sumo.model.importance import run_removals
-    from attnimp_sumo.scoring.attention import drop_agents, ego_gamma_from_edges, normalise_gamma, removal_copies
     from attnimp_sumo.model.network import collate
+    from attnimp_sumo.scoring.attention import (
+        drop_agents,
+        ego_gamma_from_edges,
+        normalise_gamma,
+        removal_copies,
+    )
 
     a, kind = scene.num_agents, model.cfg.a2a_kind
     copies = removal_copies(a)

@@ -17,13 +17,13 @@ _TWO_PI = 2 * math.pi
 
 
 def wrap_angle(a: float | np.ndarray) -> np.ndarray:
-    """Angle(s) [rad] wrapped into (-pi, pi]."""
-    return -(((-np.asarray(a, dtype=np.float64)) + math.pi) % _TWO_PI - math.pi)
+    """Angle(s) [rad] wrapped into (-pi, pi] (in the input's float dtype)."""
+    return -(((-np.asarray(a)) + math.pi) % _TWO_PI - math.pi)
 
 
 def wrap_angle_left(a: float | np.ndarray) -> np.ndarray:
     """Angle(s) [rad] wrapped into [-pi, pi)."""
-    return (np.asarray(a, dtype=np.float64) + math.pi) % _TWO_PI - math.pi
+    return (np.asarray(a) + math.pi) % _TWO_PI - math.pi
 
 
 def angle_between(a: float | np.ndarray) -> np.ndarray:

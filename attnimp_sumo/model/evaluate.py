@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from attnimp_sumo.common.config import EVAL_BASELINES
+from attnimp_sumo.common.geometry import angle_between
 from attnimp_sumo.common.scene import Scene
 from attnimp_sumo.model.network import Batch, Predictor, collate
 from attnimp_sumo.model.train import displacement_metrics
@@ -80,7 +81,7 @@ def constant_velocity_along_lane(batch: Batch, dt: float = 0.1, max_heading_diff
         if hi == lo:
             continue
         c, v = ctr[lo:hi], vec[lo:hi]
-        ang = np.abs((np.arctan2(v[:, 1], v[:, 0]) - yaw[i] + np.pi) % (2 * np.pi) - np.pi)
+        ang = angle_between(np.arctan2(v[:, 1], v[:, 0]) - yaw[i])
         dist = np.hypot(*(c - pos[i]).T)
         cand = np.flatnonzero((ang < max_heading_diff) & (dist < max_offset + np.hypot(*v.T) / 2))
         if cand.size == 0:

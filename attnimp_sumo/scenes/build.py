@@ -32,6 +32,7 @@ import pandas as pd
 
 from attnimp_sumo.common import scene as types
 from attnimp_sumo.common.config import HorizonConfig, SceneConfig
+from attnimp_sumo.common.geometry import wrap_angle
 from attnimp_sumo.common.scene import VCLASS_CODES, VCLASS_OTHER, Scene
 from attnimp_sumo.common.schemas import LANE_COLUMNS, VEHICLE_COLUMNS
 
@@ -45,11 +46,6 @@ class SceneError(ValueError):
     def __init__(self, reason: str, message: str) -> None:
         super().__init__(message)
         self.reason = reason
-
-
-def _wrap(a: np.ndarray) -> np.ndarray:
-    """Angles [rad] wrapped to (-pi, pi]."""
-    return -(((-a) + math.pi) % (2 * math.pi) - math.pi)
 
 
 # ============================================================================================ tracks
@@ -494,7 +490,7 @@ def build_scene(tracks: Tracks | pd.DataFrame, lanes: LaneGraph | pd.DataFrame, 
     valid[ai, si] = True
     xy[ai, si, 0] = (cos * dx + sin * dy)[ok]
     xy[ai, si, 1] = (-sin * dx + cos * dy)[ok]
-    yaw[ai, si] = _wrap(tracks.yaw[rows] - heading)[ok]
+    yaw[ai, si] = wrap_angle(tracks.yaw[rows] - heading)[ok]
     speed[ai, si] = tracks.speed[rows][ok]
     # The ego is exactly at the origin heading +x at t0 (no round-off from the subtraction).
     xy[0, hh] = 0.0

@@ -54,10 +54,10 @@ import numpy as np
 from attnimp_sumo.common.config import (
     CounterfactualConfig,
     HorizonConfig,
-    SamplingConfig,
     SceneConfig,
     SimConfig,
 )
+from attnimp_sumo.common.geometry import angle_between, wrap_angle_left
 from attnimp_sumo.common.scene import make_scene_id, select_agents
 from attnimp_sumo.sim import session as simmod
 
@@ -138,10 +138,6 @@ class BranchFailed(RuntimeError):
 # ------------------------------------------------------------------------------------------ deltas
 
 
-def _wrap(a: float) -> float:
-    return float(abs((a + math.pi) % (2 * math.pi) - math.pi))
-
-
 def _lane_runs(lanes: Sequence[str]) -> list[str]:
     out: list[str] = []
     for lane in lanes:
@@ -166,7 +162,7 @@ def deltas(control: Track, branch: Track, p0: np.ndarray) -> dict[str, Any]:
     ab = math.atan2(branch.y[n - 1] - p0[1], branch.x[n - 1] - p0[0])
     out.update(
         sim_traj_delta=float(d.mean()), sim_final_disp=float(d[-1]), sim_max_disp=float(d.max()),
-        sim_angular_delta=_wrap(ac - ab),
+        sim_angular_delta=float(angle_between(ac - ab)),
         sim_speed_mad=float(np.abs(control.speed[:n] - branch.speed[:n]).mean()),
         lane_seq_changed=_lane_runs(control.lanes[:n]) != _lane_runs(branch.lanes[:n]),
     )
@@ -177,7 +173,7 @@ def to_ego_frame(track: Track, p0: np.ndarray, yaw0: float) -> tuple[np.ndarray,
     """The track in the scene's ego frame (origin p0 [m], +x along yaw0 [rad]): x, y [m], yaw [rad]."""
     c, s = math.cos(yaw0), math.sin(yaw0)
     dx, dy = track.x - p0[0], track.y - p0[1]
-    yaw = (track.yaw - yaw0 + math.pi) % (2 * math.pi) - math.pi
+    yaw = wrap_angle_left(track.yaw - yaw0)
     return c * dx + s * dy, -s * dx + c * dy, yaw
 
 
@@ -563,69 +559,5 @@ def _run_scene(session: simmod.SumoSession, spec: SceneSpec, live: LiveScene, st
 # ------------------------------------------------------------------------------------ scene sampling
 
 
-def sample_scenes(sumocfg: str | Path, scenario: str, seed: int, end: float, *, sim: SimConfig,
-                  horizon: HorizonConfig, sampling: SamplingConfig, n: int | None = None) -> list[SceneSpec]:
-    """The branch points ``attnimp simulate`` would record (:class:`config.SamplingConfig`'s rule), found
-    by one forward run to ``end`` [s]; with ``n``, ``n`` of them evenly spread over time.
-
-    The rule of ``record.sample_scenes`` (which reads a recording) applied live: an eligible ego at t0 is
-    a vehicle of an allowed vClass present and not teleporting over the whole window
-    [t0 - history, t0 + future]; eligible egos sorted by id are visited in the order of a permutation
-    drawn from ``numpy.random.default_rng([seed, round(t0 * 10)])``, each taken if at least
-    ``min_ego_separation`` [m] from those already taken, up to ``egos_per_t0``.
-    """
-    dt = sim.step_length
-    hist_s, fut_s = horizon.history_steps * dt, horizon.future_steps * dt
-    grid = []
-    t = sampling.warmup
-    while t + fut_s <= end + 1e-9:
-        if t - hist_s >= -1e-9:
-            grid.append(round(t / dt) * dt)
-        t += sampling.spacing
-    depart: dict[str, float] = {}
-    arrive: dict[str, float] = {}
-    teleports: dict[str, list[float]] = {}
-    snaps: dict[float, tuple[tuple[str, ...], np.ndarray]] = {}
-    allowed = set(sampling.ego_vclasses)
-    with simmod.SumoSession(sumocfg, seed=seed, sim=sim) as s:
-        gi = 0
-        while gi < len(grid) or (grid and s.time + 0.5 * dt < grid[-1] + fut_s):
-            s.step()
-            now = s.time
-            for v in simmod.departed_ids():
-                depart[v] = now
-            for v in simmod.arrived_ids():
-                arrive[v] = now
-            for v in simmod.teleporting_ids():
-                teleports.setdefault(v, []).append(now)
-            if gi < len(grid) and abs(now - grid[gi]) < 0.5 * dt:
-                ids = tuple(sorted(v for v in s.vehicle_ids() if s.static_of(v)[2] in allowed))
-                st = s.poll(ids)
-                snaps[grid[gi]] = (ids, np.stack([st["x"], st["y"]], axis=1))
-                gi += 1
-            if s.min_expected() == 0 and gi >= len(grid):
-                break
-    out: list[SceneSpec] = []
-    for t0 in grid:
-        ids, xy = snaps.get(t0, ((), np.zeros((0, 2))))
-        ok = [i for i, v in enumerate(ids)
-              if depart.get(v, math.inf) <= t0 - hist_s + 1e-6 and arrive.get(v, math.inf) > t0 + fut_s + 1e-6
-              and not any(t0 - hist_s - 1e-6 <= x <= t0 + fut_s + 1e-6 for x in teleports.get(v, ()))]
-        rng = np.random.default_rng([seed, round(t0 * 10)])
-        picked: list[int] = []
-        for j in rng.permutation(len(ok)):
-            i = ok[j]
-            if all(np.hypot(*(xy[i] - xy[p])) >= sampling.min_ego_separation for p in picked):
-                picked.append(i)
-                if len(picked) >= sampling.egos_per_t0:
-                    break
-        out += [SceneSpec(scenario, seed, float(t0), ids[i]) for i in sorted(picked, key=lambda i: ids[i])]
-    return spread(out, n)
 
 
-def spread(scenes: Sequence[SceneSpec], n: int | None) -> list[SceneSpec]:
-    """``n`` of ``scenes`` evenly spread over their order (all of them when ``n`` is None or larger)."""
-    if n is None or len(scenes) <= n:
-        return list(scenes)
-    idx = np.unique(np.round(np.linspace(0, len(scenes) - 1, n)).astype(int))
-    return [scenes[i] for i in idx]

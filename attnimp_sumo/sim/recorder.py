@@ -59,6 +59,7 @@ import pyarrow.parquet as pq
 from attnimp_sumo.common import schemas
 from attnimp_sumo.common.config import HorizonConfig, RecordConfig, SamplingConfig, SimConfig
 from attnimp_sumo.common.geometry import sumo_angle_to_yaw
+from attnimp_sumo.common.sampling import candidate_steps, pick_egos, step_time, time_ms
 from attnimp_sumo.common.scene import make_scene_id
 from attnimp_sumo.common.schemas import SCENE_COLUMNS
 from attnimp_sumo.sim.session import SumoSession, read_sumocfg
@@ -102,10 +103,6 @@ def _writer(path: Path, compression: str) -> pq.ParquetWriter:
     whole conversion (0.9 -> 0.4 s CPU per 870k rows, and a smaller file)."""
     return pq.ParquetWriter(path, schemas.VEHICLES, compression=compression,
                             use_dictionary=["vehicle_id", "vclass", "lane_id"])
-
-
-def time_ms(t: float) -> int:
-    return int(round(t * 1000.0))
 
 
 class Teleports:
@@ -444,17 +441,12 @@ def vehicles_table(raw: dict[str, pa.Array], static: dict[str, tuple[float, floa
 
 def sample_scenes(vehicles: str | Path | pd.DataFrame, scenario: str, seed: int, *, step_length: float,
                   horizon: HorizonConfig | None = None, sampling: SamplingConfig | None = None) -> pd.DataFrame:
-    """The branch points of a recording (``scenes.parquet`` rows, columns :data:`schemas.SCENE_COLUMNS`).
+    """The branch points of a recording (``scenes.parquet`` rows, columns ``common.schemas.SCENES``).
 
-    Rule (:class:`config.SamplingConfig`): candidate times t0 = warmup, warmup + spacing, ... [s]
-    (absolute simulation time). At a t0, an ego candidate is a vehicle of an allowed vClass with a valid
-    row at *every* step of the window [t0 - history_steps * dt, t0 + future_steps * dt] (so it departed
-    before the history, does not arrive before the end of the future, and does not teleport in between).
-    Candidates, sorted by id (SUMO's own order), are visited in the order of a permutation drawn from
-    ``numpy.random.default_rng([seed, round(t0 * 10)])``; one is taken if it is at least
-    ``min_ego_separation`` [m] (centre to centre at t0) from every ego already taken at that t0, up to
-    ``egos_per_t0``. Rows are sorted by (t0, ego_id). The counterfactual harness samples live by the same
-    rule, so both find the same egos (the recorder is stricter only around teleports).
+    The rule of :mod:`attnimp_sumo.common.sampling` on the recorded table: an ego candidate at t0 is a
+    vehicle of an allowed vClass with a valid row at *every* step of the window [t0 - history_steps * dt,
+    t0 + future_steps * dt] (so it departed before the history, does not arrive before the end of the
+    future, and does not teleport in between). Rows are sorted by (t0, ego_id).
     """
     horizon = horizon or HorizonConfig()
     sampling = sampling or SamplingConfig()
@@ -483,13 +475,7 @@ def sample_scenes(vehicles: str | Path | pd.DataFrame, scenario: str, seed: int,
     starts = np.concatenate([[0], brk])
     stops = np.concatenate([brk, [order.size]]) - 1
     h, f = horizon.history_steps, horizon.future_steps
-    kmax = int(kc.max())
-    grid = []
-    t0 = sampling.warmup
-    while time_ms(t0) // dt_ms <= kmax:
-        grid.append(int(round(time_ms(t0) / dt_ms)))
-        t0 += sampling.spacing
-    g = np.array(sorted(set(grid)), dtype=np.int64)
+    g = np.array(candidate_steps(sampling, step_length, int(kc.max())), dtype=np.int64)
     lo = np.searchsorted(g, kc[starts] + h, side="left")
     hi = np.searchsorted(g, kc[stops] - f, side="right")
     cnt = np.maximum(hi - lo, 0)
@@ -507,15 +493,8 @@ def sample_scenes(vehicles: str | Path | pd.DataFrame, scenario: str, seed: int,
     bounds = np.flatnonzero(np.diff(cand_k[srt])) + 1
     for grp in np.split(srt, bounds):
         k0 = int(cand_k[grp[0]])
-        t0 = k0 * dt_ms / 1000.0
-        rng = np.random.default_rng([seed, round(t0 * 10)])
-        picked: list[int] = []
-        for j in rng.permutation(grp.size):
-            i = grp[j]
-            if all(math.hypot(xs[i] - xs[p], ys[i] - ys[p]) >= sampling.min_ego_separation for p in picked):
-                picked.append(i)
-                if len(picked) >= sampling.egos_per_t0:
-                    break
+        t0 = step_time(k0, step_length)
+        picked = [int(grp[j]) for j in pick_egos(seed, t0, np.column_stack([xs[grp], ys[grp]]), sampling)]
         for i in sorted(picked, key=lambda i: str(cand_name[i])):
             ego = str(cand_name[i])
             out.append((make_scene_id(scenario, seed, t0, ego), scenario, int(seed), t0, ego))

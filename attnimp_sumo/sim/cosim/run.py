@@ -70,6 +70,7 @@ from attnimp_sumo.common.config import (
     write_config,
 )
 from attnimp_sumo.common.files import atomic_write_bytes
+from attnimp_sumo.common.sampling import candidate_steps, time_ms
 from attnimp_sumo.common.scene import Scene
 from attnimp_sumo.scenes.build import LaneGraph, SceneError, Tracks, build_scene, read_lanes
 from attnimp_sumo.scenes.shards import shard_bytes
@@ -231,17 +232,6 @@ def live_vehicles(polls: Sequence[tuple[float, tuple[str, ...], dict[str, list]]
     return record.vehicles_table(raw, dict(static), teleports, rec.teleport_margin).to_pandas()
 
 
-def branch_grid(sampling: SamplingConfig, step_length: float, k_max: int) -> list[int]:
-    """Steps of the candidate branch points up to ``k_max`` (``record.sample_scenes``'s grid)."""
-    dt_ms = record.time_ms(step_length)
-    out = []
-    t0 = sampling.warmup
-    while record.time_ms(t0) // dt_ms <= k_max:
-        out.append(int(round(record.time_ms(t0) / dt_ms)))
-        t0 += sampling.spacing
-    return sorted(set(out))
-
-
 def _score_part(out: Path, scene_id: str) -> Path:
     return out / SCORE_PARTS / f"{hashlib.sha256(scene_id.encode()).hexdigest()[:20]}.parquet"
 
@@ -273,7 +263,7 @@ def run_source(src: rn.Source, out: str | Path, st: CosimSettings, checkpoint: s
     out = Path(out)
     sim, hz, cc, rec = st.sim, st.horizon, st.cosim, st.record
     dt = sim.step_length
-    dt_ms = record.time_ms(dt)
+    dt_ms = time_ms(dt)
     hh, ff = hz.history_steps, hz.future_steps
     margin = int(math.ceil(rec.teleport_margin / dt - 1e-9)) + 1
     lanes_file = out / "lanes" / f"{src.scenario}-s{src.seed}.parquet"
@@ -332,7 +322,7 @@ def run_source(src: rn.Source, out: str | Path, st: CosimSettings, checkpoint: s
         t = time.perf_counter()
         h.built = True
         lo, hi = (h.k0 - hh) * dt_ms, (h.k0 + ff) * dt_ms
-        polls = [p for p in buf if lo <= record.time_ms(p[0]) <= hi]
+        polls = [p for p in buf if lo <= time_ms(p[0]) <= hi]
         specs: list[cf.SceneSpec] = []
         if polls:
             df = live_vehicles(polls, static, teleports, rec)
@@ -441,7 +431,7 @@ def run_source(src: rn.Source, out: str | Path, st: CosimSettings, checkpoint: s
             v_max = simmod.network_max_speed()
             begin = s.time
             n_steps = max(0, int(round((src.end - begin) / dt)))
-            grid = set(branch_grid(st.sampling, dt, n_steps + int(round(begin / dt))))
+            grid = set(candidate_steps(st.sampling, dt, n_steps + int(round(begin / dt))))
             bar = tqdm(total=round(n_steps * dt, 1), unit="s", desc=f"cosim {src.scenario}", file=sys.stderr,
                        disable=not progress, bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} s [{elapsed}<{remaining}]")
             k_end = int(round(begin / dt)) + n_steps
@@ -453,7 +443,7 @@ def run_source(src: rn.Source, out: str | Path, st: CosimSettings, checkpoint: s
                 if ids:
                     buf.append((now, ids, s.poll_raw(ids)))
                 busy["step"] += time.perf_counter() - t
-                k = record.time_ms(now) // dt_ms
+                k = time_ms(now) // dt_ms
                 if k in grid and k + ff <= k_end:
                     stats["branch_points"] += 1
                     pf = _point_file(out, src.scenario, src.seed, k)

@@ -314,10 +314,10 @@ def run_task(task: Task, settings: Settings) -> dict[str, Any]:
 
 def sample_task(source: Source, settings: Settings, n: int | None) -> list[tuple[str, int, float, str]]:
     """Worker body: the scenes ``attnimp simulate`` would sample from ``source`` (n evenly spread)."""
-    from attnimp_sumo.sim import counterfactual as cf
+    from attnimp_sumo.sim.sampler import sample_live
 
-    specs = cf.sample_scenes(source.sumocfg, source.scenario, source.seed, source.end, sim=settings.sim,
-                             horizon=settings.horizon, sampling=settings.sampling, n=n)
+    specs = sample_live(source.sumocfg, source.scenario, source.seed, source.end, sim=settings.sim,
+                        horizon=settings.horizon, sampling=settings.sampling, n=n)
     return [(s.scenario, s.seed, s.t0, s.ego_id) for s in specs]
 
 
@@ -475,7 +475,7 @@ def _scenes_of(sources: Sequence[Source], file_specs: list[Any] | None, scenes_n
         if file_specs is not None:
             result[i] = [x for x in file_specs if (x.scenario, x.seed) == (s.scenario, s.seed)]
         elif s.scenes is not None:
-            from attnimp_sumo.sim.counterfactual import spread
+            from attnimp_sumo.sim.sampler import spread
 
             result[i] = spread(sorted(s.scenes, key=lambda x: (x.t0, x.ego_id)), scenes_n)
         elif scenes_n is None:
