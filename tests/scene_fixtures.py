@@ -9,11 +9,13 @@ frame has something to undo.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 import pandas as pd
 
 from attnimp_sumo.common.schemas import LANE_COLUMNS, VEHICLE_COLUMNS
+from attnimp_sumo.scenes.tracks import Tracks
 
 ROAD_ANGLE = math.radians(30.0)  # [rad] direction of travel on e0 in the world
 ROAD_OFFSET = np.array([1000.0, -500.0])  # [m]
@@ -124,3 +126,37 @@ def crowd_around_ego(n: int) -> pd.DataFrame:
         ahead = S_EGO + 10 * (T_ALL - T0) + 5.0 * (i + 1)
         parts.append(track(f"car{i:02d}", T_ALL, ahead, -LANE_WIDTH / 2))
     return pd.concat(parts, ignore_index=True)
+
+
+def tracks_from_polls(polls: Sequence[tuple[float, Sequence[str], dict[str, np.ndarray]]],
+                      static: dict[str, tuple[float, float, str]], step_length: float) -> Tracks:
+    """Tracks from states polled live, step by step (the co-simulation's path to :func:`build_scene`).
+
+    ``polls``: one (t [s], ids, state) per step, ``state`` as :meth:`sim.SumoSession.poll` returns it
+    (x, y [m] centre, yaw [rad], speed [m/s], lane_id, valid; a vehicle not in the simulation has
+    valid False and is left out, as a recording has no row for it). An optional boolean ``invalid``
+    entry marks steps around a teleport (the recorder's ``valid = False``). ``static``: vehicle id ->
+    (length [m], width [m], vClass), e.g. :meth:`sim.SumoSession.static_of`.
+    """
+    cols: dict[str, list[np.ndarray]] = {k: [] for k in ("t", "id", "x", "y", "yaw", "speed", "lane", "valid")}
+    for t, ids, st in polls:
+        present = np.asarray(st["valid"], dtype=bool)
+        ids_p = np.asarray(ids, dtype=object)[present]
+        cols["t"].append(np.full(ids_p.size, float(t)))
+        cols["id"].append(ids_p)
+        for k in ("x", "y", "yaw", "speed"):
+            cols[k].append(np.asarray(st[k], dtype=np.float64)[present])
+        cols["lane"].append(np.asarray(st["lane_id"], dtype=object)[present])
+        bad = np.asarray(st.get("invalid", np.zeros(present.size, bool)), dtype=bool)[present]
+        cols["valid"].append(~bad)
+    cat = {k: (np.concatenate(v) if v else np.zeros(0)) for k, v in cols.items()}
+    ids_all = cat["id"].astype(object)
+    try:
+        stat = [static[str(v)] for v in ids_all]
+    except KeyError as e:
+        raise ValueError(f"tracks_from_polls: no static values (length, width, vClass) for vehicle {e}") from None
+    return Tracks.from_arrays(
+        t=cat["t"], vehicle_id=ids_all, x=cat["x"], y=cat["y"], yaw=cat["yaw"], speed=cat["speed"],
+        length=np.array([s[0] for s in stat], dtype=np.float32), width=np.array([s[1] for s in stat], dtype=np.float32),
+        vclass=np.array([s[2] for s in stat], dtype=object), lane_id=cat["lane"].astype(object),
+        valid=cat["valid"].astype(bool), step_length=step_length)

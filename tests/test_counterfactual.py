@@ -61,9 +61,9 @@ def run(grid: Path, scenes: list[cf.SceneSpec], **kw: object) -> list[cf.SceneOu
 
 
 def track(x: list[float], y: list[float], speed: list[float] | None = None, lanes: tuple[str, ...] | None = None,
-          arrived: bool = False) -> cf.Track:
+          arrived: bool = False) -> cf.BranchTrack:
     n = len(x)
-    return cf.Track(np.array(x, float), np.array(y, float), np.zeros(n), np.array(speed or [1.0] * n, float),
+    return cf.BranchTrack(np.array(x, float), np.array(y, float), np.zeros(n), np.array(speed or [1.0] * n, float),
                     lanes or ("a",) * n, arrived)
 
 
@@ -94,7 +94,7 @@ def test_ego_frame_puts_the_start_at_origin_and_heading_along_x() -> None:
     yaw0 = 0.7
     p0 = np.array([10.0, -5.0])
     s = np.arange(1, 4, dtype=float)
-    tr = cf.Track(p0[0] + s * math.cos(yaw0), p0[1] + s * math.sin(yaw0), np.full(3, yaw0), np.ones(3), ("a",) * 3, False)
+    tr = cf.BranchTrack(p0[0] + s * math.cos(yaw0), p0[1] + s * math.sin(yaw0), np.full(3, yaw0), np.ones(3), ("a",) * 3, False)
     x, y, yaw = cf.to_ego_frame(tr, p0, yaw0)
     np.testing.assert_allclose(x, s, atol=1e-12)
     np.testing.assert_allclose(y, 0.0, atol=1e-12)

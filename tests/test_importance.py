@@ -11,7 +11,7 @@ import pytest
 from attnimp_sumo.common.geometry import angle_between
 from attnimp_sumo.common.scene import Scene
 from attnimp_sumo.model import importance as imp
-from attnimp_sumo.scenes.build import dilated_successors
+from attnimp_sumo.scenes.segments import dilated_successors
 from attnimp_sumo.scoring import attention as att
 from attnimp_sumo.scoring import baselines as bl
 

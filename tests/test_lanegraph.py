@@ -10,16 +10,16 @@ import pytest
 
 from attnimp_sumo.common import schemas
 from attnimp_sumo.common.schemas import LANE_COLUMNS
-from attnimp_sumo.scenes.lanegraph import load_lanes, read_lanes, write_lanes
+from attnimp_sumo.scenes.lanegraph import lanes_of_net, read_lanes_table, write_lanes
 
 TINY = Path(__file__).resolve().parents[1] / "sumo_scenarios" / "tiny"
 CROSS_NET = TINY / "cross" / "cross.net.xml"
-PASUBIO_NET = Path(__file__).resolve().parents[2] / "shared" / "scenarios" / "bologna-pasubio" / "pasubio_buslanes.net.xml"
+PASUBIO_NET = Path(__file__).resolve().parents[1] / "sumo_scenarios" / "data" / "bologna-pasubio" / "pasubio_buslanes.net.xml"
 
 
 @pytest.fixture(scope="module")
 def cross():
-    return read_lanes(CROSS_NET).set_index("lane_id", drop=False)
+    return lanes_of_net(CROSS_NET).set_index("lane_id", drop=False)
 
 
 def _reachable_normal_lanes(lanes, start: str) -> tuple[set[str], set[str]]:
@@ -100,7 +100,7 @@ def test_sidewalks_and_crossings_do_not_allow_vehicles(tmp_path):
                                         '<edge id="bd" from="b" to="d" numLanes="1"/></edges>')
     _sumo.run([_sumo.binary("netconvert"), "-n", "n.nod.xml", "-e", "n.edg.xml", "--sidewalks.guess", "true",
                "--crossings.guess", "true", "-o", "n.net.xml"], tmp_path, "netconvert")
-    lanes = read_lanes(tmp_path / "n.net.xml").set_index("lane_id")
+    lanes = lanes_of_net(tmp_path / "n.net.xml").set_index("lane_id")
     assert not lanes.loc["ab_0", "allows_vehicles"]  # the sidewalk is lane 0
     assert lanes.loc["ab_1", "allows_vehicles"]
     crossings = [lid for lid in lanes.index if lid.startswith(":b_c")]
@@ -110,14 +110,13 @@ def test_sidewalks_and_crossings_do_not_allow_vehicles(tmp_path):
 def test_written_lanes_parquet_has_the_contract_types_and_reads_back(tmp_path):
     df = write_lanes(CROSS_NET, tmp_path / "lanes.parquet")
     assert pq.read_schema(tmp_path / "lanes.parquet").equals(schemas.LANES, check_metadata=False)
-    back = load_lanes(tmp_path)
+    back = read_lanes_table(tmp_path / "lanes.parquet")
     assert list(back.lane_id) == list(df.lane_id)
     assert [list(s) for s in back.successors] == [list(s) for s in df.successors]
 
 
-@pytest.mark.skipif(not PASUBIO_NET.is_file(), reason="needs ../shared/scenarios/bologna-pasubio")
 def test_pasubio_every_successor_is_a_known_lane_and_junction_lanes_have_one_successor():
-    lanes = read_lanes(PASUBIO_NET)
+    lanes = lanes_of_net(PASUBIO_NET)
     known = set(lanes.lane_id)
     assert len(lanes) == 491 and len(known) == len(lanes)
     assert all(set(s) <= known for s in lanes.successors)
@@ -136,5 +135,5 @@ def test_bad_net_file_is_one_line_naming_it(tmp_path, content, expected):
     if content is not None:
         net.write_text(content)
     with pytest.raises(ValueError, match=expected) as e:
-        read_lanes(net)
+        lanes_of_net(net)
     assert str(net) in str(e.value) and "\n" not in str(e.value)

@@ -18,7 +18,7 @@ from attnimp_sumo.sim.recorder import record, sample_scenes
 from attnimp_sumo.sim.session import SumoSession
 
 TINY = Path(__file__).resolve().parents[1] / "sumo_scenarios" / "tiny"
-PASUBIO = Path(__file__).resolve().parents[2] / "shared" / "scenarios" / "bologna-pasubio"
+PASUBIO = Path(__file__).resolve().parents[1] / "sumo_scenarios" / "data" / "bologna-pasubio"
 
 
 def _record(tmp_path: Path, name: str, end: float, method: str = "fcd", seed: int = 1,
@@ -120,7 +120,6 @@ def test_poll_recorder_writes_the_same_table_as_the_fcd_recorder(tmp_path):
     assert (a.lane_id == b.lane_id).all() and (a.speed == b.speed).all()
 
 
-@pytest.mark.skipif(not PASUBIO.is_dir(), reason="needs ../shared/scenarios/bologna-pasubio")
 def test_fcd_recording_equals_polling_on_the_first_30_s_of_pasubio(tmp_path):
     for f in ("pasubio_buslanes.net.xml", "pasubio.rou.xml", "pasubio_vtypes.add.xml", "pasubio_bus_stops.add.xml",
               "pasubio_busses.rou.xml", "pasubio_tls.add.xml"):

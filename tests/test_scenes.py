@@ -16,6 +16,8 @@ from attnimp_sumo.common.config import HorizonConfig, SceneConfig
 from attnimp_sumo.common.scene import VCLASS_CODES, Scene, make_scene_id
 from attnimp_sumo.scenes import build as sc
 from attnimp_sumo.scenes import shards as sh
+from attnimp_sumo.scenes.segments import LaneSegments, dilated_successors
+from attnimp_sumo.scenes.tracks import Tracks
 from tests import scene_fixtures as fx
 
 REPO = Path(__file__).resolve().parents[1]
@@ -148,12 +150,12 @@ def test_row_order_and_live_arrays_give_the_same_scene_as_the_recorded_table():
     ref = build(df)
     shuffled = df.sample(frac=1.0, random_state=0).reset_index(drop=True)
     assert_scenes_equal(ref, build(shuffled))
-    live = sc.Tracks.from_arrays(
+    live = Tracks.from_arrays(
         t=df["t"].to_numpy(), vehicle_id=df["vehicle_id"].to_numpy(), x=df["x"].to_numpy(),
         y=df["y"].to_numpy(), yaw=df["yaw"].to_numpy(), speed=df["speed"].to_numpy(),
         length=df["length"].to_numpy(), width=df["width"].to_numpy(), vclass=df["vclass"].to_numpy(),
         lane_id=df["lane_id"].to_numpy(), valid=df["valid"].to_numpy(), step_length=fx.DT)
-    graph = sc.LaneGraph.from_frame(fx.straight_two_lane_road_with_junction(), CFG.lane_segment_length)
+    graph = LaneSegments.from_frame(fx.straight_two_lane_road_with_junction(), CFG.lane_segment_length)
     s = sc.build_scene(live, graph, "ego", fx.T0, scenario="synthetic", seed=1, horizon=H, scene_cfg=CFG,
                        step_length=fx.DT)
     assert_scenes_equal(ref, s)
@@ -170,7 +172,7 @@ def test_states_polled_step_by_step_give_the_same_scene_as_the_recorded_table():
                                "yaw": g["yaw"].fillna(0).to_numpy(), "speed": g["speed"].fillna(0).to_numpy(),
                                "lane_id": g["lane_id"].fillna("").to_numpy(), "valid": present}))
     static = {v: (5.0, 1.8, "passenger") for v in ids}
-    live = sc.tracks_from_polls(polls, static, fx.DT)
+    live = fx.tracks_from_polls(polls, static, fx.DT)
     s = sc.build_scene(live, fx.straight_two_lane_road_with_junction(), "ego", fx.T0, scenario="synthetic",
                        seed=1, horizon=H, scene_cfg=CFG, step_length=fx.DT)
     assert_scenes_equal(build(df), s)
@@ -247,7 +249,7 @@ def test_left_and_right_edges_connect_each_node_to_the_beside_node_of_the_neighb
 def test_dilated_successors_of_a_chain_with_a_fork():
     # 0 -> 1 -> 2 -> 3 and 1 -> 4 -> 5
     e = np.array([[0, 1], [1, 2], [2, 3], [1, 4], [4, 5]])
-    d = sc.dilated_successors(e, 6, (1, 2, 3))
+    d = dilated_successors(e, 6, (1, 2, 3))
     assert {tuple(x) for x in d[2].tolist()} == {(0, 2), (0, 4), (1, 3), (1, 5)}
     assert {tuple(x) for x in d[3].tolist()} == {(0, 3), (0, 5)}
 

@@ -82,7 +82,7 @@ def main(args: argparse.Namespace) -> int:
     t = time.perf_counter()
     session = simmod.SumoSession(src.sumocfg, seed=src.seed, sim=sim, extra=simmod.EXACT_STATE_OPTIONS).start()
     res["start_s"] = time.perf_counter() - t
-    first_loo: tuple[cf.SceneSpec, cf.Branch, cf.Track] | None = None
+    first_loo: tuple[cf.SceneSpec, cf.Branch, cf.BranchTrack] | None = None
     try:
         v_max = simmod.network_max_speed()
         t = time.perf_counter()

@@ -22,8 +22,11 @@ from attnimp_sumo.common import schemas
 from attnimp_sumo.common.config import HorizonConfig, SceneConfig
 from attnimp_sumo.common.scene import Scene
 from attnimp_sumo.common.schemas import RUN_FILES
-from attnimp_sumo.scenes.build import LaneGraph, SceneError, Tracks, build_scene, read_lanes, read_vehicles
+from attnimp_sumo.scenes.build import SceneError, build_scene
+from attnimp_sumo.scenes.lanegraph import read_lanes_table
+from attnimp_sumo.scenes.segments import LaneSegments
 from attnimp_sumo.scenes.shards import shard_bytes
+from attnimp_sumo.scenes.tracks import Tracks, read_vehicles
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,7 +80,7 @@ def load_run(path: str | Path) -> RunInputs:
     if missing:
         raise ValueError(f"{p / 'scenes.parquet'}: missing column(s) {missing}; expected {list(schemas.SCENE_COLUMNS)}")
     tracks = Tracks.from_frame(read_vehicles(p / "vehicles.parquet"), step_length)
-    return RunInputs(p, scenario, split, step_length, tracks, read_lanes(p / "lanes.parquet"), scenes)
+    return RunInputs(p, scenario, split, step_length, tracks, read_lanes_table(p / "lanes.parquet"), scenes)
 
 
 def check_out_dir(out: str | Path) -> Path:
@@ -160,7 +163,7 @@ def _build_into(tmp: Path, run_dirs: Sequence[str | Path], horizon: HorizonConfi
         elif abs(run.step_length - step_length) > 1e-9:
             raise ValueError(f"{run.path / 'config.toml'}: sim.step_length {run.step_length} differs from "
                              f"{step_length} of the runs before it (one dataset, one time grid)")
-        graph = LaneGraph.from_frame(run.lanes, scene_cfg.lane_segment_length)
+        graph = LaneSegments.from_frame(run.lanes, scene_cfg.lane_segment_length)
         built: list[Scene] = []
         run_skipped: dict[str, int] = {}
 

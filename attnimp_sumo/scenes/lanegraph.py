@@ -27,7 +27,6 @@ import xml.etree.ElementTree as ET
 from collections import defaultdict
 from pathlib import Path
 
-import numpy as np
 import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -71,7 +70,7 @@ def _shape(text: str, where: str) -> tuple[list[float], list[float]]:
     return xs, ys
 
 
-def read_lanes(net_file: str | Path) -> pd.DataFrame:
+def lanes_of_net(net_file: str | Path) -> pd.DataFrame:
     """The lane table of a SUMO net (columns :data:`~attnimp_sumo.common.scene.LANE_COLUMNS`, one row per lane).
 
     Rows are in the net file's order. Raises ValueError naming the file when it is missing, not XML, or
@@ -165,32 +164,21 @@ def lanes_table(df: pd.DataFrame) -> pa.Table:
 
 def write_lanes(net_file: str | Path, out: str | Path) -> pd.DataFrame:
     """Read the lane graph of ``net_file`` and write it to ``out`` (``lanes.parquet``) atomically."""
-    df = read_lanes(net_file)
+    df = lanes_of_net(net_file)
     sink = pa.BufferOutputStream()
     pq.write_table(lanes_table(df), sink, compression="zstd")
     atomic_write_bytes(out, sink.getvalue().to_pybytes())
     return df
 
 
-def load_lanes(path: str | Path) -> pd.DataFrame:
-    """The lane table from a ``lanes.parquet``, a run folder holding one, or a ``.net.xml`` directly.
-
-    The frame the scene builder's ``scenes.LaneGraph.from_frame`` takes.
-    """
+def read_lanes_table(path: str | Path) -> pd.DataFrame:
+    """Read ``lanes.parquet``, refusing a file without the contract's columns."""
     p = Path(path)
-    if p.is_dir():
-        p = p / "lanes.parquet"
-    if p.name.endswith(".net.xml") or p.suffix == ".xml":
-        return read_lanes(p)
-    if not p.is_file():
-        raise ValueError(f"{p}: lanes file not found")
     try:
-        df = pq.read_table(p).to_pandas()
-    except Exception as e:  # noqa: BLE001 - any unreadable file is one user-facing line
+        df = pd.read_parquet(p)
+    except Exception as e:  # noqa: BLE001
         raise ValueError(f"{p}: not a readable Parquet file ({e})") from None
     missing = [c for c in LANE_COLUMNS if c not in df.columns]
     if missing:
         raise ValueError(f"{p}: missing column(s) {missing}; expected {list(LANE_COLUMNS)}")
-    for c in ("shape_x", "shape_y", "successors", "predecessors"):
-        df[c] = [np.asarray(v) if c.startswith("shape") else list(v) for v in df[c]]
     return df

@@ -35,16 +35,10 @@ sim_speed_mad = mean_k |v_C - v_B| [m/s], lane_seq_changed (the sequences of dis
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import math
-import os
-import pickle
-import select
-import signal
 import tempfile
 import time
-import traceback
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -60,6 +54,16 @@ from attnimp_sumo.common.config import (
 from attnimp_sumo.common.geometry import angle_between, wrap_angle_left
 from attnimp_sumo.common.scene import make_scene_id, select_agents
 from attnimp_sumo.sim import session as simmod
+from attnimp_sumo.sim.branching import (  # noqa: F401 - die_with_parent, step_horizon: cosim's holders use them from here
+    Branch,
+    BranchFailed,
+    BranchTrack,
+    Fault,
+    die_with_parent,
+    run_forked,
+    run_loaded,
+    step_horizon,
+)
 
 BRANCH_ORDER = ("control", "control2", "placebo", "loo", "remove_all")
 
@@ -79,39 +83,8 @@ class SceneSpec:
         return make_scene_id(self.scenario, self.seed, self.t0, self.ego_id)
 
 
-@dataclasses.dataclass(frozen=True)
-class Branch:
-    """One branch of a scene: ``name`` in ``BRANCH_ORDER`` or ``set:<name>``; the vehicles it deletes."""
-
-    name: str
-    removed_ids: tuple[str, ...] = ()
 
 
-@dataclasses.dataclass(frozen=True)
-class Track:
-    """The ego over the horizon in a branch, world frame, float64, one entry per step it was present.
-
-    x, y [m] (centre), yaw [rad], speed [m/s]: (n,) with n <= F; lanes: n lane ids; arrived: the ego
-    left the simulation before the last future step. agents: optional {vehicle id: (n_a, 4) array of
-    x, y, yaw, speed} for the scene's agents (``record_agents``; steps absent hold NaN rows are dropped).
-    """
-
-    x: np.ndarray
-    y: np.ndarray
-    yaw: np.ndarray
-    speed: np.ndarray
-    lanes: tuple[str, ...]
-    arrived: bool
-    agents: dict[str, np.ndarray] | None = None
-
-    @property
-    def steps(self) -> int:
-        return int(self.x.shape[0])
-
-    def identical(self, other: Track) -> bool:
-        """Bit-identical (positions, yaw, speed, lanes, arrival)."""
-        return (self.arrived == other.arrived and self.lanes == other.lanes
-                and all(np.array_equal(getattr(self, f), getattr(other, f)) for f in ("x", "y", "yaw", "speed")))
 
 
 @dataclasses.dataclass
@@ -131,8 +104,6 @@ class SceneOutcome:
     branch_seconds: list[float] = dataclasses.field(default_factory=list)
 
 
-class BranchFailed(RuntimeError):
-    """A branch child died, hung or raised, also after its retries."""
 
 
 # ------------------------------------------------------------------------------------------ deltas
@@ -146,7 +117,7 @@ def _lane_runs(lanes: Sequence[str]) -> list[str]:
     return out
 
 
-def deltas(control: Track, branch: Track, p0: np.ndarray) -> dict[str, Any]:
+def deltas(control: BranchTrack, branch: BranchTrack, p0: np.ndarray) -> dict[str, Any]:
     """Deltas of ``branch`` against ``control`` over their common steps (module docstring).
 
     ``p0`` (2,) the ego centre at t0 [m]. With no common step the metrics are NaN.
@@ -169,7 +140,7 @@ def deltas(control: Track, branch: Track, p0: np.ndarray) -> dict[str, Any]:
     return out
 
 
-def to_ego_frame(track: Track, p0: np.ndarray, yaw0: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def to_ego_frame(track: BranchTrack, p0: np.ndarray, yaw0: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The track in the scene's ego frame (origin p0 [m], +x along yaw0 [rad]): x, y [m], yaw [rad]."""
     c, s = math.cos(yaw0), math.sin(yaw0)
     dx, dy = track.x - p0[0], track.y - p0[1]
@@ -177,7 +148,7 @@ def to_ego_frame(track: Track, p0: np.ndarray, yaw0: float) -> tuple[np.ndarray,
     return c * dx + s * dy, -s * dx + c * dy, yaw
 
 
-def agent_columns(track: Track, agent_ids: Sequence[str], p0: np.ndarray, yaw0: float) -> dict[str, Any]:
+def agent_columns(track: BranchTrack, agent_ids: Sequence[str], p0: np.ndarray, yaw0: float) -> dict[str, Any]:
     """The scene's agents over the branch's steps in the ego frame (``record_agents``): agent_ids,
     agent_x, agent_y [m], agent_valid (one list per agent; absent or deleted steps are 0 and invalid)."""
     c, s = math.cos(yaw0), math.sin(yaw0)
@@ -192,7 +163,7 @@ def agent_columns(track: Track, agent_ids: Sequence[str], p0: np.ndarray, yaw0: 
     return {"agent_ids": list(agent_ids), "agent_x": xs, "agent_y": ys, "agent_valid": vs}
 
 
-def make_rows(spec: SceneSpec, branches: Sequence[Branch], tracks: Sequence[Track],
+def make_rows(spec: SceneSpec, branches: Sequence[Branch], tracks: Sequence[BranchTrack],
               p0: np.ndarray, yaw0: float) -> list[dict[str, Any]]:
     """One row per branch (:data:`common.schemas.COUNTERFACTUALS`); ``branches[0]`` must be the control."""
     control = tracks[0]
@@ -212,209 +183,26 @@ def make_rows(spec: SceneSpec, branches: Sequence[Branch], tracks: Sequence[Trac
 # ------------------------------------------------------------------------------------- the horizon
 
 
-def step_horizon(session: simmod.SumoSession, ego_id: str, steps: int,
-                 agent_ids: Sequence[str] = ()) -> Track:
-    """Step ``steps`` times from now, recording the ego (and ``agent_ids`` when given) after each step."""
-    length = session.static_of(ego_id)[0]
-    xs, ys, yaws, sps, lanes = [], [], [], [], []
-    rec: dict[str, list[np.ndarray]] = {a: [] for a in agent_ids}
-    arrived = False
-    for _ in range(steps):
-        session.step()
-        if ego_id in simmod.arrived_ids():
-            arrived = True
-            break
-        x, y, yaw, sp, lane = simmod.ego_state(ego_id, length)
-        xs.append(x)
-        ys.append(y)
-        yaws.append(yaw)
-        sps.append(sp)
-        lanes.append(lane)
-        if agent_ids:
-            st = session.poll(agent_ids)
-            for i, a in enumerate(agent_ids):
-                v = st["valid"][i]
-                rec[a].append(np.array([st["x"][i], st["y"][i], st["yaw"][i], st["speed"][i]] if v else [np.nan] * 4))
-    agents = {a: np.array(v).reshape(-1, 4) for a, v in rec.items()} if agent_ids else None
-    return Track(np.array(xs, dtype=np.float64), np.array(ys, dtype=np.float64), np.array(yaws, dtype=np.float64),
-                 np.array(sps, dtype=np.float64), tuple(lanes), arrived, agents)
 
 
-# Test hook (never set by the CLI): {"scene_id": ..., "branch": ..., "mode": "exit" | "kill" | "hang" |
-# "raise", "times": how many attempts fail (default: all)} makes that branch's child misbehave.
-Fault = Mapping[str, Any]
 
 
-def _apply_fault(fault: Fault | None, scene_id: str, branch: str, attempt: int) -> None:
-    if not fault or fault.get("scene_id", scene_id) != scene_id or fault.get("branch", branch) != branch:
-        return
-    if attempt >= int(fault.get("times", 1 << 30)):
-        return
-    mode = fault.get("mode", "exit")
-    if mode == "exit":
-        os._exit(3)
-    if mode == "kill":
-        os.kill(os.getpid(), signal.SIGKILL)
-    if mode == "hang":
-        while True:
-            time.sleep(1.0)
-    if mode == "raise":
-        raise RuntimeError("injected fault")
 
 
-def die_with_parent() -> None:
-    """Linux: the child gets SIGKILL when its parent dies (a killed worker leaves no orphan branches)."""
-    parent = os.getppid()
-    try:
-        import ctypes
-
-        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        return
-    if os.getppid() != parent:  # the parent died before prctl
-        os._exit(4)
 
 
-def _child(session: simmod.SumoSession, w: int, spec: SceneSpec, branch: Branch, steps: int,
-           agent_ids: Sequence[str], fault: Fault | None, attempt: int) -> None:
-    """Body of a forked branch: never returns (``os._exit``)."""
-    code = 0
-    try:
-        die_with_parent()
-        session.forget_after_fork()
-        _apply_fault(fault, spec.scene_id, branch.name, attempt)
-        session.remove(branch.removed_ids)
-        payload = pickle.dumps(("ok", step_horizon(session, spec.ego_id, steps, agent_ids)), protocol=5)
-    except BaseException:  # noqa: BLE001 - everything goes back to the parent as text
-        payload = pickle.dumps(("error", traceback.format_exc(limit=4)))
-        code = 1
-    try:
-        view = memoryview(payload)
-        while view:
-            n = os.write(w, view)
-            view = view[n:]
-    finally:
-        os._exit(code)
 
 
-@dataclasses.dataclass
-class _Running:
-    index: int
-    attempt: int
-    pid: int
-    fd: int
-    deadline: float
-    started: float
-    buf: bytearray = dataclasses.field(default_factory=bytearray)
 
 
-def run_forked(session: simmod.SumoSession, spec: SceneSpec, branches: Sequence[Branch], steps: int, *,
-               cfg: CounterfactualConfig, agent_ids: Sequence[str] = (), concurrency: int = 1,
-               fault: Fault | None = None, on_branch: Callable[[], None] | None = None,
-               cpu: list[float] | None = None) -> tuple[list[Track], list[float]]:
-    """Run ``branches`` as forked children of the live simulation, at most ``concurrency`` at a time.
-
-    A child that dies, raises or outlives ``cfg.branch_timeout`` is killed, reaped and retried
-    ``cfg.branch_retries`` times; then :class:`BranchFailed` names the branch and the error.
-    Returns the tracks in the order of ``branches`` and each branch's wall time [s]; ``cpu``, when
-    given, receives each branch child's CPU time [s] (user + system, page copies included).
-    """
-    pending = [(i, 0) for i in range(len(branches))]
-    pending.reverse()
-    running: dict[int, _Running] = {}
-    tracks: list[Track | None] = [None] * len(branches)
-    secs = [0.0] * len(branches)
-    try:
-        while pending or running:
-            while pending and len(running) < max(1, concurrency):
-                i, attempt = pending.pop()
-                r, w = os.pipe()
-                pid = os.fork()
-                if pid == 0:  # child
-                    os.close(r)
-                    _child(session, w, spec, branches[i], steps, agent_ids, fault, attempt)
-                os.close(w)
-                now = time.perf_counter()
-                running[r] = _Running(i, attempt, pid, r, now + cfg.branch_timeout, now)
-            timeout = max(0.0, min(x.deadline for x in running.values()) - time.perf_counter())
-            ready, _, _ = select.select(list(running), [], [], timeout)
-            for fd in ready:
-                job = running[fd]
-                chunk = os.read(fd, 1 << 20)
-                if chunk:
-                    job.buf += chunk
-                    continue
-                del running[fd]
-                os.close(fd)
-                _, status, usage = os.wait4(job.pid, 0)
-                err = _decode(job, status, tracks)
-                secs[job.index] = time.perf_counter() - job.started
-                if cpu is not None and not err:
-                    cpu.append(usage.ru_utime + usage.ru_stime)
-                if err:
-                    _retry_or_fail(job, err, branches, cfg, pending)
-                elif on_branch:
-                    on_branch()
-            now = time.perf_counter()
-            for fd, job in list(running.items()):
-                if fd not in ready and now >= job.deadline:
-                    del running[fd]
-                    _kill(job)
-                    _retry_or_fail(job, f"timed out after {cfg.branch_timeout:g} s", branches, cfg, pending)
-    finally:
-        for job in running.values():
-            _kill(job)
-    return [t for t in tracks if t is not None], secs
 
 
-def _kill(job: _Running) -> None:
-    with contextlib.suppress(ProcessLookupError):
-        os.kill(job.pid, signal.SIGKILL)
-    os.waitpid(job.pid, 0)
-    os.close(job.fd)
 
 
-def _decode(job: _Running, status: int, tracks: list[Track | None]) -> str:
-    """Store the child's track; return an error text ("" when fine)."""
-    if job.buf:
-        try:
-            kind, payload = pickle.loads(bytes(job.buf))
-        except Exception as e:  # noqa: BLE001 - truncated or garbled result
-            return f"unreadable result ({type(e).__name__})"
-        if kind == "ok":
-            tracks[job.index] = payload
-            return ""
-        return "raised: " + str(payload).strip().splitlines()[-1]
-    if os.WIFSIGNALED(status):
-        return f"child killed by signal {os.WTERMSIG(status)} ({signal.Signals(os.WTERMSIG(status)).name})"
-    return f"child exited with code {os.waitstatus_to_exitcode(status)} and no result"
 
 
-def _retry_or_fail(job: _Running, err: str, branches: Sequence[Branch], cfg: CounterfactualConfig,
-                   pending: list[tuple[int, int]]) -> None:
-    if job.attempt < cfg.branch_retries:
-        pending.append((job.index, job.attempt + 1))
-        return
-    raise BranchFailed(f"branch {branches[job.index].name} {list(branches[job.index].removed_ids)}: {err} "
-                       f"(after {job.attempt + 1} attempt(s))")
 
 
-def run_loaded(session: simmod.SumoSession, spec: SceneSpec, branches: Sequence[Branch], steps: int, *,
-               state_file: Path, agent_ids: Sequence[str] = (), fault: Fault | None = None,
-               on_branch: Callable[[], None] | None = None) -> tuple[list[Track], list[float]]:
-    """Run ``branches`` one after another in this process, each restarted from ``state_file`` (saved at
-    the scene's t0 with :data:`sim.EXACT_STATE_OPTIONS`) by ``simulation.load`` (``load`` mode)."""
-    tracks, secs = [], []
-    for b in branches:
-        t = time.perf_counter()
-        simmod.reload_from_state(session, state_file, spec.t0)
-        _apply_fault(fault if fault and fault.get("mode") == "raise" else None, spec.scene_id, b.name, 0)
-        session.remove(b.removed_ids)
-        tracks.append(step_horizon(session, spec.ego_id, steps, agent_ids))
-        secs.append(time.perf_counter() - t)
-        if on_branch:
-            on_branch()
-    return tracks, secs
 
 
 # ------------------------------------------------------------------------------------- one scenario

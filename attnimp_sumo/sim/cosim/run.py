@@ -72,8 +72,11 @@ from attnimp_sumo.common.config import (
 from attnimp_sumo.common.files import atomic_write_bytes
 from attnimp_sumo.common.sampling import candidate_steps, time_ms
 from attnimp_sumo.common.scene import Scene
-from attnimp_sumo.scenes.build import LaneGraph, SceneError, Tracks, build_scene, read_lanes
+from attnimp_sumo.scenes.build import SceneError, build_scene
+from attnimp_sumo.scenes.lanegraph import read_lanes_table
+from attnimp_sumo.scenes.segments import LaneSegments
 from attnimp_sumo.scenes.shards import shard_bytes
+from attnimp_sumo.scenes.tracks import Tracks
 from attnimp_sumo.sim import counterfactual as cf
 from attnimp_sumo.sim import recorder as record
 from attnimp_sumo.sim import session as simmod
@@ -270,7 +273,7 @@ def run_source(src: rn.Source, out: str | Path, st: CosimSettings, checkpoint: s
     from attnimp_sumo.scenes.lanegraph import write_lanes
 
     write_lanes(simmod.net_file_of(src.sumocfg), lanes_file)
-    graph = LaneGraph.from_frame(read_lanes(lanes_file), st.scene.lane_segment_length)
+    graph = LaneSegments.from_frame(read_lanes_table(lanes_file), st.scene.lane_segment_length)
 
     t_wall = time.perf_counter()
     busy = {"step": 0.0, "build": 0.0, "io": 0.0, "wait": 0.0}
