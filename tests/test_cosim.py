@@ -40,7 +40,7 @@ def _settings(**cosim) -> CosimSettings:
 def _checkpoint(path: Path) -> Path:
     """A small randomly initialised predictor, written by train's checkpoint writer in a subprocess
     (torch stays out of this process, which forks SUMO)."""
-    code = ("from attnimp_sumo.model.network import ModelConfig, build_model; from attnimp_sumo.model.train import save_checkpoint; "
+    code = ("from attnimp_sumo.common.config import ModelConfig; from attnimp_sumo.model.network import build_model; from attnimp_sumo.model.checkpoints import save_checkpoint; "
             f"save_checkpoint({str(path)!r}, build_model(ModelConfig(hidden=16, actor_channels=(8, 16), num_modes=2), seed=0))")
     subprocess.run([sys.executable, "-c", code], check=True)
     return path

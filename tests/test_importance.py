@@ -278,7 +278,8 @@ def test_drop_agents_keeps_the_ego_and_the_map() -> None:
 
 torch = pytest.importorskip("torch")
 from attnimp_sumo.common.config import ModelConfig  # noqa: E402
-from attnimp_sumo.model.network import build_model, collate  # noqa: E402
+from attnimp_sumo.model.batch import collate  # noqa: E402
+from attnimp_sumo.model.network import build_model  # noqa: E402
 
 SMALL = dict(hidden=16, actor_channels=(8, 16), num_modes=3, mapnet_blocks=1, m2m_blocks=1, heads=2,
              dilation_scales=(1, 2, 4))
@@ -427,7 +428,7 @@ def test_score_cli_writes_the_contract_table_without_nan(tmp_path, kind: str) ->
     import pandas as pd
 
     from attnimp_sumo.cli import main
-    from attnimp_sumo.model.train import save_checkpoint
+    from attnimp_sumo.model.checkpoints import save_checkpoint
 
     scenes = [junction_scene(), make_scene([EGO], scene_id="synthetic/s0/t1/ego"),
               make_scene([EGO, ("only_other", 12.0, 0.0, 0.0, 9.0, "e_in_0")], scene_id="synthetic/s0/t2/ego"),

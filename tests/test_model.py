@@ -12,7 +12,9 @@ import torch
 from attnimp_sumo.cli.bench_model import synthetic_scene
 from attnimp_sumo.common.config import ModelConfig
 from attnimp_sumo.common.scene import Scene
-from attnimp_sumo.model.network import Att, Edges, TransformerA2A, build_model, collate
+from attnimp_sumo.model.batch import collate
+from attnimp_sumo.model.layers import Att, Edges, TransformerA2A
+from attnimp_sumo.model.network import build_model
 
 # one thread: the tiny tensors here gain nothing from two, and the CPU is shared
 torch.set_num_threads(1)

@@ -14,21 +14,16 @@ import torch
 from attnimp_sumo.cli import main
 from attnimp_sumo.cli.bench_model import synthetic_scene
 from attnimp_sumo.common.config import ModelConfig, TrainConfig
+from attnimp_sumo.model.batch import collate
+from attnimp_sumo.model.checkpoints import FORMAT_VERSION, load_checkpoint, read_checkpoint, save_checkpoint
 from attnimp_sumo.model.evaluate import (
     constant_acceleration,
     constant_velocity,
     constant_velocity_along_lane,
     evaluate_scenes,
 )
-from attnimp_sumo.model.network import build_model, collate
-from attnimp_sumo.model.train import (
-    FORMAT_VERSION,
-    fit,
-    load_checkpoint,
-    prediction_loss,
-    read_checkpoint,
-    save_checkpoint,
-)
+from attnimp_sumo.model.network import build_model
+from attnimp_sumo.model.train import fit, prediction_loss
 from attnimp_sumo.scenes.shards import shard_bytes
 
 torch.set_num_threads(1)

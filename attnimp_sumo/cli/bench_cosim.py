@@ -74,7 +74,7 @@ def _bench(args: argparse.Namespace, work: Path) -> dict[str, Any]:
     ckpt = args.checkpoint
     if not ckpt:
         ckpt = str(work / "random.pt")
-        code = ("from attnimp_sumo.model.network import ModelConfig, build_model; from attnimp_sumo.model.train import "
+        code = ("from attnimp_sumo.common.config import ModelConfig; from attnimp_sumo.model.network import build_model; from attnimp_sumo.model.checkpoints import "
                 f"save_checkpoint; save_checkpoint({ckpt!r}, build_model(ModelConfig(), seed=0))")
         subprocess.run([sys.executable, "-c", code], check=True)
     from attnimp_sumo.common.config import read_toml

@@ -79,7 +79,7 @@ def main(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)
     scene = _pick_scene(args)
     if args.checkpoint:
-        from attnimp_sumo.model.train import load_checkpoint
+        from attnimp_sumo.model.checkpoints import load_checkpoint
 
         models = [load_checkpoint(args.checkpoint)]
     else:
@@ -99,8 +99,8 @@ def _bench_one(model: Any, scene: Any, repeats: int) -> dict[str, float]:
     import numpy as np
     import torch
 
+    from attnimp_sumo.model.batch import collate
     from attnimp_sumo.model.importance import run_removals
-    from attnimp_sumo.model.network import collate
     from attnimp_sumo.scoring.attention import (
         drop_agents,
         ego_gamma_from_edges,

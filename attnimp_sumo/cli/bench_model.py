@@ -122,7 +122,8 @@ def run(args: argparse.Namespace) -> int:
 
     from attnimp_sumo.common import config as cfgmod
     from attnimp_sumo.common.config import ModelConfig, TrainConfig
-    from attnimp_sumo.model.network import build_model, collate, num_parameters
+    from attnimp_sumo.model.batch import collate
+    from attnimp_sumo.model.network import build_model, num_parameters
     from attnimp_sumo.model.train import prediction_loss
 
     if args.scenes < 1 or args.batch_size < 1 or args.repeats < 1:

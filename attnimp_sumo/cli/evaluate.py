@@ -35,8 +35,8 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from attnimp_sumo.common import config as cfgmod
+    from attnimp_sumo.model.checkpoints import read_checkpoint
     from attnimp_sumo.model.evaluate import evaluate_scenes, format_table
-    from attnimp_sumo.model.train import read_checkpoint
     from attnimp_sumo.scenes.shards import load_dataset
 
     data = cfgmod.read_config(args.config, ("evaluate",))

@@ -52,8 +52,8 @@ def main(args: argparse.Namespace) -> int:
     import torch
 
     from attnimp_sumo.common.config import ImportanceConfig
+    from attnimp_sumo.model.checkpoints import load_checkpoint
     from attnimp_sumo.model.score_dataset import config_path, write_scores
-    from attnimp_sumo.model.train import load_checkpoint
     from attnimp_sumo.scenes.shards import read_index
 
     data = read_config(args.config, ("importance", "score"))

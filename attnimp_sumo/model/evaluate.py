@@ -26,7 +26,8 @@ import torch
 from attnimp_sumo.common.config import EVAL_BASELINES
 from attnimp_sumo.common.geometry import angle_between
 from attnimp_sumo.common.scene import Scene
-from attnimp_sumo.model.network import Batch, Predictor, collate
+from attnimp_sumo.model.batch import Batch, collate
+from attnimp_sumo.model.network import Predictor
 from attnimp_sumo.model.train import displacement_metrics
 
 HORIZONS_S = (3.0, 8.0)

@@ -47,7 +47,8 @@ import torch
 from attnimp_sumo.common.config import ImportanceConfig
 from attnimp_sumo.common.scene import Scene
 from attnimp_sumo.common.schemas import AGGREGATIONS
-from attnimp_sumo.model.network import Batch, ModelOutput, Predictor, collate
+from attnimp_sumo.model.batch import Batch, collate
+from attnimp_sumo.model.network import ModelOutput, Predictor
 from attnimp_sumo.model.shared_removal import shared_removals
 from attnimp_sumo.scoring.attention import (
     ALL_REMOVED,

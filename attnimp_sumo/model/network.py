@@ -24,216 +24,23 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Sequence
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from attnimp_sumo.common.config import ModelConfig
-from attnimp_sumo.common.scene import NUM_VCLASS_CODES, Scene
+from attnimp_sumo.common.scene import NUM_VCLASS_CODES
+from attnimp_sumo.model.batch import NODE_META_DIM, Batch
+from attnimp_sumo.model.layers import Att, Edges, LaneConv, LinearGN, LinearRes, Res1d, TransformerA2A
 
-NODE_META_DIM = 4  # width / 4 [m], speed limit / 15 [m/s], junction flag, traffic-light flag
-EDGE_DIM = 4  # relative position (x, y) [m] + a heading or direction (cos, sin)
-
-
-
-
-# ------------------------------------------------------------------------------------------------ batch
+# ----------------------------------------------------------------------------------------------- blocks
 
 
-@dataclasses.dataclass
-class Batch:
-    """Scenes concatenated along agents and lane nodes (torch tensors, CPU).
-
-    S scenes, A agents in all, N nodes in all, H history steps, F future steps. Indices are global.
-
-    agent_offset (S+1,) long: scene s's agents are ``agent_offset[s]:agent_offset[s+1]``; its ego is
-        ``agent_offset[s]``. agent_scene (A,) long. node_offset (S+1,), node_scene (N,) likewise.
-    actor_input (A, 3, H) float: per step (dx, dy) [m] displacement from the previous step in the agent's
-        own frame at t0, and a valid flag (both steps valid); zeros where invalid. Set
-        ``requires_grad_()`` on it for input saliency.
-    agent_pos (A, 2) [m] centre at t0 in the scene frame; agent_yaw (A,) [rad] heading at t0 in the scene
-        frame (the last valid history step if t0 itself is invalid).
-    agent_size (A, 2) [m] (length, width); agent_type (A,) long (types.VCLASS_CODES).
-    hist_xy (A, H, 2), hist_speed (A, H), hist_yaw (A, H), hist_valid (A, H): the raw history (scene
-        frame), for baselines. fut_xy (A, F, 2) [m] scene frame; fut_valid (A, F) bool.
-    node_ctr, node_vec (N, 2) [m] scene frame; node_meta (N, 4) (width / 4, speed limit / 15, junction,
-        traffic light).
-    suc (dict scale -> (2, E) long): row 0 = u, row 1 = v, v is ``scale`` successor hops from u.
-    left, right (2, E) long: v is the nearest node of u's left / right neighbour lane.
-    scene_ids (S,) list of str; agent_ids (A,) numpy str array.
-    """
-
-    agent_offset: torch.Tensor
-    agent_scene: torch.Tensor
-    node_offset: torch.Tensor
-    node_scene: torch.Tensor
-    actor_input: torch.Tensor
-    agent_pos: torch.Tensor
-    agent_yaw: torch.Tensor
-    agent_size: torch.Tensor
-    agent_type: torch.Tensor
-    hist_xy: torch.Tensor
-    hist_speed: torch.Tensor
-    hist_yaw: torch.Tensor
-    hist_valid: torch.Tensor
-    fut_xy: torch.Tensor
-    fut_valid: torch.Tensor
-    node_ctr: torch.Tensor
-    node_vec: torch.Tensor
-    node_meta: torch.Tensor
-    suc: dict[int, torch.Tensor]
-    left: torch.Tensor
-    right: torch.Tensor
-    scene_ids: list[str]
-    agent_ids: np.ndarray
-
-    @property
-    def num_scenes(self) -> int:
-        return int(self.agent_offset.shape[0] - 1)
-
-    @property
-    def num_agents(self) -> int:
-        return int(self.agent_pos.shape[0])
-
-    @property
-    def num_nodes(self) -> int:
-        return int(self.node_ctr.shape[0])
-
-    @property
-    def ego_index(self) -> torch.Tensor:
-        """(S,) long: the global index of each scene's ego."""
-        return self.agent_offset[:-1]
 
 
-def _agent_pose(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
-    """Centre (A, 2) [m] and heading (A,) [rad] of each agent at its last valid history step (t0 if valid)."""
-    valid = scene.hist_valid
-    h = valid.shape[1]
-    # index of the last valid step; agents with none get t0 (their values are zeros anyway)
-    last = np.where(valid.any(1), h - 1 - np.argmax(valid[:, ::-1], axis=1), h - 1)
-    rows = np.arange(valid.shape[0])
-    return scene.hist_xy[rows, last].astype(np.float32), scene.hist_yaw[rows, last].astype(np.float32)
 
 
-def _actor_input(scene: Scene, pos: np.ndarray, yaw: np.ndarray) -> np.ndarray:
-    """(A, 3, H): displacement per step in the agent's frame at t0, and its valid flag."""
-    c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
-    rel = scene.hist_xy - pos[:, None, :]
-    local = np.stack([c * rel[..., 0] + s * rel[..., 1], -s * rel[..., 0] + c * rel[..., 1]], -1)  # (A, H, 2)
-    disp = np.zeros_like(local)
-    disp[:, 1:] = local[:, 1:] - local[:, :-1]
-    ok = np.zeros(scene.hist_valid.shape, dtype=bool)
-    ok[:, 1:] = scene.hist_valid[:, 1:] & scene.hist_valid[:, :-1]
-    disp[~ok] = 0.0
-    return np.concatenate([disp.transpose(0, 2, 1), ok[:, None, :].astype(np.float32)], 1).astype(np.float32)
-
-
-def collate(scenes: Sequence[Scene]) -> Batch:
-    """Concatenate scenes into one :class:`Batch` (agents and nodes stacked, edge indices shifted)."""
-    if not scenes:
-        raise ValueError("collate: expected at least one scene")
-    h, f = scenes[0].history_len, scenes[0].future_len
-    for sc in scenes:
-        if sc.history_len != h or sc.future_len != f:
-            raise ValueError(
-                f"scene {sc.scene_id}: history/future of {sc.history_len}/{sc.future_len} steps, "
-                f"expected {h}/{f} like the rest of the batch"
-            )
-    a_counts = np.array([sc.num_agents for sc in scenes])
-    n_counts = np.array([sc.num_nodes for sc in scenes])
-    a_off = np.concatenate([[0], np.cumsum(a_counts)])
-    n_off = np.concatenate([[0], np.cumsum(n_counts)])
-    poses = [_agent_pose(sc) for sc in scenes]
-    scales = sorted({k for sc in scenes for k in sc.suc_edges})
-
-    def cat(name: str, dtype: type) -> np.ndarray:
-        return np.concatenate([np.asarray(getattr(sc, name)) for sc in scenes]).astype(dtype)
-
-    def edges(get) -> torch.Tensor:
-        parts = [np.asarray(get(sc), dtype=np.int64).reshape(-1, 2) + n_off[i] for i, sc in enumerate(scenes)]
-        return torch.from_numpy(np.concatenate(parts).T.copy())
-
-    meta = np.stack(
-        [cat("node_width", np.float32) / 4.0, cat("node_speed_limit", np.float32) / 15.0,
-         cat("node_is_junction", np.float32), cat("node_tl_controlled", np.float32)], 1,
-    )
-    empty = np.zeros((0, 2), dtype=np.int64)
-    t = torch.from_numpy
-    return Batch(
-        agent_offset=t(a_off.astype(np.int64)),
-        agent_scene=t(np.repeat(np.arange(len(scenes)), a_counts).astype(np.int64)),
-        node_offset=t(n_off.astype(np.int64)),
-        node_scene=t(np.repeat(np.arange(len(scenes)), n_counts).astype(np.int64)),
-        actor_input=t(np.concatenate([_actor_input(sc, *p) for sc, p in zip(scenes, poses, strict=True)])),
-        agent_pos=t(np.concatenate([p[0] for p in poses])),
-        agent_yaw=t(np.concatenate([p[1] for p in poses])),
-        agent_size=t(cat("agent_size", np.float32)),
-        agent_type=t(cat("agent_type", np.int64)),
-        hist_xy=t(cat("hist_xy", np.float32)),
-        hist_speed=t(cat("hist_speed", np.float32)),
-        hist_yaw=t(cat("hist_yaw", np.float32)),
-        hist_valid=t(cat("hist_valid", bool)),
-        fut_xy=t(cat("fut_xy", np.float32)),
-        fut_valid=t(cat("fut_valid", bool)),
-        node_ctr=t(cat("node_ctr", np.float32)),
-        node_vec=t(cat("node_vec", np.float32)),
-        node_meta=t(meta.astype(np.float32)),
-        suc={k: edges(lambda sc, k=k: sc.suc_edges.get(k, empty)) for k in scales},
-        left=edges(lambda sc: sc.left_edges),
-        right=edges(lambda sc: sc.right_edges),
-        scene_ids=[sc.scene_id for sc in scenes],
-        agent_ids=np.concatenate([np.asarray(sc.agent_ids, dtype=str) for sc in scenes]),
-    )
-
-
-# ----------------------------------------------------------------------------------------------- layers
-
-
-class LinearGN(nn.Module):
-    """Linear -> per-row normalisation (LaneGCN's GroupNorm with one group; on (rows, C) that is exactly
-    LayerNorm, which is 2-3x faster here) -> optional ReLU."""
-
-    def __init__(self, n_in: int, n_out: int, act: bool = True) -> None:
-        super().__init__()
-        self.linear = nn.Linear(n_in, n_out, bias=False)
-        self.norm = nn.LayerNorm(n_out)
-        self.act = act
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = self.norm(self.linear(x))
-        return F.relu(x) if self.act else x
-
-
-class LinearRes(nn.Module):
-    """Two LinearGN with a residual connection (LaneGCN's ``LinearRes``)."""
-
-    def __init__(self, n: int) -> None:
-        super().__init__()
-        self.a = LinearGN(n, n)
-        self.b = LinearGN(n, n, act=False)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return F.relu(self.b(self.a(x)) + x)
-
-
-class Res1d(nn.Module):
-    """1-D residual block over time with per-agent GroupNorm: (A, C_in, T) -> (A, C_out, T / stride)."""
-
-    def __init__(self, n_in: int, n_out: int, stride: int = 1) -> None:
-        super().__init__()
-        self.conv1 = nn.Conv1d(n_in, n_out, 3, stride=stride, padding=1, bias=False)
-        self.conv2 = nn.Conv1d(n_out, n_out, 3, padding=1, bias=False)
-        self.bn1, self.bn2 = nn.GroupNorm(1, n_out), nn.GroupNorm(1, n_out)
-        self.down = None
-        if stride != 1 or n_in != n_out:
-            self.down = nn.Sequential(nn.Conv1d(n_in, n_out, 1, stride=stride, bias=False), nn.GroupNorm(1, n_out))
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        out = self.bn2(self.conv2(F.relu(self.bn1(self.conv1(x)))))
-        return F.relu(out + (x if self.down is None else self.down(x)))
 
 
 class ActorNet(nn.Module):
@@ -267,36 +74,6 @@ class ActorNet(nn.Module):
         return x + self.meta(torch.cat([size / 5.0, onehot], 1))
 
 
-class LaneConv(nn.Module):
-    """LaneGCN's lane-graph convolution blocks: per block, node i sums W_key x_j over its key-neighbours
-    (pre / suc at every dilation scale, left, right), then norm, ReLU, LinearGN, residual, ReLU."""
-
-    def __init__(self, n: int, scales: Sequence[int], blocks: int) -> None:
-        super().__init__()
-        self.scales = tuple(scales)
-        keys = ["ctr", "left", "right"] + [f"pre{s}" for s in scales] + [f"suc{s}" for s in scales]
-        self.fuse = nn.ModuleList(
-            [nn.ModuleDict({k: nn.Linear(n, n, bias=False) for k in keys}) for _ in range(blocks)]
-        )
-        self.norm = nn.ModuleList([nn.LayerNorm(n) for _ in range(blocks)])
-        self.ctr2 = nn.ModuleList([LinearGN(n, n, act=False) for _ in range(blocks)])
-
-    def forward(self, feat: torch.Tensor, batch: Batch) -> torch.Tensor:
-        res = feat
-        for fuse, norm, ctr2 in zip(self.fuse, self.norm, self.ctr2, strict=True):
-            temp = fuse["ctr"](feat)
-            pairs = [("left", batch.left), ("right", batch.right)]
-            for s in self.scales:
-                e = batch.suc.get(s)
-                if e is not None:
-                    pairs += [(f"suc{s}", e), (f"pre{s}", e.flip(0))]
-            for key, e in pairs:
-                if e.shape[1]:
-                    temp = temp.index_add(0, e[0], fuse[key](feat[e[1]]))  # u gathers from v
-            feat = ctr2(F.relu(norm(temp)))
-            feat = F.relu(feat + res)
-            res = feat
-        return feat
 
 
 class MapNet(nn.Module):
@@ -315,89 +92,12 @@ class MapNet(nn.Module):
         return self.conv(feat, batch)
 
 
-@dataclasses.dataclass
-class Edges:
-    """Directed edges src -> dst (global indices, (E,) long each) with features (E, EDGE_DIM)."""
-
-    dst: torch.Tensor
-    src: torch.Tensor
-    feat: torch.Tensor
 
 
-class Att(nn.Module):
-    """LaneGCN's ``Att``: y_i = relu(x_i W0 + sum_j m_ij) -> GN, ReLU, LinearGN, residual, ReLU with
-    the edge message m_ij = phi(concat(q(x_i), d(edge_ij), c_j) W1) W2 (phi = per-row norm + ReLU).
-
-    As an A2A layer (``lanegcn`` kind) the attention vector is g(i, j) = m_ij and
-    ``sum_j g(i, j)`` is the aggregated message (the ``aggregate`` of its :class:`AttentionRecord`).
-    """
-
-    def __init__(self, n_dst: int, n_src: int) -> None:
-        super().__init__()
-        self.dist = nn.Sequential(nn.Linear(EDGE_DIM, n_src), nn.ReLU(), LinearGN(n_src, n_src))
-        self.query = LinearGN(n_dst, n_src)
-        self.ctx = nn.Sequential(LinearGN(3 * n_src, n_dst), nn.Linear(n_dst, n_dst, bias=False))
-        self.agt = nn.Linear(n_dst, n_dst, bias=False)
-        self.norm = nn.LayerNorm(n_dst)
-        self.linear = LinearGN(n_dst, n_dst, act=False)
-
-    def message(self, x_dst: torch.Tensor, x_src: torch.Tensor, edges: Edges) -> torch.Tensor:
-        """(E, n_dst): m_ij for every edge."""
-        q = self.query(x_dst)[edges.dst]  # (E, n_src)
-        return self.ctx(torch.cat([self.dist(edges.feat), q, x_src[edges.src]], 1))
-
-    def forward(self, x_dst: torch.Tensor, x_src: torch.Tensor, edges: Edges) -> tuple[torch.Tensor, ...]:
-        """Returns (y (N_dst, n), messages (E, n), aggregate (N_dst, n))."""
-        msg = self.message(x_dst, x_src, edges)
-        agg = torch.zeros_like(x_dst).index_add(0, edges.dst, msg)
-        y = F.relu(self.norm(self.agt(x_dst) + agg))
-        y = F.relu(self.linear(y) + x_dst)
-        return y, msg, agg
 
 
-def scatter_softmax(logits: torch.Tensor, index: torch.Tensor, n: int) -> torch.Tensor:
-    """Softmax of ``logits`` (E, H) over the edges that share ``index`` (E,) (a group per destination)."""
-    idx = index[:, None].expand_as(logits)
-    peak = torch.full((n, logits.shape[1]), -math.inf, dtype=logits.dtype).scatter_reduce(
-        0, idx, logits.detach(), reduce="amax", include_self=True
-    )
-    e = torch.exp(logits - peak[index])
-    total = torch.zeros((n, logits.shape[1]), dtype=logits.dtype).index_add(0, index, e)
-    return e / total[index]
 
 
-class TransformerA2A(nn.Module):
-    """Multi-head softmax attention over neighbours with relative position in keys and values (pre-norm).
-
-    r_ij = MLP(edge_ij); q_i = LN(x_i) Wq; k_ij = LN(x_j) Wk + r_ij Wrk; v_ij = LN(x_j) Wv + r_ij Wrv;
-    a_h(i, j) = softmax_j(q_h . k_h / sqrt(d)); g(i, j) = sum_h a_h(i, j) v_h(i, j) W_o,h;
-    y_i = x_i + sum_j g(i, j); then y_i += FFN(LN(y_i)). ``aggregate`` = sum_j g(i, j), before the residual.
-    """
-
-    def __init__(self, n: int, heads: int) -> None:
-        super().__init__()
-        self.heads, self.d = heads, n // heads
-        self.rel = nn.Sequential(nn.Linear(EDGE_DIM, n), nn.ReLU(), nn.Linear(n, n))
-        self.q, self.k, self.v = nn.Linear(n, n), nn.Linear(n, n), nn.Linear(n, n)
-        self.rk, self.rv = nn.Linear(n, n, bias=False), nn.Linear(n, n, bias=False)
-        self.o = nn.Linear(n, n, bias=False)
-        self.norm1, self.norm2 = nn.LayerNorm(n), nn.LayerNorm(n)
-        self.ff = nn.Sequential(nn.Linear(n, 2 * n), nn.ReLU(), nn.Linear(2 * n, n))
-
-    def forward(self, x: torch.Tensor, edges: Edges) -> tuple[torch.Tensor, ...]:
-        """Returns (y (A, n), g (E, n), weights (E, heads), aggregate (A, n))."""
-        e, h, d = edges.dst.shape[0], self.heads, self.d
-        xn = self.norm1(x)
-        r = self.rel(edges.feat)  # (E, n)
-        q = self.q(xn)[edges.dst].view(e, h, d)
-        k = (self.k(xn)[edges.src] + self.rk(r)).view(e, h, d)
-        v = (self.v(xn)[edges.src] + self.rv(r)).view(e, h, d)
-        a = scatter_softmax((q * k).sum(-1) / math.sqrt(d), edges.dst, x.shape[0])  # (E, heads)
-        g = self.o((a[..., None] * v).reshape(e, h * d))  # (E, n): W_o is linear, so this is sum_h
-        agg = torch.zeros_like(x).index_add(0, edges.dst, g)
-        y = x + agg
-        y = y + self.ff(self.norm2(y))
-        return y, g, a, agg
 
 
 class PredNet(nn.Module):

@@ -71,8 +71,8 @@ def serve(checkpoint: str, importance: dict[str, Any], threads: int, die_after: 
     import torch
 
     from attnimp_sumo.common.config import ImportanceConfig, from_dict
+    from attnimp_sumo.model.checkpoints import load_checkpoint
     from attnimp_sumo.model.importance import score_scenes, scorers
-    from attnimp_sumo.model.train import load_checkpoint
     from attnimp_sumo.scoring.table import scores_table
 
     if threads > 0:

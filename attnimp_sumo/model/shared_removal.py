@@ -22,7 +22,8 @@ import numpy as np
 import torch
 
 from attnimp_sumo.common.scene import Scene
-from attnimp_sumo.model.network import Predictor, collate
+from attnimp_sumo.model.batch import collate
+from attnimp_sumo.model.network import Predictor
 
 
 @dataclasses.dataclass
@@ -100,7 +101,7 @@ def _transformer_rows(layer: Any, x: _Overlay, e: Any, rk: torch.Tensor, rv: tor
                       affected: torch.Tensor, keep: torch.Tensor, record: list[Any] | None = None) -> _Overlay:
     """model.TransformerA2A on the affected (copy, agent) rows only (``record``: as :func:`_att_rows`, with
     g(i, j) = W_o (sum_h a_h v_h) per edge and the softmax weights)."""
-    from attnimp_sumo.model.network import scatter_softmax
+    from attnimp_sumo.model.layers import scatter_softmax
 
     h, d = layer.heads, layer.d
     c, i, rowid = _rows_of(affected)

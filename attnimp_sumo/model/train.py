@@ -14,10 +14,8 @@ with one line.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
-import os
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -31,13 +29,9 @@ from tqdm import tqdm
 from attnimp_sumo.common import config as cfgmod
 from attnimp_sumo.common.config import ModelConfig, TrainConfig
 from attnimp_sumo.common.scene import Scene
-from attnimp_sumo.model.network import Batch, ModelOutput, Predictor, build_model, collate
-
-FORMAT = "attnimp-predictor"
-FORMAT_VERSION = 1
-
-
-
+from attnimp_sumo.model.batch import Batch, collate
+from attnimp_sumo.model.checkpoints import config_dict, read_checkpoint, save_checkpoint
+from attnimp_sumo.model.network import ModelOutput, Predictor, build_model
 
 # ------------------------------------------------------------------------------------------------- loss
 
@@ -114,82 +108,6 @@ def validate(model: Predictor, scenes: Sequence[Scene], cfg: TrainConfig, batch_
             "val_ego_minFDE6": sum(ego["minFDE"]) / max(1, n), "val_scenes": n}
 
 
-# ------------------------------------------------------------------------------------------ checkpoints
-
-
-def _config_dict(cfg: Any) -> dict[str, Any]:
-    return cfgmod.to_dict(cfg)
-
-
-def save_checkpoint(path: str | Path, model: Predictor, train_cfg: TrainConfig | None = None,
-                    optimizer: torch.optim.Optimizer | None = None, scheduler: Any = None, epoch: int = 0,
-                    metrics: dict[str, Any] | None = None, best: float = math.inf,
-                    history: list[dict[str, Any]] | None = None) -> None:
-    """Write a checkpoint atomically (temporary name, then rename)."""
-    payload = {
-        "format": FORMAT, "format_version": FORMAT_VERSION,
-        "model_config": _config_dict(model.cfg),
-        "train_config": None if train_cfg is None else _config_dict(train_cfg),
-        "state_dict": model.state_dict(),
-        "optimizer": None if optimizer is None else optimizer.state_dict(),
-        "scheduler": None if scheduler is None else scheduler.state_dict(),
-        "epoch": epoch, "metrics": metrics or {}, "best": best, "history": history or [],
-    }
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(f".{p.name}.tmp")
-    torch.save(payload, tmp)
-    os.replace(tmp, p)
-
-
-def read_checkpoint(path: str | Path, expected: ModelConfig | None = None) -> tuple[Predictor, dict[str, Any]]:
-    """Load a checkpoint strictly: (model in eval mode, the raw checkpoint dict).
-
-    Refused with one ValueError line: a missing or unreadable file, another format or format version,
-    a model config that is not valid here or differs from ``expected``, weights that do not match the
-    architecture exactly, and NaN or infinite weights.
-    """
-    p = Path(path)
-    if not p.is_file():
-        raise ValueError(f"{p}: checkpoint not found")
-    try:
-        ck = torch.load(p, map_location="cpu", weights_only=False)
-    except Exception as e:  # noqa: BLE001 - any unreadable file is the same user error
-        raise ValueError(f"{p}: not a readable torch checkpoint ({type(e).__name__})") from None
-    if not isinstance(ck, dict) or ck.get("format") != FORMAT:
-        raise ValueError(f"{p}: not an attnimp predictor checkpoint (format {ck.get('format') if isinstance(ck, dict) else None!r})")
-    if ck.get("format_version") != FORMAT_VERSION:
-        raise ValueError(
-            f"{p}: checkpoint format_version {ck.get('format_version')!r}, this attnimp-sumo reads version "
-            f"{FORMAT_VERSION}; retrain with `attnimp train`"
-        )
-    try:
-        cfg = cfgmod.from_dict(ModelConfig, ck.get("model_config") or {}, "model_config")
-    except ValueError as e:
-        raise ValueError(f"{p}: {e}") from None
-    if expected is not None and cfg != expected:
-        diff = {f.name: (getattr(cfg, f.name), getattr(expected, f.name)) for f in dataclasses.fields(ModelConfig)
-                if getattr(cfg, f.name) != getattr(expected, f.name)}
-        raise ValueError(f"{p}: checkpoint model config differs from the expected one (checkpoint, expected): {diff}")
-    state = ck.get("state_dict") or {}
-    bad = [k for k, v in state.items() if torch.is_tensor(v) and v.is_floating_point() and not torch.isfinite(v).all()]
-    if bad:
-        raise ValueError(f"{p}: checkpoint holds NaN or infinite weights in {bad[0]} (and {len(bad) - 1} more tensors)")
-    model = Predictor(cfg)
-    try:
-        model.load_state_dict(state, strict=True)
-    except RuntimeError as e:
-        first = str(e).splitlines()[0] if len(str(e).splitlines()) < 2 else str(e).splitlines()[1].strip()
-        raise ValueError(f"{p}: weights do not match its model config ({first})") from None
-    model.eval()
-    return model, ck
-
-
-def load_checkpoint(path: str | Path, expected: ModelConfig | None = None) -> Predictor:
-    """The model of a checkpoint, loaded strictly (see :func:`read_checkpoint`), in eval mode."""
-    return read_checkpoint(path, expected)[0]
-
-
 # ------------------------------------------------------------------------------------------------ loop
 
 
@@ -238,7 +156,7 @@ def fit(model_cfg: ModelConfig, train_cfg: TrainConfig, train_scenes: Sequence[S
     if resume:
         last = out / "last.pt"
         model_l, ck = read_checkpoint(last, expected=model_cfg)
-        if ck.get("train_config") != _config_dict(train_cfg):
+        if ck.get("train_config") != config_dict(train_cfg):
             raise ValueError(f"{last}: was trained with another [train] config; resume needs the same one")
         model.load_state_dict(model_l.state_dict())
         opt.load_state_dict(ck["optimizer"])
