@@ -22,6 +22,7 @@ from analysis import figures, stats
 from analysis import tables as T
 from analysis.load import Inputs, load_inputs
 from attnimp_sumo.common.config import ReportConfig, write_config
+from attnimp_sumo.common.files import refuse_occupied
 
 REPORT_FILES = {"index.html", "report.md", "figures", "tables", "config.toml"}
 
@@ -233,12 +234,7 @@ def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | No
 
 
 def _prepare_out(out: Path) -> None:
-    if out.exists():
-        if not out.is_dir():
-            raise ValueError(f"{out}: --out exists and is not a folder")
-        other = {p.name for p in out.iterdir()} - REPORT_FILES
-        if other:
-            raise ValueError(f"{out}: --out exists and holds other data ({sorted(other)[0]!r}); give a new or empty folder")
+    refuse_occupied(out, own=REPORT_FILES)  # an earlier report in the folder is replaced whole
 
 
 def build_report(scores: list[str | Path], counterfactuals: list[str | Path], out: str | Path,

@@ -87,13 +87,6 @@ def read_manifest(folder: str | Path) -> dict[str, Any]:
     return data
 
 
-def set_split(folder: str | Path, split: str) -> None:
-    """Rewrite the split of a scenario folder's manifest (the suite assigns splits)."""
-    folder = Path(folder)
-    data = read_manifest(folder)
-    m = data["scenario"]
-    write_manifest(folder, name=m["name"], family=m["family"], seed=m["seed"], split=split,
-                   begin=m["begin"], end=m["end"], params=data.get("params", {}))
 
 
 def check_out_dir(out_dir: Path) -> None:

@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 from attnimp_sumo.common.config import EvaluateConfig
+from attnimp_sumo.common.files import refuse_occupied
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -46,8 +47,7 @@ def run(args: argparse.Namespace) -> int:
     if args.max_scenes is not None:
         cfg = dataclasses.replace(cfg, max_scenes=args.max_scenes)
     out = Path(args.out)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise ValueError(f"{out}: exists and holds other data; choose a new --out")
+    refuse_occupied(out)
     torch.set_num_threads(max(1, args.threads))
     model, ck = read_checkpoint(args.checkpoint)
     scenes = load_dataset(args.dataset, split=cfg.split)

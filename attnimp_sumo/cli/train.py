@@ -6,6 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from attnimp_sumo.common.files import refuse_occupied
+
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 
 
@@ -70,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"{cfg_path}: [train] dataset is empty; give --dataset DATASET_DIR")
     out = Path(args.out)
     if out.exists() and not out.is_dir():
-        raise ValueError(f"{out}: exists and is not a folder")
+        refuse_occupied(out)
     existing = sorted(q.name for q in out.iterdir()) if out.is_dir() else []
     if args.resume:
         if not (out / "last.pt").is_file():
@@ -79,8 +81,7 @@ def run(args: argparse.Namespace) -> int:
         if old and old != {"model": cfgmod.to_dict(model_cfg), "train": cfgmod.to_dict(train_cfg)}:
             raise ValueError(f"{out}/config.toml: differs from the config given now; resume needs the same config")
     elif existing:
-        hint = " (a training run: add --resume to continue it)" if "last.pt" in existing else ""
-        raise ValueError(f"{out}: exists and holds other data{hint}; choose a new --out")
+        refuse_occupied(out, hint=" (a training run: add --resume to continue it)" if "last.pt" in existing else "")
     if args.threads < 1:
         raise ValueError(f"--threads: expected >= 1, got {args.threads}")
     torch.set_num_threads(args.threads)

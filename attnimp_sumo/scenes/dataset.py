@@ -20,6 +20,7 @@ import pandas as pd
 
 from attnimp_sumo.common import schemas
 from attnimp_sumo.common.config import HorizonConfig, SceneConfig
+from attnimp_sumo.common.files import refuse_occupied
 from attnimp_sumo.common.scene import Scene
 from attnimp_sumo.common.schemas import RUN_FILES
 from attnimp_sumo.scenes.build import SceneError, build_scene
@@ -83,14 +84,6 @@ def load_run(path: str | Path) -> RunInputs:
     return RunInputs(p, scenario, split, step_length, tracks, read_lanes_table(p / "lanes.parquet"), scenes)
 
 
-def check_out_dir(out: str | Path) -> Path:
-    """``out`` must not exist or be an empty folder (never overwrite other data)."""
-    o = Path(out)
-    if o.exists() and (not o.is_dir() or any(o.iterdir())):
-        raise ValueError(f"{o}: --out exists and holds other data; give a new or empty folder")
-    return o
-
-
 def build_dataset(run_dirs: Sequence[str | Path], out: str | Path, *, horizon: HorizonConfig,
                   scene_cfg: SceneConfig, shard_size: int = 256, progress: bool = True) -> dict[str, Any]:
     """Every scene of every run -> shards, ``index.parquet``, ``config.toml``, ``build_report.json``.
@@ -108,7 +101,7 @@ def build_dataset(run_dirs: Sequence[str | Path], out: str | Path, *, horizon: H
         raise ValueError(f"dataset.shard_size: expected >= 1, got {shard_size}")
     if not run_dirs:
         raise ValueError("dataset build: give at least one RUN_DIR")
-    out = check_out_dir(out)
+    out = refuse_occupied(out)
     for r in run_dirs:
         check_run_dir(r)
         run_split(r)
@@ -121,7 +114,7 @@ def build_dataset(run_dirs: Sequence[str | Path], out: str | Path, *, horizon: H
                                            "dataset": {"shard_size": shard_size},
                                            "sim": {"step_length": report["step_length"] or 0.0}})
         (tmp / "build_report.json").write_text(json.dumps(report, indent=2))
-        check_out_dir(out)
+        refuse_occupied(out)
         if out.exists():
             out.rmdir()
         os.replace(tmp, out)

@@ -96,7 +96,7 @@ def score_ttc(scene: Scene, view: Any = None, horizon: float = 8.0, dt: float = 
 
 
 @dataclasses.dataclass(frozen=True)
-class LaneGraph:
+class LaneTopology:
     """Lane-level view of a scene's node graph: successors, predecessors, neighbours, length, internal."""
 
     suc: dict[str, set[str]]
@@ -107,7 +107,7 @@ class LaneGraph:
     segments: dict[str, np.ndarray]  # lane -> (n, 2, 2) segment start / end [m]
 
     @staticmethod
-    def of(scene: Scene) -> LaneGraph:
+    def of(scene: Scene) -> LaneTopology:
         lanes = [str(x) for x in scene.node_lane]
         suc: dict[str, set[str]] = {ln: set() for ln in lanes}
         pre: dict[str, set[str]] = {ln: set() for ln in lanes}
@@ -131,7 +131,7 @@ class LaneGraph:
             internal[ln] = internal[ln] or bool(scene.node_is_junction[k])
             ctr = scene.node_ctr[k].astype(np.float64)
             seg[ln].append(np.stack([ctr - vec / 2, ctr + vec / 2]))
-        return LaneGraph(suc, pre, side, length, internal, {k: np.stack(v) for k, v in seg.items()})
+        return LaneTopology(suc, pre, side, length, internal, {k: np.stack(v) for k, v in seg.items()})
 
 
 def _junction_of(lane: str) -> str:
@@ -156,7 +156,7 @@ def lane_relation_levels(scene: Scene, lookahead: float = 60.0) -> np.ndarray:
     n = scene.num_agents - 1
     levels = np.zeros(n, dtype=np.int64)
     ego_lane = str(scene.agent_lane[0])
-    g = LaneGraph.of(scene)
+    g = LaneTopology.of(scene)
     if n == 0 or ego_lane not in g.suc:
         return levels
     xy = agent_xy(scene)

@@ -58,6 +58,7 @@ import pyarrow.parquet as pq
 
 from attnimp_sumo.common import schemas
 from attnimp_sumo.common.config import HorizonConfig, RecordConfig, SamplingConfig, SimConfig
+from attnimp_sumo.common.files import refuse_occupied
 from attnimp_sumo.common.geometry import sumo_angle_to_yaw
 from attnimp_sumo.common.sampling import candidate_steps, pick_egos, step_time, time_ms
 from attnimp_sumo.common.scene import make_scene_id
@@ -277,6 +278,7 @@ def simulate(scenario_dir: str | Path, seed: int, out: str | Path, *, end: float
     end = float(meta["end"]) if end is None else float(end)
     if not math.isfinite(end) or end <= begin + sim.step_length / 2:
         raise ValueError(f"--end {end:g} s: expected a time after the scenario's begin ({begin:g} s)")
+    refuse_occupied(out)
     with StagingDir(out) as tmp:
         res = record(sumocfg, seed, end, tmp / "vehicles.parquet", sim=sim, rec=rec, progress=progress)
         write_lanes(files["net-file"][0], tmp / "lanes.parquet")

@@ -336,9 +336,6 @@ def ego_state(vid: str, length: float) -> tuple[float, float, float, float, str]
             float(v.getSpeed(vid)), str(v.getLaneID(vid)))
 
 
-def vehicle_class(vid: str) -> str:
-    """SUMO vClass of a vehicle in the simulation."""
-    return str(libsumo.vehicle.getVehicleClass(vid))
 
 
 def save_state(path: str | Path) -> None:
