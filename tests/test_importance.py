@@ -477,7 +477,7 @@ def test_shared_removal_is_exact_through_several_a2m_m2m_and_m2a_layers(kind: st
 
 
 def test_bench_importance_runs_every_case_on_a_small_scene(capsys) -> None:
-    from attnimp_sumo.cli.bench_importance import _bench_one
+    from attnimp_sumo.bench.importance import _bench_one
 
     m = _bench_one(small_model("transformer"), random_scene(8, 3), repeats=1)
     assert set(m) == {"loop", "masked", "shared", "ext1", "plain1", "extL", "plainL"}

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from attnimp_sumo.cli.bench_model import synthetic_scene
+from attnimp_sumo.bench.model import synthetic_scene
 from attnimp_sumo.common.config import ModelConfig
 from attnimp_sumo.common.scene import Scene
 from attnimp_sumo.model.batch import collate

@@ -11,8 +11,8 @@ import pandas as pd
 import pytest
 import torch
 
+from attnimp_sumo.bench.model import synthetic_scene
 from attnimp_sumo.cli import main
-from attnimp_sumo.cli.bench_model import synthetic_scene
 from attnimp_sumo.common.config import ModelConfig, TrainConfig
 from attnimp_sumo.model.batch import collate
 from attnimp_sumo.model.checkpoints import FORMAT_VERSION, load_checkpoint, read_checkpoint, save_checkpoint

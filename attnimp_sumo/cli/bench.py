@@ -1,7 +1,6 @@
 """``attnimp bench``: benchmarks, each printing ratios measured side by side in one run.
 
-Each benchmark lives in a module ``attnimp_sumo.cli.bench_<name>`` with ``register(subparsers)``;
-those not there yet are skipped.
+Each benchmark lives in a module ``attnimp_sumo.bench.<name>`` with ``register(subparsers)``.
 """
 
 from __future__ import annotations
@@ -20,11 +19,5 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     bsub = p.add_subparsers(dest="bench", metavar="BENCHMARK")
     for name in BENCH_MODULES:
-        try:
-            mod = importlib.import_module(f"attnimp_sumo.cli.bench_{name}")
-        except ModuleNotFoundError as e:
-            if e.name == f"attnimp_sumo.cli.bench_{name}":
-                continue
-            raise
-        mod.register(bsub)
+        importlib.import_module(f"attnimp_sumo.bench.{name}").register(bsub)
     p.set_defaults(func=lambda a: (p.print_help(), 2)[1])

@@ -2,7 +2,9 @@
 
 A holder waits on a pipe for its branch orders (known only once the scorer ranked t0's scenes), then
 branches each scene from its t0 state with the counterfactual harness and sends the rows back
-(:mod:`attnimp_sumo.sim.cosim.run` explains the co-simulation; no torch here).
+(:mod:`attnimp_sumo.sim.cosim.loop` explains the co-simulation; no torch here). Both pipes carry
+:mod:`attnimp_sumo.common.pipe` frames: at most one frame of orders (none = nothing to branch), then
+one reply frame ``("ok", outcomes, cpu_seconds)`` or ``("error", text, 0.0)``.
 """
 
 from __future__ import annotations
@@ -10,21 +12,20 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import os
-import pickle
 import signal
 import time
 from collections.abc import Sequence
-from typing import TYPE_CHECKING
+from typing import Any
 
 import pandas as pd
 
 from attnimp_sumo.common.config import CounterfactualConfig
+from attnimp_sumo.common.pipe import FrameReader, encode, read_message
 from attnimp_sumo.common.scene import Scene
 from attnimp_sumo.sim import counterfactual as cf
 from attnimp_sumo.sim import session as simmod
+from attnimp_sumo.sim.cosim.settings import CosimSettings
 
-if TYPE_CHECKING:
-    from attnimp_sumo.sim.cosim.run import CosimSettings
 
 @dataclasses.dataclass
 class Holder:
@@ -34,27 +35,31 @@ class Holder:
     pid: int
     cmd_w: int
     res_r: int
-    buf: bytearray = dataclasses.field(default_factory=bytearray)
+    frames: FrameReader = dataclasses.field(default_factory=FrameReader)
+    reply: Any = None  # the reply frame, once complete
     specs: list[cf.SceneSpec] = dataclasses.field(default_factory=list)
     scenes: dict[str, Scene] = dataclasses.field(default_factory=dict)
     scores: dict[str, pd.DataFrame] = dataclasses.field(default_factory=dict)
     built: bool = False
     ordered: bool = False
 
+    def take(self, chunk: bytes) -> None:
+        """Bytes read from the reply pipe."""
+        if self.reply is not None:
+            return
+        try:
+            got = self.frames.feed(chunk)
+        except Exception as e:  # noqa: BLE001 - a garbled reply fails the point's scenes
+            self.reply = ("error", f"unreadable holder reply ({type(e).__name__})", 0.0)
+            return
+        if got:
+            self.reply = got[0]
+
 
 def write_all(fd: int, payload: bytes) -> None:
     view = memoryview(payload)
     while view:
         view = view[os.write(fd, view):]
-
-
-def read_all(fd: int) -> bytes:
-    out = bytearray()
-    while True:
-        chunk = os.read(fd, 1 << 20)
-        if not chunk:
-            return bytes(out)
-        out += chunk
 
 
 def fork_holder(session: simmod.SumoSession, k0: int, st: CosimSettings, v_max: float,
@@ -92,8 +97,11 @@ def _holder_body(session: simmod.SumoSession, cmd_r: int, res_w: int, st: CosimS
     try:
         cf.die_with_parent()
         session.forget_after_fork()
-        data = read_all(cmd_r)
-        orders = pickle.loads(data) if data else []
+        with os.fdopen(cmd_r, "rb") as fh:
+            try:
+                orders = read_message(fh)
+            except EOFError:  # closed without orders: nothing to branch
+                orders = []
         steps = st.horizon.future_steps
         horizon_s = steps * st.sim.step_length
         outcomes = []
@@ -124,9 +132,9 @@ def _holder_body(session: simmod.SumoSession, cmd_r: int, res_w: int, st: CosimS
                     row.update(cf.agent_columns(tr, live.agent_ids, live.p0, live.yaw0))
             outcomes.append(cf.SceneOutcome(spec, rows, placebo_id=live.placebo_id, num_agents=len(live.agent_ids),
                                             seconds=time.perf_counter() - t, branch_seconds=secs))
-        payload = pickle.dumps(("ok", outcomes, float(sum(cpu))), protocol=5)
+        payload = encode(("ok", outcomes, float(sum(cpu))))
     except BaseException as e:  # noqa: BLE001 - everything goes back to the main process as text
-        payload = pickle.dumps(("error", f"{type(e).__name__}: {e}", 0.0))
+        payload = encode(("error", f"{type(e).__name__}: {e}", 0.0))
         code = 1
     try:
         write_all(res_w, payload)
@@ -135,11 +143,22 @@ def _holder_body(session: simmod.SumoSession, cmd_r: int, res_w: int, st: CosimS
 
 
 def order_holder(h: Holder, orders: list[tuple]) -> None:
-    with contextlib.suppress(OSError):
-        write_all(h.cmd_w, pickle.dumps(orders, protocol=5) if orders else b"")
+    """Send a holder its orders ``[(spec, expected agent ids, loo ids, sets)]`` (none: it just exits)."""
+    if orders:
+        with contextlib.suppress(OSError):
+            write_all(h.cmd_w, encode(orders))
     with contextlib.suppress(OSError):
         os.close(h.cmd_w)
     h.ordered = True
+
+
+def reply_of(h: Holder) -> tuple[str, Any, float]:
+    """The holder's reply once its pipe is closed: ``("ok", outcomes, cpu)`` or ``("error", text, 0.0)``."""
+    try:
+        kind, outcomes, cpu = h.reply if h.reply is not None else ("error", "the holder died", 0.0)
+    except Exception as e:  # noqa: BLE001 - a garbled reply fails the point's scenes
+        return "error", f"unreadable holder reply ({type(e).__name__})", 0.0
+    return kind, outcomes, cpu
 
 
 def kill_holder(h: Holder) -> None:

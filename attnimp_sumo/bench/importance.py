@@ -63,7 +63,7 @@ def _pick_scene(args: argparse.Namespace) -> Any:
         if best is None:
             raise ValueError(f"{args.dataset}: the dataset holds no scene")
         return best
-    from attnimp_sumo.cli.bench_model import synthetic_scene
+    from attnimp_sumo.bench.model import synthetic_scene
 
     return synthetic_scene(0, num_agents=args.agents, lanes_per_direction=3)
 
