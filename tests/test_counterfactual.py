@@ -135,7 +135,7 @@ def test_placebo_is_beyond_reach_and_leaves_the_ego_unchanged(grid: Path,
     with simmod.SumoSession(grid / "scenario.sumocfg", seed=2, sim=SIM) as s:
         s.step_until(o.spec.t0)
         st = s.poll([o.spec.ego_id, o.placebo_id])
-        reach = SCENE.radius + HORIZON.future_steps * SIM.step_length * simmod.network_max_speed()
+        reach = SCENE.radius + HORIZON.future_steps * SIM.step_length * s.network_max_speed()
     assert math.hypot(st["x"][0] - st["x"][1], st["y"][0] - st["y"][1]) > reach
 
 
@@ -167,9 +167,9 @@ def test_ego_that_arrives_before_the_horizon_ends_is_recorded_with_its_common_st
     with simmod.SumoSession(grid / "scenario.sumocfg", seed=2, sim=SIM) as s:
         while s.time < 140.0 and s.min_expected():
             s.step()
-            for v in simmod.departed_ids():
+            for v in s.events().departed:
                 depart[v] = s.time
-            gone = [v for v in simmod.arrived_ids() if s.time - depart.get(v, s.time) > 5.0]
+            gone = [v for v in s.arrived() if s.time - depart.get(v, s.time) > 5.0]
             if gone:
                 leaving, t0 = gone[0], round(s.time - 1.5, 1)
                 break

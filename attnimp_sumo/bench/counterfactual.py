@@ -84,7 +84,7 @@ def main(args: argparse.Namespace) -> int:
     res["start_s"] = time.perf_counter() - t
     first_loo: tuple[cf.SceneSpec, cf.Branch, cf.BranchTrack] | None = None
     try:
-        v_max = simmod.network_max_speed()
+        v_max = session.network_max_speed()
         t = time.perf_counter()
         session.step_until(args.t0)
         res["warmup_s"] = time.perf_counter() - t
@@ -158,7 +158,7 @@ def _scene(session, cf, simmod, src, t0, scene_cfg, horizon_s, v_max, steps, cfg
         cf.deltas(tracks1[0], tr, np.array([0.0, 0.0]))["sim_traj_delta"] > 1e-3 for tr in tracks1[1:])
     # in-process loadState per removal, in a child so the parent stays on the exact trajectory
     state = Path(f"/tmp/attnimp-bench-state-{os.getpid()}.xml")
-    simmod.save_state(state)
+    session.save_state(state)
     r, w = os.pipe()
     pid = os.fork()
     if pid == 0:
@@ -169,7 +169,7 @@ def _scene(session, cf, simmod, src, t0, scene_cfg, horizon_s, v_max, steps, cfg
             for b in branches:
                 t = time.perf_counter()
                 c = time.process_time()
-                simmod.load_state_in_process(state)
+                session.load_state_in_process(state)
                 session.remove(b.removed_ids)
                 tr = cf.step_horizon(session, spec.ego_id, steps)
                 got.append((time.perf_counter() - t, time.process_time() - c, tr))
@@ -177,7 +177,7 @@ def _scene(session, cf, simmod, src, t0, scene_cfg, horizon_s, v_max, steps, cfg
             for b in branches:  # the exact fallback (--branching load), after the inexact loadState ones
                 t = time.perf_counter()
                 c = time.process_time()
-                simmod.reload_from_state(session, state, t0)
+                session.reload_state(state, t0)
                 session.remove(b.removed_ids)
                 ts, cs = time.perf_counter(), time.process_time()
                 tr = cf.step_horizon(session, spec.ego_id, steps)

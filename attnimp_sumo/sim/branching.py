@@ -79,10 +79,10 @@ def step_horizon(session: simmod.SumoSession, ego_id: str, steps: int,
     arrived = False
     for _ in range(steps):
         session.step()
-        if ego_id in simmod.arrived_ids():
+        if ego_id in session.arrived():
             arrived = True
             break
-        x, y, yaw, sp, lane = simmod.ego_state(ego_id, length)
+        x, y, yaw, sp, lane = session.ego_state(ego_id, length)
         xs.append(x)
         ys.append(y)
         yaws.append(yaw)
@@ -265,7 +265,7 @@ def run_loaded(session: simmod.SumoSession, spec: Any, branches: Sequence[Branch
     tracks, secs = [], []
     for b in branches:
         t = time.perf_counter()
-        simmod.reload_from_state(session, state_file, spec.t0)
+        session.reload_state(state_file, spec.t0)
         _apply_fault(fault if fault and fault.get("mode") == "raise" else None, spec.scene_id, b.name, 0)
         session.remove(b.removed_ids)
         tracks.append(step_horizon(session, spec.ego_id, steps, agent_ids))

@@ -279,7 +279,7 @@ def run_scenario(sumocfg: str | Path, seed: int, scenes: Sequence[SceneSpec], *,
     order = sorted(scenes, key=lambda s: (s.t0, s.ego_id))
     with tempfile.TemporaryDirectory(prefix="attnimp-cf-") as tmp, \
             simmod.SumoSession(sumocfg, seed=seed, sim=sim, extra=extra) as session:
-        v_max = simmod.network_max_speed()
+        v_max = session.network_max_speed()
         # load mode: the forward run only saves a state per t0 (a forward run continued after a reload
         # drifts from the uninterrupted one); the branches are loaded from those states afterwards.
         prepared: list[tuple[SceneSpec, LiveScene, Path, float]] = []
@@ -305,7 +305,7 @@ def run_scenario(sumocfg: str | Path, seed: int, scenes: Sequence[SceneSpec], *,
                     on_scene(out)
                 continue
             if not state_file.exists():
-                simmod.save_state(state_file)
+                session.save_state(state_file)
             prepared.append((spec, live, state_file, time.perf_counter() - t_start))
         for spec, live, state_file, spent in prepared:
             t_start = time.perf_counter()

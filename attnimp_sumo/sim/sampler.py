@@ -41,11 +41,12 @@ def sample_live(sumocfg: str | Path, scenario: str, seed: int, end: float, *, si
         while gi < len(grid) or (grid and s.time + 0.5 * dt < grid[-1] + fut_s):
             s.step()
             now = s.time
-            for v in simmod.departed_ids():
+            ev = s.events()
+            for v in ev.departed:
                 depart[v] = now
-            for v in simmod.arrived_ids():
+            for v in ev.arrived:
                 arrive[v] = now
-            for v in simmod.teleporting_ids():
+            for v in ev.teleport_start:
                 teleports.setdefault(v, []).append(now)
             if gi < len(grid) and abs(now - grid[gi]) < 0.5 * dt:
                 ids = tuple(sorted(v for v in s.vehicle_ids() if s.static_of(v)[2] in allowed))

@@ -227,6 +227,49 @@ class SumoSession:
         return StepEvents(tuple(sim.getDepartedIDList()), tuple(sim.getArrivedIDList()),
                           tuple(sim.getStartingTeleportIDList()), tuple(sim.getEndingTeleportIDList()))
 
+    def arrived(self) -> tuple[str, ...]:
+        """Vehicles that left the simulation during the last step (one call: cheaper than :meth:`events`)."""
+        return tuple(libsumo.simulation.getArrivedIDList())
+
+    def network_max_speed(self) -> float:
+        """The largest lane speed limit of the loaded network [m/s] (internal lanes included)."""
+        lane = libsumo.lane
+        return max((float(lane.getMaxSpeed(lid)) for lid in lane.getIDList()), default=0.0)
+
+    def ego_state(self, vid: str, length: float) -> tuple[float, float, float, float, str]:
+        """(centre x [m], centre y [m], yaw [rad], speed [m/s], lane id) of one vehicle now.
+
+        Cheaper than :meth:`poll` for a single vehicle (no id list); the same centre and yaw conventions.
+        Raises ``libsumo.TraCIException`` when the vehicle is not in the simulation.
+        """
+        v = libsumo.vehicle
+        fx, fy = v.getPosition(vid)
+        h = float(sumo_angle_to_yaw(v.getAngle(vid)))
+        return (fx - 0.5 * length * math.cos(h), fy - 0.5 * length * math.sin(h), h,
+                float(v.getSpeed(vid)), str(v.getLaneID(vid)))
+
+    def save_state(self, path: str | Path) -> None:
+        """Write the simulation state to ``path`` (exact only if the session was started with
+        :data:`EXACT_STATE_OPTIONS`)."""
+        libsumo.simulation.saveState(str(path))
+
+    def reload_state(self, path: str | Path, t0: float) -> None:
+        """Restart the simulation from a saved state with ``simulation.load`` (exact, ~50-200 ms).
+
+        The command line is the session's own plus ``--load-state``/``--begin``; under deterministic
+        drivers sigma is set to 0 again for every type and vehicle (a reload reads the files afresh).
+        """
+        libsumo.simulation.load(list(self.command[1:]) + ["--load-state", str(path), "--begin", repr(float(t0))])
+        if self.sim.deterministic_drivers:
+            for vt in libsumo.vehicletype.getIDList():
+                libsumo.vehicletype.setImperfection(vt, 0.0)
+            for vid in libsumo.vehicle.getIDList():
+                libsumo.vehicle.setImperfection(vid, 0.0)
+
+    def load_state_in_process(self, path: str | Path) -> None:
+        """``simulation.loadState``: fast but NOT exact with random drivers (docs/DESIGN.md); benchmarks only."""
+        libsumo.simulation.loadState(str(path))
+
     def poll_raw(self, ids: Sequence[str]) -> dict[str, list]:
         """SUMO's own per-vehicle values now, for vehicles ``ids`` that are all in the simulation.
 
@@ -294,9 +337,7 @@ def sumo_binary() -> str:
     return str(Path(sumo.SUMO_HOME) / "bin" / "sumo")
 
 
-# ---- branching (counterfactual harness)
-# Owned by the counterfactual harness (attnimp_sumo.sim.counterfactual). Only libsumo calls live here; the
-# branching logic (fork, pipes, timeouts) is in counterfactual.py.
+# ---- branching: the libsumo calls of the counterfactual harness (the logic is in sim/branching.py)
 
 #: SUMO options that make a saved state reload exactly (docs/DESIGN.md, Exactness of branches).
 EXACT_STATE_OPTIONS = ("--save-state.rng", "true", "--save-state.precision", "17")
@@ -306,58 +347,3 @@ def network_max_speed() -> float:
     """The largest lane speed limit of the loaded network [m/s] (internal lanes included)."""
     lane = libsumo.lane
     return max((float(lane.getMaxSpeed(lid)) for lid in lane.getIDList()), default=0.0)
-
-
-def arrived_ids() -> tuple[str, ...]:
-    """Vehicles that left the simulation during the last step."""
-    return tuple(libsumo.simulation.getArrivedIDList())
-
-
-def departed_ids() -> tuple[str, ...]:
-    """Vehicles that entered the simulation during the last step."""
-    return tuple(libsumo.simulation.getDepartedIDList())
-
-
-def teleporting_ids() -> tuple[str, ...]:
-    """Vehicles that started a teleport during the last step."""
-    return tuple(libsumo.simulation.getStartingTeleportIDList())
-
-
-def ego_state(vid: str, length: float) -> tuple[float, float, float, float, str]:
-    """(centre x [m], centre y [m], yaw [rad], speed [m/s], lane id) of one vehicle now.
-
-    Cheaper than :meth:`SumoSession.poll` for a single vehicle (no id list); the same centre and yaw
-    conventions. Raises ``libsumo.TraCIException`` when the vehicle is not in the simulation.
-    """
-    v = libsumo.vehicle
-    fx, fy = v.getPosition(vid)
-    h = float(sumo_angle_to_yaw(v.getAngle(vid)))
-    return (fx - 0.5 * length * math.cos(h), fy - 0.5 * length * math.sin(h), h,
-            float(v.getSpeed(vid)), str(v.getLaneID(vid)))
-
-
-
-
-def save_state(path: str | Path) -> None:
-    """Write the simulation state to ``path`` (exact only if the session was started with
-    :data:`EXACT_STATE_OPTIONS`)."""
-    libsumo.simulation.saveState(str(path))
-
-
-def reload_from_state(session: SumoSession, path: str | Path, t0: float) -> None:
-    """Restart the session's simulation from a saved state with ``simulation.load`` (exact, ~50-200 ms).
-
-    The command line is the session's own plus ``--load-state``/``--begin``; under deterministic
-    drivers sigma is set to 0 again for every type and vehicle (a reload reads the files afresh).
-    """
-    libsumo.simulation.load(list(session.command[1:]) + ["--load-state", str(path), "--begin", repr(float(t0))])
-    if session.sim.deterministic_drivers:
-        for vt in libsumo.vehicletype.getIDList():
-            libsumo.vehicletype.setImperfection(vt, 0.0)
-        for vid in libsumo.vehicle.getIDList():
-            libsumo.vehicle.setImperfection(vid, 0.0)
-
-
-def load_state_in_process(path: str | Path) -> None:
-    """``simulation.loadState``: fast but NOT exact with random drivers (docs/DESIGN.md); benchmarks only."""
-    libsumo.simulation.loadState(str(path))
