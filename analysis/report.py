@@ -11,7 +11,6 @@ import dataclasses
 import datetime
 import os
 import shutil
-import tempfile
 from pathlib import Path
 
 import jinja2
@@ -22,7 +21,7 @@ from analysis import figures, stats
 from analysis import tables as T
 from analysis.load import Inputs, load_inputs
 from attnimp_sumo.common.config import ReportConfig, write_config
-from attnimp_sumo.common.files import refuse_occupied
+from attnimp_sumo.common.files import refuse_occupied, staging_dir
 
 REPORT_FILES = {"index.html", "report.md", "figures", "tables", "config.toml"}
 
@@ -245,8 +244,7 @@ def build_report(scores: list[str | Path], counterfactuals: list[str | Path], ou
     out = Path(out)
     _prepare_out(out)
     inputs = load_inputs(list(scores), list(counterfactuals))
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    tmp = staging_dir(out.parent, out.name)
     try:
         (tmp / "figures").mkdir()
         (tmp / "tables").mkdir()
@@ -263,8 +261,6 @@ def build_report(scores: list[str | Path], counterfactuals: list[str | Path], ou
             "scores": [str(Path(p).resolve()) for p in scores],
             "counterfactuals": [str(Path(d).resolve()) for d in counterfactuals],
             **({"dataset": str(Path(dataset).resolve())} if dataset else {})}})
-        tmp.chmod(0o755)  # mkdtemp makes it private; a report is for reading
-        (tmp / "config.toml").chmod(0o644)
         if out.exists():
             old = out.with_name(f".{out.name}.old-{os.getpid()}")
             os.replace(out, old)

@@ -9,9 +9,7 @@
 
 from __future__ import annotations
 
-import os
 import shutil
-import tempfile
 import tomllib
 from collections.abc import Sequence
 from pathlib import Path
@@ -19,6 +17,8 @@ from typing import Any
 from xml.sax.saxutils import quoteattr
 
 import tomli_w
+
+from attnimp_sumo.common.files import clean_stale, publish, stage_for
 
 from . import _sumo
 
@@ -90,7 +90,10 @@ def read_manifest(folder: str | Path) -> dict[str, Any]:
 
 
 def check_out_dir(out_dir: Path) -> None:
-    """Refuse an output folder that exists and holds other data (one line)."""
+    """Refuse an output folder that exists and holds other data (one line); leftovers of a killed run of
+    the same output are removed first."""
+    if out_dir.is_dir():
+        clean_stale(out_dir, out_dir.name)
     if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())):
         raise ValueError(f"{out_dir}: output folder exists and is not empty; choose a new --out")
 
@@ -110,7 +113,7 @@ class StagingDir:
         self.tmp: Path | None = None
 
     def __enter__(self) -> Path:
-        self.tmp = Path(tempfile.mkdtemp(prefix=f".{self.out.name}.", suffix=".tmp", dir=self.out.parent))
+        self.tmp = stage_for(self.out)
         return self.tmp
 
     def __exit__(self, exc_type: object, *rest: object) -> None:
@@ -118,8 +121,4 @@ class StagingDir:
         if exc_type is not None:
             shutil.rmtree(self.tmp, ignore_errors=True)
             return
-        os.chmod(self.tmp, 0o755)
-        check_out_dir(self.out)
-        if self.out.exists():
-            self.out.rmdir()
-        os.replace(self.tmp, self.out)
+        publish(self.tmp, self.out, last=(MANIFEST, "run.toml"))

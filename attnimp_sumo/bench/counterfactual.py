@@ -61,7 +61,7 @@ def _ms(x: float) -> str:
 def main(args: argparse.Namespace) -> int:
     from attnimp_sumo.sim import counterfactual as cf
     from attnimp_sumo.sim import session as simmod
-    from attnimp_sumo.sim.runner.batch import resolve_source
+    from attnimp_sumo.sim.runner import resolve_source
 
     data = read_config(args.config, ("sim", "horizon", "scene", "counterfactual"))
     sim = load_section(SimConfig, data, "sim")

@@ -15,6 +15,8 @@ import importlib
 import sys
 from collections.abc import Sequence
 
+from attnimp_sumo.cli.args import OneLineParser
+
 # Modules that provide subcommands, in the order --help lists them. A module that is not there yet
 # is skipped, so the command works while the project grows.
 SUBCOMMAND_MODULES = (
@@ -28,7 +30,7 @@ class UserError(Exception):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog="attnimp",
         description=(
             "Agent importance from a trajectory predictor's attention, checked against counterfactual "
@@ -53,7 +55,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as e:  # --help, --version, or an option error (already printed as one line)
+        return int(e.code or 0) if not isinstance(e.code, str) else 2
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
@@ -63,6 +68,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         msg = str(e).splitlines()[0] if str(e) else type(e).__name__
         print(f"attnimp {args.command}: error: {msg}", file=sys.stderr)
         return 2
+    except OSError as e:  # permission denied, disk full, read-only file system: the path and the OS's reason
+        from attnimp_sumo.common.files import describe_os_error
+
+        print(f"attnimp {args.command}: error: {describe_os_error(e)}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print(f"attnimp {args.command}: interrupted", file=sys.stderr)
         return 130

@@ -7,6 +7,7 @@ import dataclasses
 import sys
 from pathlib import Path
 
+from attnimp_sumo.cli import args as args_
 from attnimp_sumo.cli.sim_options import add_pool_options, add_run_options, runner_from, sim_from
 from attnimp_sumo.common.config import (
     CounterfactualConfig,
@@ -38,18 +39,18 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("inputs", nargs="+", metavar="SCENARIO_OR_RUN_DIR")
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--scenes", type=int, metavar="N", help="scenes per input, evenly spread over time: sampled "
+    g.add_argument("--scenes", type=args_.positive_int, metavar="N", help="scenes per input, evenly spread over time: sampled "
                    "from a scenario folder by the rule of `attnimp simulate`, or taken from a run folder's")
     g.add_argument("--scenes-file", metavar="FILE", help="scenes.parquet/csv: scene_id, scenario, seed, t0, ego_id")
     p.add_argument("--out", required=True, metavar="DIR", help="results folder (resumed when it exists)")
-    p.add_argument("--seed", type=int, help="simulation seed for scenario folders (default: the scenario's)")
+    p.add_argument("--seed", type=args_.seed, help="simulation seed for scenario folders (default: the scenario's)")
     p.add_argument("--end", type=float, metavar="S", help="sample scenes of scenario folders before this time [s] "
                    "(default: the scenario's end)")
     p.add_argument("--removal-sets", metavar="FILE", help="extra removal sets: parquet/csv with scene_id, name, "
                    "removed_ids (branch 'set:<name>')")
     add_pool_options(p, backend_help="local process pool (default) or Ray",
                      workers_help="worker processes (default: the number of cores)")
-    p.add_argument("--chunk-scenes", type=int, metavar="N", help="at most N scenes per task; a scenario's scenes "
+    p.add_argument("--chunk-scenes", type=args_.non_negative_int, metavar="N", help="at most N scenes per task; a scenario's scenes "
                    "are split in time order so a long scenario spreads over all workers (default 40; 0 = one task "
                    "per scenario)")
     p.add_argument("--timeout", type=float, metavar="S", help="per-task timeout [s] (a task = up to --chunk-scenes "
@@ -62,7 +63,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def settings_from(args: argparse.Namespace):  # noqa: ANN201 - runner.Settings, imported lazily
-    from attnimp_sumo.sim.runner.batch import Settings
+    from attnimp_sumo.sim.runner import Settings
 
     data = read_config(args.config, ("sim", "horizon", "scene", "sampling", "counterfactual", "runner"))
     sim = sim_from(data, args)

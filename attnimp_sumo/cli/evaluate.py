@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 from attnimp_sumo.common.config import EvaluateConfig
-from attnimp_sumo.common.files import refuse_occupied
+from attnimp_sumo.common.files import check_writable, refuse_occupied
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -48,6 +48,7 @@ def run(args: argparse.Namespace) -> int:
         cfg = dataclasses.replace(cfg, max_scenes=args.max_scenes)
     out = Path(args.out)
     refuse_occupied(out)
+    check_writable(out)
     torch.set_num_threads(max(1, args.threads))
     model, ck = read_checkpoint(args.checkpoint)
     scenes = load_dataset(args.dataset, split=cfg.split)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from attnimp_sumo.cli import args as args_
 from attnimp_sumo.common import config
 
 
@@ -23,7 +24,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="a counterfactuals folder holding counterfactuals.parquet (repeat for several)")
     p.add_argument("--out", required=True, metavar="REPORT_DIR", help="the report folder (new, empty, or an old report)")
     p.add_argument("--bootstrap", type=int, default=None, help="bootstrap resamples of scenes (default 1000)")
-    p.add_argument("--seed", type=int, default=None, help="seed of the bootstrap (default 0)")
+    p.add_argument("--seed", type=args_.non_negative_int, default=None, help="seed of the bootstrap (default 0)")
     p.add_argument("--dataset", default=None, metavar="DATASET_DIR",
                    help="optional: a dataset folder (`attnimp dataset build`) to draw lanes in the gallery")
     p.add_argument("--config", default=None, metavar="FILE", help="TOML with a [report] section (see analysis.report.ReportConfig)")

@@ -12,6 +12,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
+from attnimp_sumo.cli import args as args_
 from attnimp_sumo.common.config import read_toml
 
 
@@ -76,9 +77,9 @@ def _int_seed(text: Any) -> int:
     if isinstance(text, int) and not isinstance(text, bool):
         return text
     try:
-        return int(str(text), 10)
-    except ValueError:
-        raise ValueError(f"--seed: expected an integer, got {text!r}") from None
+        return args_.seed(str(text))
+    except argparse.ArgumentTypeError as e:
+        raise ValueError(f"--seed: {e}") from None
 
 
 def _generate(a: argparse.Namespace) -> int:

@@ -6,6 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from attnimp_sumo.cli import args as args_
 from attnimp_sumo.common.config import load_section, read_config, write_config
 
 DESCRIPTION = """\
@@ -37,11 +38,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--dataset", required=True, metavar="DATASET_DIR", help="a folder of `attnimp dataset build`")
     p.add_argument("--out", required=True, metavar="FILE", help="the scores table to write (e.g. scores.parquet)")
     p.add_argument("--split", choices=("train", "val", "test"), help="score one split only (default: all)")
-    p.add_argument("--batch-size", type=int, default=8, metavar="N",
+    p.add_argument("--batch-size", type=args_.positive_int, default=8, metavar="N",
                    help="scenes scored together; their masked copies share forward passes (default 8)")
     p.add_argument("--config", metavar="FILE", help="TOML with an [importance] section (max_copies, "
                    "relevant_threshold, min_angle_displacement, horizon, dt, lane_lookahead, saliency_probes, seed)")
-    p.add_argument("--threads", type=int, default=1, metavar="N",
+    p.add_argument("--threads", type=args_.non_negative_int, default=1, metavar="N",
                    help="torch CPU threads (default 1: these small tensors gain little from more, and on 2 "
                         "shared cores a second thread made scoring 5x slower)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -7,6 +7,7 @@ import dataclasses
 from collections.abc import Iterable, Mapping
 from typing import Any
 
+from attnimp_sumo.cli import args as args_
 from attnimp_sumo.common.config import RunnerConfig, SimConfig, load_section
 
 
@@ -14,7 +15,7 @@ def add_pool_options(p: argparse.ArgumentParser, *, backend_help: str, workers_h
     """--backend, --address, --workers."""
     p.add_argument("--backend", choices=("local", "ray"), help=backend_help)
     p.add_argument("--address", help="Ray cluster address (default: start a local Ray)")
-    p.add_argument("--workers", type=int, help=workers_help)
+    p.add_argument("--workers", type=args_.non_negative_int, help=workers_help)
 
 
 def add_run_options(p: argparse.ArgumentParser, *, sections: str) -> None:

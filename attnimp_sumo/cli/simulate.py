@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from attnimp_sumo.cli import args as args_
 from attnimp_sumo.common.config import (
     HorizonConfig,
     RecordConfig,
@@ -27,7 +28,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "[record]), scenario.toml (copy) and run.toml. RUN_DIR appears only when complete.",
     )
     p.add_argument("scenario", metavar="SCENARIO_DIR", help="scenario folder (scenario.sumocfg + scenario.toml)")
-    p.add_argument("--seed", required=True, help="SUMO's random seed (an integer)")
+    p.add_argument("--seed", required=True, type=args_.seed, help="SUMO's random seed (an integer)")
     p.add_argument("--end", type=str, default=None,
                    help="simulation end [s] (default: the scenario's [scenario] end)")
     p.add_argument("--out", required=True, metavar="RUN_DIR", help="new (or empty) output folder")
@@ -40,13 +41,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_simulate)
 
 
-def _int(text: str, option: str) -> int:
-    try:
-        return int(text)
-    except (TypeError, ValueError):
-        raise ValueError(f"{option}: expected an integer, got {text!r}") from None
-
-
 def _float(text: str, option: str) -> float:
     try:
         return float(text)
@@ -57,7 +51,7 @@ def _float(text: str, option: str) -> float:
 def _simulate(args: argparse.Namespace) -> int:
     from attnimp_sumo.sim.recorder import simulate
 
-    seed = _int(args.seed, "--seed")
+    seed = args.seed
     end = None if args.end is None else _float(args.end, "--end")
     data = read_config(args.config, ("sim", "horizon", "sampling", "record"))
     run = simulate(args.scenario, seed, args.out, end=end, sim=load_section(SimConfig, data, "sim"),

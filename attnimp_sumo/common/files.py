@@ -1,25 +1,114 @@
 """Folders and files: atomic writes, hashes, and the one rule for an output folder (no torch, no libsumo).
 
 Every stage writes its outputs under a temporary name in the destination folder and renames them when
-complete (:func:`atomic_write_bytes`), so a file that exists is whole. An ``--out`` folder that exists
+complete (:func:`atomic_write_bytes`, :func:`staging_dir`), so a file that exists is whole. Outputs get the
+permissions the user's umask gives a new file or folder (``tempfile`` alone would make them private). An ``--out`` folder that exists
 and holds anything but the stage's own files is refused (:func:`refuse_occupied`).
 """
 
 from __future__ import annotations
 
+import glob
+import gzip
 import hashlib
 import os
+import shutil
 import tempfile
 from collections.abc import Iterable
 from pathlib import Path
+from typing import BinaryIO
+
+
+def umask_mode(folder: bool = False) -> int:
+    """The mode a new file (0o666) or folder (0o777) gets under the process's umask."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return (0o777 if folder else 0o666) & ~mask
+
+
+def tmp_prefix(name: str) -> str:
+    """The prefix of this process's temporary files for ``name``: ``.<name>.<pid>.`` (see :func:`clean_stale`)."""
+    return f".{name}.{os.getpid()}."
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's live process
+        return True
+    return True
+
+
+def clean_stale(parent: str | Path, name: str) -> list[Path]:
+    """Remove the temporary files and folders ``.<name>.<pid>.*.tmp`` in ``parent`` whose process is dead
+    (what a killed stage left behind); those of live processes stay. Returns what was removed."""
+    d = Path(parent)
+    if not d.is_dir():
+        return []
+    removed = []
+    for q in d.glob(f".{glob.escape(name)}.*.tmp"):
+        pid = q.name[len(name) + 2:].split(".", 1)[0]
+        if not pid.isdigit() or _alive(int(pid)):
+            continue
+        if q.is_dir() and not q.is_symlink():
+            shutil.rmtree(q, ignore_errors=True)
+        else:
+            q.unlink(missing_ok=True)
+        removed.append(q)
+    return removed
+
+
+def staging_dir(parent: str | Path, name: str) -> Path:
+    """A new temporary folder ``.<name>.<pid>.*.tmp`` in ``parent`` (the umask's folder mode), to be renamed
+    to ``name`` when complete; the leftovers of dead runs for ``name`` are removed first."""
+    Path(parent).mkdir(parents=True, exist_ok=True)
+    clean_stale(parent, name)
+    tmp = Path(tempfile.mkdtemp(prefix=tmp_prefix(name), suffix=".tmp", dir=parent))
+    tmp.chmod(umask_mode(folder=True))
+    return tmp
+
+
+def stage_for(out: str | Path) -> Path:
+    """The temporary folder in which to build output folder ``out``: beside it, or inside it when ``out``
+    is an existing empty folder (so an empty writable ``--out`` under a read-only parent works)."""
+    o = Path(out)
+    if o.is_dir() and not any(q for q in o.iterdir() if not _is_stale_of(q, o.name)):
+        return staging_dir(o, o.name)
+    return staging_dir(o.parent, o.name)
+
+
+def _is_stale_of(q: Path, name: str) -> bool:
+    pid = q.name[len(name) + 2:].split(".", 1)[0] if q.name.startswith(f".{name}.") else ""
+    return q.name.endswith(".tmp") and pid.isdigit() and not _alive(int(pid))
+
+
+def publish(tmp: Path, out: str | Path, last: tuple[str, ...] = ()) -> None:
+    """Put the finished folder ``tmp`` (from :func:`stage_for`) in place as ``out``: one rename beside it,
+    or, staged inside ``out``, each entry renamed into ``out`` with the names in ``last`` (the files that
+    say a folder is complete) moved last."""
+    o = Path(out)
+    if tmp.parent == o:
+        entries = sorted(tmp.iterdir(), key=lambda q: (q.name in last, last.index(q.name) if q.name in last else 0))
+        for q in entries:
+            os.replace(q, o / q.name)
+        tmp.rmdir()
+        return
+    if o.is_dir():
+        for q in o.iterdir():  # only leftovers of dead runs can be here (the caller refused anything else)
+            shutil.rmtree(q, ignore_errors=True) if q.is_dir() else q.unlink(missing_ok=True)
+        o.rmdir()
+    os.replace(tmp, o)
 
 
 def atomic_write_bytes(path: str | Path, payload: bytes) -> None:
     """Write ``payload`` to ``path`` through a temporary file in the same folder and a rename."""
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
+    fd, tmp = tempfile.mkstemp(prefix=tmp_prefix(p.name), suffix=".tmp", dir=p.parent)
     try:
+        os.fchmod(fd, umask_mode())
         with os.fdopen(fd, "wb") as fh:
             fh.write(payload)
         os.replace(tmp, p)
@@ -55,7 +144,55 @@ def refuse_occupied(out: str | Path, own: Iterable[str] = (), hint: str = "") ->
         return o
     if not o.is_dir():
         raise ValueError(f"{o}: --out exists and is not a folder")
+    clean_stale(o, o.name)  # what a killed run of this stage left inside
     other = sorted({p.name for p in o.iterdir()} - set(own))
     if other:
         raise ValueError(f"{o}: --out exists and holds other data ({other[0]!r}){hint}; give a new or empty folder")
     return o
+
+
+def check_writable(out: str | Path) -> None:
+    """Fail now, not after the work, when ``out`` cannot be written: creates and removes a temporary file
+    in ``out`` (an existing folder) or in the folder that would hold it. Raises the OS's error."""
+    o = Path(out)
+    d = o if o.is_dir() else o.parent
+    while not d.exists() and d != d.parent:
+        d = d.parent
+    fd, probe = tempfile.mkstemp(prefix=tmp_prefix(o.name), suffix=".tmp", dir=d)
+    os.close(fd)
+    os.unlink(probe)
+
+
+def describe_os_error(e: OSError) -> str:
+    """One line for an OS error: the path the user gave (a stage's temporary name is reported as the
+    output it was for) and the OS's reason."""
+    reason = e.strerror or type(e).__name__
+    if e.filename is None:
+        return reason
+    p = Path(str(e.filename))
+    name = p.name
+    if name.startswith(".") and name.endswith(".tmp") and name.count(".") >= 3:
+        target = name[1:].split(".")
+        # .<name>.<pid>.<random>.tmp -> <name> (the name itself may hold dots)
+        for i in range(len(target) - 1, 0, -1):
+            if target[i].isdigit():
+                return f"{p.parent}: cannot write {'.'.join(target[:i])} there ({reason})"
+    return f"{p}: {reason}"
+
+
+def open_input(path: str | Path) -> BinaryIO:
+    """Open a SUMO input file for reading as SUMO does: gzip-compressed when it starts with gzip's magic
+    bytes (``.net.xml.gz``, ``.rou.xml.gz``), plain otherwise."""
+    p = Path(path)
+    fh = p.open("rb")
+    if fh.read(2) == b"\x1f\x8b":
+        fh.close()
+        return gzip.open(p, "rb")  # type: ignore[return-value]
+    fh.seek(0)
+    return fh
+
+
+def read_input_bytes(path: str | Path) -> bytes:
+    """The (decompressed) bytes of a SUMO input file (:func:`open_input`)."""
+    with open_input(path) as fh:
+        return fh.read()

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from attnimp_sumo.common import schemas
+from attnimp_sumo.common.files import clean_stale, tmp_prefix
 from attnimp_sumo.scoring.table import scores_table
 
 
@@ -52,10 +53,11 @@ def write_scores(model: Any, dataset: str | Path, out: Path, cfg: Any, split: st
     names = list(scorers(kind, cfg))
     schema = schemas.scores(names, model.cfg.a2a_layers)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
+    clean_stale(out.parent, out.name)  # what a killed earlier run left
+    tmp = out.with_name(f"{tmp_prefix(out.name)}part.tmp")
     counts = {"scenes": 0, "agent_rows": 0}
     try:
-        with pq.ParquetWriter(tmp, schema) as writer, tqdm(total=total, unit="scene", desc="score",
+        with open(tmp, "wb") as fh, pq.ParquetWriter(fh, schema) as writer, tqdm(total=total, unit="scene", desc="score",
                                                            disable=not progress, file=sys.stderr) as bar:
             for group in _scene_groups(dataset, split, batch_size):
                 results = score_scenes(model, group, cfg)

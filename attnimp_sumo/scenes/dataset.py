@@ -8,9 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import shutil
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -20,7 +18,7 @@ import pandas as pd
 
 from attnimp_sumo.common import schemas
 from attnimp_sumo.common.config import HorizonConfig, SceneConfig
-from attnimp_sumo.common.files import refuse_occupied
+from attnimp_sumo.common.files import publish, refuse_occupied, stage_for
 from attnimp_sumo.common.scene import Scene
 from attnimp_sumo.common.schemas import RUN_FILES
 from attnimp_sumo.scenes.build import SceneError, build_scene
@@ -105,8 +103,7 @@ def build_dataset(run_dirs: Sequence[str | Path], out: str | Path, *, horizon: H
     for r in run_dirs:
         check_run_dir(r)
         run_split(r)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
+    tmp = stage_for(out)
     try:
         report = _build_into(tmp, run_dirs, horizon, scene_cfg, shard_size, progress, tqdm, time)
         # [sim] step_length is the runs' time grid (a fact of the data, read from their config.toml).
@@ -114,10 +111,8 @@ def build_dataset(run_dirs: Sequence[str | Path], out: str | Path, *, horizon: H
                                            "dataset": {"shard_size": shard_size},
                                            "sim": {"step_length": report["step_length"] or 0.0}})
         (tmp / "build_report.json").write_text(json.dumps(report, indent=2))
-        refuse_occupied(out)
-        if out.exists():
-            out.rmdir()
-        os.replace(tmp, out)
+        refuse_occupied(out, own=(tmp.name,))  # nothing appeared there meanwhile
+        publish(tmp, out, last=("index.parquet",))
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -32,7 +32,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from attnimp_sumo.common import schemas
-from attnimp_sumo.common.files import atomic_write_bytes
+from attnimp_sumo.common.files import atomic_write_bytes, open_input
 from attnimp_sumo.common.schemas import LANE_COLUMNS
 
 #: SUMO's default lane width [m] (a lane without a ``width`` attribute has it).
@@ -84,26 +84,27 @@ def lanes_of_net(net_file: str | Path) -> pd.DataFrame:
     tl_lanes: set[str] = set()
     via_chain: dict[str, str] = {}  # junction lane -> the junction lane it continues into (split at a stop line)
     try:
-        for _event, el in ET.iterparse(p, events=("end",)):
-            tag = el.tag
-            if tag == "edge":
-                rows += _edge_rows(el, p)
-                el.clear()
-            elif tag == "connection":
-                frm, to = el.get("from", ""), el.get("to", "")
-                a = f"{frm}_{el.get('fromLane', '0')}"
-                b = f"{to}_{el.get('toLane', '0')}"
-                via = el.get("via")
-                succ[a].append(via or b)
-                if via and frm.startswith(":"):
-                    via_chain[a] = via
-                if el.get("tl"):
-                    tl_lanes.add(a)
-                    if via:
-                        tl_lanes.add(via)
-                el.clear()
-            elif tag in ("junction", "tlLogic", "roundabout", "type"):
-                el.clear()
+        with open_input(p) as fh:
+            for _event, el in ET.iterparse(fh, events=("end",)):
+                tag = el.tag
+                if tag == "edge":
+                    rows += _edge_rows(el, p)
+                    el.clear()
+                elif tag == "connection":
+                    frm, to = el.get("from", ""), el.get("to", "")
+                    a = f"{frm}_{el.get('fromLane', '0')}"
+                    b = f"{to}_{el.get('toLane', '0')}"
+                    via = el.get("via")
+                    succ[a].append(via or b)
+                    if via and frm.startswith(":"):
+                        via_chain[a] = via
+                    if el.get("tl"):
+                        tl_lanes.add(a)
+                        if via:
+                            tl_lanes.add(via)
+                    el.clear()
+                elif tag in ("junction", "tlLogic", "roundabout", "type"):
+                    el.clear()
     except ET.ParseError as e:
         raise ValueError(f"{p}: not valid XML ({e})") from None
     if not rows:

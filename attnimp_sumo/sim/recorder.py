@@ -58,7 +58,7 @@ import pyarrow.parquet as pq
 
 from attnimp_sumo.common import schemas
 from attnimp_sumo.common.config import HorizonConfig, RecordConfig, SamplingConfig, SimConfig
-from attnimp_sumo.common.files import refuse_occupied
+from attnimp_sumo.common.files import open_input, refuse_occupied
 from attnimp_sumo.common.geometry import sumo_angle_to_yaw
 from attnimp_sumo.common.sampling import candidate_steps, pick_egos, step_time, time_ms
 from attnimp_sumo.common.scene import make_scene_id
@@ -333,7 +333,7 @@ def check_sumocfg(sumocfg: str | Path) -> dict[str, list[Path]]:
             parser = xml.parsers.expat.ParserCreate()
             parser.StartElementHandler = lambda name, _attrs, first=first: first.append(name) if not first else None
             try:
-                with path.open("rb") as fh:
+                with open_input(path) as fh:
                     parser.ParseFile(fh)
             except xml.parsers.expat.ExpatError as e:
                 raise ValueError(f"{path}: not valid XML ({xml.parsers.expat.errors.messages.get(e.code, e)} "

@@ -21,6 +21,7 @@ import libsumo
 import numpy as np
 
 from attnimp_sumo.common.config import SimConfig
+from attnimp_sumo.common.files import read_input_bytes
 from attnimp_sumo.common.geometry import sumo_angle_to_yaw
 
 _LIVE_SESSION: SumoSession | None = None
@@ -60,7 +61,7 @@ _LANE_RE = re.compile(rb"<lane\s")
 
 def count_lanes(net_file: str | Path) -> int:
     """Number of ``<lane>`` elements of a net (internal junction lanes included); a fast text scan."""
-    data = Path(net_file).read_bytes()
+    data = read_input_bytes(net_file)
     return len(_LANE_RE.findall(data))
 
 
@@ -115,8 +116,8 @@ class SumoSession:
         if _LIVE_SESSION is not None and _LIVE_SESSION._open:
             raise RuntimeError("a libsumo session is already open in this process (libsumo holds one)")
         try:
-            libsumo.start(self.command)
-        except libsumo.TraCIException as e:
+            _start_capturing_stderr(self.command)
+        except ValueError as e:
             raise ValueError(f"{self.sumocfg}: SUMO refused to start ({e})") from None
         self._open = True
         _LIVE_SESSION = self
@@ -328,6 +329,49 @@ _RAW_GETTERS = (
 _C = libsumo.constants
 _RAW_VARS = (_C.VAR_POSITION, _C.VAR_ANGLE, _C.VAR_SPEED, _C.VAR_ACCELERATION, _C.VAR_LANE_ID,
              _C.VAR_LANEPOSITION, _C.VAR_SIGNALS)
+
+
+def sumo_errors(text: str) -> str:
+    """SUMO's error messages in ``text`` (what it printed), continuation lines included, as one line."""
+    lines, keep = [], False
+    for line in text.splitlines():
+        if line.startswith("Error:"):
+            keep = True
+            msg = line[len("Error:"):].strip()
+            if msg and msg != "Could not parse commandline options.":
+                lines.append(msg)
+        elif keep and line.startswith(" "):
+            lines.append(line.strip())
+        else:
+            keep = False
+    return " ".join(lines)
+
+
+def _start_capturing_stderr(command: Sequence[str]) -> None:
+    """``libsumo.start`` with SUMO's stderr captured: passed on when it starts, and on a refusal turned
+    into the ValueError's reason (libsumo's exception keeps only SUMO's last message)."""
+    import os
+    import sys
+    import tempfile
+
+    err: Exception | None = None
+    with tempfile.TemporaryFile() as cap:
+        sys.stderr.flush()
+        saved = os.dup(2)
+        os.dup2(cap.fileno(), 2)
+        try:
+            libsumo.start(list(command))
+        except libsumo.TraCIException as e:
+            err = e
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        cap.seek(0)
+        text = cap.read().decode(errors="replace")
+    if err is not None:
+        raise ValueError(sumo_errors(text) or str(err))
+    if text:
+        sys.stderr.write(text)
 
 
 def sumo_binary() -> str:

@@ -1,0 +1,63 @@
+"""Argument types and the parser class of every subcommand: an option error is one line that names the
+option and what it expects, never the whole usage (``--help`` has that)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import NoReturn
+
+#: SUMO's ``--seed`` is a C int: 0 .. 2**31 - 1.
+SEED_MAX = 2**31 - 1
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """``error`` prints ``attnimp CMD: error: argument --opt: ... (see attnimp CMD --help)`` and exits 2."""
+
+    def error(self, message: str) -> NoReturn:
+        print(f"{self.prog}: error: {message} (see {self.prog} --help)", file=sys.stderr)
+        sys.exit(2)
+
+
+def seed(text: str) -> int:
+    """A simulation seed: an integer SUMO accepts (0 .. 2**31 - 1)."""
+    try:
+        v = int(str(text), 10)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer seed in 0..{SEED_MAX}, got {text!r}") from None
+    if not 0 <= v <= SEED_MAX:
+        raise argparse.ArgumentTypeError(f"expected an integer seed in 0..{SEED_MAX} (SUMO's range), got {v}")
+    return v
+
+
+def positive_int(text: str) -> int:
+    """An integer >= 1."""
+    try:
+        v = int(str(text), 10)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
+    return v
+
+
+def non_negative_int(text: str) -> int:
+    """An integer >= 0."""
+    try:
+        v = int(str(text), 10)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {v}")
+    return v
+
+
+def seconds(text: str) -> float:
+    """A time [s] > 0."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a time in seconds, got {text!r}") from None
+    if not v > 0:
+        raise argparse.ArgumentTypeError(f"expected a positive time in seconds, got {v:g}")
+    return v
