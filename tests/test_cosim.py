@@ -16,6 +16,7 @@ from attnimp_sumo.common.config import (
     CosimConfig,
     CounterfactualConfig,
     HorizonConfig,
+    ImportanceConfig,
     RecordConfig,
     RunnerConfig,
     SamplingConfig,
@@ -33,7 +34,8 @@ METRICS = ["sim_traj_delta", "sim_final_disp", "sim_max_disp", "sim_angular_delt
 
 def _settings(**cosim) -> CosimSettings:
     return CosimSettings(SimConfig(), HorizonConfig(), SceneConfig(), SAMPLING, CounterfactualConfig(),
-                         RecordConfig(), CosimConfig(save_scenes=True, **cosim), {"saliency_probes": 2},
+                         RecordConfig(), CosimConfig(save_scenes=True, **cosim),
+                         ImportanceConfig(saliency_probes=2),
                          RunnerConfig(workers=1))
 
 
@@ -57,7 +59,7 @@ def runs(tmp_path_factory):
 
     from attnimp_sumo.scenes.dataset import build_dataset
     from attnimp_sumo.sim import recorder as record
-    from attnimp_sumo.sim.runner.batch import Settings, run_batch, topk_removal_sets
+    from attnimp_sumo.sim.runner import Settings, run_batch, topk_removal_sets
 
     record.simulate(CROSS, 0, tmp / "run", end=END, sim=st.sim, horizon=st.horizon, sampling=SAMPLING,
                     rec=st.record, progress=False)
@@ -109,10 +111,10 @@ def test_cosim_scores_have_the_columns_and_values_of_attnimp_score(runs):
     a = ours.sort_values(key).reset_index(drop=True)
     b = theirs.sort_values(key).reset_index(drop=True)
     assert (a[key] == b[key]).all().all()
-    # bit-identical, except the saliency: its random probes are drawn per batch of `attnimp score`
-    # (importance.saliency), and the two batch the scenes differently
-    same = [c for c in a.columns if c not in ("score_saliency", "rank_saliency")]
-    pd.testing.assert_frame_equal(a[same], b[same], check_exact=True)
+    # bit-identical, the saliency included: its probes are drawn per scene (seeded by the scene id), not
+    # per batch, so the cosim's batches (one per branch point) give what `attnimp score` gives
+    assert {"score_saliency", "rank_saliency"} <= set(a.columns) and a["score_saliency"].notna().any()
+    pd.testing.assert_frame_equal(a, b, check_exact=True)
 
 
 def test_the_vehicles_deleted_are_the_top_k_of_the_scores_written_for_the_scene(runs):
@@ -143,7 +145,7 @@ def test_cosim_and_the_offline_pipeline_give_identical_deltas_for_the_same_delet
     assert len(m) == len(wanted) and {"loo", "set:top3_attention_last", "remove_all"} <= set(m.branch)
     for c in METRICS:
         assert (m[c].fillna(-1) == m[f"{c}_off"].fillna(-1)).all(), c
-    for c in ("ego_x", "ego_y", "ego_speed"):
+    for c in ("ego_x", "ego_y", "ego_yaw", "ego_speed", "ego_lanes"):
         assert all(np.array_equal(a, b) for a, b in zip(m[c], m[f"{c}_off"], strict=True)), c
     assert (ours[ours.branch == "control2"].identical_to_control).all()
     assert (m.sim_traj_delta > 0).any()  # some deletion moved an ego: the comparison is not all zeros
@@ -164,8 +166,8 @@ def test_a_dying_scorer_is_one_line_and_the_rerun_resumes_to_the_same_tables(run
         a = pd.read_parquet(out / f)
         b = pd.read_parquet(runs["cosim"] / f)  # the same scenes of the longer clean run
         b = b[b.scene_id.isin(a.scene_id)].reset_index(drop=True)
-        pd.testing.assert_frame_equal(a.drop(columns=[c for c in a if c.startswith("ego_")]),
-                                      b.drop(columns=[c for c in b if c.startswith("ego_")]))
+        # every column, the ego's id and tracks (ego_x, ego_y, ego_yaw, ego_speed, ego_lanes) included
+        pd.testing.assert_frame_equal(a, b, check_exact=True)
 
 
 def test_an_out_folder_of_another_config_is_refused(runs):

@@ -17,8 +17,7 @@ import pytest
 
 from attnimp_sumo.cli import main as cli_main
 from attnimp_sumo.common.config import CounterfactualConfig, RunnerConfig
-from attnimp_sumo.sim import sampler
-from attnimp_sumo.sim.runner import batch as runner
+from attnimp_sumo.sim import runner, sampler
 from tests.test_counterfactual import CF, HORIZON, SAMPLING, SCENE, SIM, make_grid
 
 SETTINGS = runner.Settings(SIM, HORIZON, SCENE, SAMPLING, CF, RunnerConfig(workers=2, task_retries=1))
@@ -139,6 +138,23 @@ def test_worker_that_dies_is_retried_then_its_scene_recorded_failed_while_the_re
     pd.testing.assert_frame_equal(comparable(got), comparable(reference[reference.scene_id != victim]))
 
 
+def test_task_past_its_timeout_is_killed_and_without_retries_its_scene_recorded_failed(
+        grid: Path, tmp_path: Path, reference: pd.DataFrame) -> None:
+    """The local pool enforces runner.task_timeout (tests/test_runner_ray.py: the same on Ray)."""
+    victim = sorted(reference.scene_id.unique())[2]  # t0 = 70 s: the first scene of the second task
+    fast = dataclasses.replace(SETTINGS, runner=RunnerConfig(workers=2, chunk_scenes=2, task_timeout=15.0,
+                                                             task_retries=0))
+    t = time.monotonic()
+    s = runner.run_batch([grid], tmp_path / "out", fast, scenes_n=6, progress=False,
+                         fault={"scene_id": victim, "mode": "worker_hang"})
+    assert time.monotonic() - t >= 15.0
+    assert s["scenes_done"] == 5 and s["scenes_failed"] == 1
+    (f,) = s["failed"]
+    assert f == {"scene_id": victim, "error": "worker timed out after 15 s (after 1 attempt(s))"}
+    got = pd.read_parquet(tmp_path / "out" / "counterfactuals.parquet")
+    pd.testing.assert_frame_equal(comparable(got), comparable(reference[reference.scene_id != victim]))
+
+
 def test_out_folder_of_another_config_is_refused(grid: Path, tmp_path: Path) -> None:
     out = tmp_path / "out"
     runner.run_batch([grid], out, SETTINGS, scenes_n=1, progress=False)
@@ -197,21 +213,6 @@ def test_removal_sets_file_adds_set_branches(grid: Path, tmp_path: Path, referen
     assert len(row) == 1 and list(row.removed_ids.iloc[0]) == ids[:1]
     loo = got[(got.scene_id == scene) & (got.branch == "loo")].iloc[0]
     assert row.sim_traj_delta.iloc[0] == loo.sim_traj_delta
-
-
-def test_ray_backend_gives_the_local_table(grid: Path, tmp_path: Path, reference: pd.DataFrame) -> None:
-    pytest.importorskip("ray")
-    import ray
-
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
-    try:
-        s = runner.run_batch([grid], tmp_path / "out", dataclasses.replace(
-            SETTINGS, runner=RunnerConfig(backend="ray", workers=2)), scenes_n=6, progress=False)
-    finally:
-        ray.shutdown()
-    assert s["scenes_done"] == 6
-    got = pd.read_parquet(tmp_path / "out" / "counterfactuals.parquet")
-    pd.testing.assert_frame_equal(comparable(got), comparable(reference))
 
 
 def test_ray_backend_missing_is_one_line(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -7,10 +7,13 @@ import dataclasses
 import sys
 from pathlib import Path
 
+from attnimp_sumo.cli import args as args_
 from attnimp_sumo.cli.sim_options import add_pool_options, add_run_options, runner_from, sim_from
 from attnimp_sumo.common.config import (
+    CosimConfig,
     CounterfactualConfig,
     HorizonConfig,
+    ImportanceConfig,
     RecordConfig,
     SamplingConfig,
     SceneConfig,
@@ -43,25 +46,25 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--checkpoint", required=True, metavar="CKPT", help="a checkpoint of `attnimp train`")
     p.add_argument("--out", required=True, metavar="DIR", help="results folder (resumed when it exists)")
     p.add_argument("--scorer", help="the scorer whose ranks choose the deletions (default attention_last)")
-    p.add_argument("--top-k", type=int, metavar="K", help="delete the K highest ranked, each alone and together "
+    p.add_argument("--top-k", type=args_.positive_int, metavar="K", help="delete the K highest ranked, each alone and together "
                    "(default 3)")
     p.add_argument("--no-bottom-k", action="store_true", help="no contrast branch of the K lowest ranked")
     p.add_argument("--every", type=float, metavar="S", help="seconds between branch points (sampling.spacing)")
-    p.add_argument("--egos", type=int, metavar="N", help="egos per branch point (sampling.egos_per_t0)")
-    p.add_argument("--seed", type=int, help="simulation seed (default: the scenario's)")
+    p.add_argument("--egos", type=args_.positive_int, metavar="N", help="egos per branch point (sampling.egos_per_t0)")
+    p.add_argument("--seed", type=args_.seed, help="simulation seed (default: the scenario's)")
     p.add_argument("--end", type=float, metavar="S", help="stop the simulation at this time [s] "
                    "(default: the scenario's end)")
     add_pool_options(p, backend_help="local (default) or Ray: one task per scenario",
                      workers_help="worker processes for several inputs (default: the cores)")
-    p.add_argument("--threads", type=int, help="torch threads of the scorer process (default 1)")
+    p.add_argument("--threads", type=args_.non_negative_int, help="torch threads of the scorer process (default 1)")
     add_run_options(p, sections="[sim] [horizon] [scene] [sampling] [record] [counterfactual] [importance] "
                     "[cosim] [runner]")
     p.set_defaults(func=main)
 
 
 def settings_from(args: argparse.Namespace):  # noqa: ANN201 - cosim.CosimSettings, imported lazily
-    from attnimp_sumo.common.config import CosimConfig
-    from attnimp_sumo.sim.cosim.run import CosimSettings
+    """The settings of ``--config`` and the options; every section checked here, before any process starts."""
+    from attnimp_sumo.sim.cosim.settings import CosimSettings
 
     data = read_config(args.config, ("sim", "horizon", "scene", "sampling", "counterfactual", "record", "cosim", "importance", "runner"))
     sim = sim_from(data, args)
@@ -77,9 +80,7 @@ def settings_from(args: argparse.Namespace):  # noqa: ANN201 - cosim.CosimSettin
     if args.no_bottom_k:
         cc = dataclasses.replace(cc, bottom_k=False)
     rn = runner_from(data, args)
-    importance = data.get("importance", {})
-    if not isinstance(importance, dict):
-        raise ValueError(f"{args.config}: [importance] must be a table")
+    importance = load_section(ImportanceConfig, data, "importance")  # a typo fails here, not in the scorer
     return CosimSettings(sim, load_section(HorizonConfig, data, "horizon"), load_section(SceneConfig, data, "scene"),
                          sampling, load_section(CounterfactualConfig, data, "counterfactual"),
                          load_section(RecordConfig, data, "record"), cc, importance, rn)

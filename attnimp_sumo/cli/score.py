@@ -64,12 +64,18 @@ def main(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.is_dir():
         raise ValueError(f"{out}: is a folder; --out names the scores file to write (e.g. {out}/scores.parquet)")
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    model = load_checkpoint(args.checkpoint)
+    if out.exists() and not config_path(out).is_file():  # only a scores file this command wrote is replaced
+        raise ValueError(f"{out}: exists and was not written by `attnimp score` (no {config_path(out).name} "
+                         f"beside it); choose a new --out")
     index = read_index(args.dataset)
     if args.split:
         index = index[index["split"] == args.split]
+    if index.empty:
+        raise ValueError(f"{args.dataset}: no scenes to score" + (f" in split {args.split!r}" if args.split else "")
+                         + " (`attnimp dataset info` lists the splits)")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    model = load_checkpoint(args.checkpoint)
     n = write_scores(model, args.dataset, out, cfg, args.split, args.batch_size, total=len(index),
                      progress=not args.quiet)
     write_config(config_path(out), {

@@ -58,6 +58,10 @@ def _simulate(args: argparse.Namespace) -> int:
                    horizon=load_section(HorizonConfig, data, "horizon"),
                    sampling=load_section(SamplingConfig, data, "sampling"),
                    rec=load_section(RecordConfig, data, "record"), progress=not args.quiet)
+    if run["scenes"] == 0:
+        print(f"attnimp simulate: warning: 0 branch points: no ego is valid over a whole window (history + "
+              f"future) between [sampling] warmup and --end {run['end']:g} s; `dataset build` will have no scene "
+              f"to build (simulate to a later --end, or lower [sampling] warmup)", file=sys.stderr)
     print(f"{args.out}: {run['rows']} vehicle rows ({run['vehicles']} vehicles, {run['teleports']} teleports) "
           f"up to t = {run['last_step']:g} s, {run['scenes']} branch points; "
           f"{run['rows'] / max(1e-9, run['sim_seconds'] + run['convert_seconds']):.0f} vehicle-updates/s",

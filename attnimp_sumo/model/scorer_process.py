@@ -1,9 +1,12 @@
 """The model side of the co-simulation: a process that scores batches of scenes (torch, no libsumo).
 
-Started by :class:`attnimp_sumo.sim.cosim.run.ScorerClient` as ``python -m attnimp_sumo.model.scorer_process`` (a
-subprocess, so it also runs under a pebble or Ray worker, whose processes may not start
-``multiprocessing`` children). Messages are length-prefixed pickles: requests on stdin, replies on the
-process's original stdout (fd 1 is pointed at stderr at start, so a stray print cannot corrupt the stream).
+Started by :class:`attnimp_sumo.sim.cosim.client.ScorerClient` as ``python -m attnimp_sumo.model.scorer_process``
+(a subprocess, so it also runs under a pebble or Ray worker, whose processes may not start
+``multiprocessing`` children). Messages are :mod:`attnimp_sumo.common.pipe` frames (length-prefixed
+pickles): requests on stdin, replies on the process's original stdout (fd 1 is pointed at stderr at
+start, so a stray print cannot corrupt the stream). ``--importance`` is the ``[importance]`` section as
+JSON (``config.to_dict`` of an ``ImportanceConfig``), rebuilt here with ``config.from_dict``; one that is
+not valid is answered ``("fatal", 0, text)``, as an unreadable checkpoint is.
 
 Requests: ``("score", request_id, [Scene, ...])``; ``None`` = finish. Replies:
 ``("ready", {"a2a_kind", "names", "layers", "load_seconds"})`` once, then per request
@@ -17,36 +20,17 @@ pipe while the scorer is busy.
 from __future__ import annotations
 
 import argparse
+import json
 import os
-import pickle
 import queue
-import struct
 import sys
 import threading
 import time
 import traceback
-from typing import Any, BinaryIO
+from typing import BinaryIO
 
-_HEADER = struct.Struct("<Q")
-
-
-def write_message(fh: BinaryIO, obj: Any) -> None:
-    """One length-prefixed pickle (protocol 5) on a binary stream, flushed."""
-    data = pickle.dumps(obj, protocol=5)
-    fh.write(_HEADER.pack(len(data)) + data)
-    fh.flush()
-
-
-def read_message(fh: BinaryIO) -> Any:
-    """The next message of a binary stream; raises EOFError at the end of the stream."""
-    head = fh.read(_HEADER.size)
-    if len(head) < _HEADER.size:
-        raise EOFError
-    n = _HEADER.unpack(head)[0]
-    data = fh.read(n)
-    if len(data) < n:
-        raise EOFError
-    return pickle.loads(data)
+from attnimp_sumo.common.config import ImportanceConfig, from_dict
+from attnimp_sumo.common.pipe import read_message, write_message
 
 
 def _reader(stream: BinaryIO, inbox: queue.Queue) -> None:
@@ -61,7 +45,7 @@ def _reader(stream: BinaryIO, inbox: queue.Queue) -> None:
             return
 
 
-def serve(checkpoint: str, importance: dict[str, Any], threads: int, die_after: int, out: BinaryIO,
+def serve(checkpoint: str, cfg: ImportanceConfig, threads: int, die_after: int, out: BinaryIO,
           stream_in: BinaryIO) -> int:
     """Load the checkpoint, then answer requests until ``None`` or the end of the input."""
     t_load = time.perf_counter()
@@ -70,14 +54,12 @@ def serve(checkpoint: str, importance: dict[str, Any], threads: int, die_after: 
     import pyarrow as pa
     import torch
 
-    from attnimp_sumo.common.config import ImportanceConfig, from_dict
     from attnimp_sumo.model.checkpoints import load_checkpoint
     from attnimp_sumo.model.importance import score_scenes, scorers
     from attnimp_sumo.scoring.table import scores_table
 
     if threads > 0:
         torch.set_num_threads(threads)
-    cfg = from_dict(ImportanceConfig, importance, "importance")
     try:
         model = load_checkpoint(checkpoint)
     except ValueError as e:
@@ -116,14 +98,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--die-after", type=int, default=0, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
-    import json
-
     out = os.fdopen(os.dup(1), "wb")
     os.dup2(2, 1)  # anything printed from here on goes to stderr, never into the reply stream
     sys.stdout = sys.stderr
     try:
-        return serve(args.checkpoint, json.loads(args.importance), args.threads, args.die_after, out,
-                     sys.stdin.buffer)
+        cfg = from_dict(ImportanceConfig, json.loads(args.importance), "importance")
+    except ValueError as e:  # JSONDecodeError included
+        write_message(out, ("fatal", 0, f"--importance: {str(e).splitlines()[0]}"))
+        return 2
+    try:
+        return serve(args.checkpoint, cfg, args.threads, args.die_after, out, sys.stdin.buffer)
     except (BrokenPipeError, KeyboardInterrupt):
         return 1
 

@@ -106,6 +106,12 @@ def build_dataset(run_dirs: Sequence[str | Path], out: str | Path, *, horizon: H
     tmp = stage_for(out)
     try:
         report = _build_into(tmp, run_dirs, horizon, scene_cfg, shard_size, progress, tqdm, time)
+        if report["built"] == 0:  # an empty dataset is an error that says why, not a silent success
+            points = sum(r["scenes"] for r in report["runs"])
+            why = ", ".join(f"{k}: {v}" for k, v in sorted(report["skipped"].items())) or "none"
+            raise ValueError(f"no scene built from {len(run_dirs)} run(s) with {points} branch point(s) (skipped: "
+                             f"{why}); a run without branch points needs a later `simulate --end` or a lower "
+                             f"[sampling] warmup")
         # [sim] step_length is the runs' time grid (a fact of the data, read from their config.toml).
         write_config(tmp / "config.toml", {"horizon": horizon, "scene": scene_cfg,
                                            "dataset": {"shard_size": shard_size},

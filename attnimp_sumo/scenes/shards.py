@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from attnimp_sumo.common import schemas
 from attnimp_sumo.common.scene import Scene
 
 SHARD_FORMAT = 1
@@ -113,7 +114,14 @@ def read_index(path: str | Path) -> pd.DataFrame:
     p = Path(path) / "index.parquet"
     if not p.is_file():
         raise ValueError(f"{Path(path)}: not a dataset folder (no index.parquet)")
-    return pd.read_parquet(p)
+    try:
+        df = pd.read_parquet(p)
+    except Exception as e:  # noqa: BLE001 - pyarrow raises several types for a file that is not Parquet
+        raise ValueError(f"{p}: not a readable Parquet file ({type(e).__name__}); rebuild the dataset with "
+                         f"`attnimp dataset build`") from None
+    schemas.require(df.columns, ("scene_id", "scenario", "split", "shard", "num_agents", "num_nodes"), p,
+                    "a damaged dataset index; rebuild the dataset with `attnimp dataset build`")
+    return df
 
 
 def _shards_of(path: str | Path, split: str | None) -> list[str]:

@@ -1,0 +1,36 @@
+"""The local backend: a pebble process pool on this machine (``runner.backend = "local"``).
+
+pebble enforces ``runner.task_timeout`` itself: a task running longer (counted from when a worker took
+it) has its worker killed and replaced, and its future raises ``TimeoutError``; a worker that dies
+makes its task's future raise ``ProcessExpired`` and is replaced too.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+from collections.abc import Callable
+from typing import Any
+
+from attnimp_sumo.sim.runner.executors import Executor
+
+
+class LocalExecutor(Executor):
+    """pebble ProcessPool: a crashed worker is replaced; ``timeout`` [s] per task."""
+
+    def __init__(self, workers: int, timeout: float) -> None:
+        import multiprocessing
+
+        from pebble import ProcessPool
+
+        self.workers = workers
+        self.timeout = timeout
+        # forkserver: workers start from a clean process (no pyarrow / tqdm threads of this one), and each
+        # worker holds one libsumo simulation at a time.
+        self.pool = ProcessPool(max_workers=workers, context=multiprocessing.get_context("forkserver"))
+
+    def submit(self, fn: Callable[..., Any], *args: Any) -> concurrent.futures.Future:
+        return self.pool.schedule(fn, args=args, timeout=self.timeout)
+
+    def close(self) -> None:
+        self.pool.stop()
+        self.pool.join()

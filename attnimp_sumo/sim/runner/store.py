@@ -1,0 +1,132 @@
+"""The counterfactual table's resumable store: one part file per scene, merged when all are done.
+
+A *scene key* is (scenario, seed, t0, ego, removal sets of the scene); its result is one part file
+``parts/<key-hash>.parquet`` (the scene's rows, written atomically, timings in its ``attnimp`` schema
+metadata) or, when it failed in this run, ``parts/<key-hash>.failed.json`` (its error). A scene with a
+part is never run again into the same ``--out``. :func:`merge` joins the parts of a list of scenes into
+``counterfactuals.parquet`` (:data:`attnimp_sumo.common.schemas.COUNTERFACTUALS`) and ``summary.json``.
+Used by ``attnimp counterfactual`` (the batch runner) and ``attnimp cosim``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from attnimp_sumo.common import schemas
+from attnimp_sumo.common.files import atomic_write_bytes, short_hash
+from attnimp_sumo.common.scene import make_scene_id
+
+#: The removal sets of one scene: ((name, removed vehicle ids), ...).
+RemovalSets = Sequence[tuple[str, Sequence[str]]]
+#: The removal sets of every scene that has any, by scene_id.
+SetsByScene = Mapping[str, RemovalSets]
+
+
+def scene_key(spec: Any, sets: RemovalSets) -> str:
+    """Hash of (scenario, seed, t0, ego, removal sets): the part file name of a scene."""
+    payload = json.dumps([spec.scenario, spec.seed, round(spec.t0 * 10), spec.ego_id,
+                          [[n, list(ids)] for n, ids in sets]])
+    return short_hash(payload)
+
+
+def part_path(out: str | Path, key: str) -> Path:
+    return Path(out) / "parts" / f"{key}.parquet"
+
+
+def failed_path(out: str | Path, key: str) -> Path:
+    return Path(out) / "parts" / f"{key}.failed.json"
+
+
+def has_part(out: str | Path, spec: Any, sets: SetsByScene) -> bool:
+    """Whether the scene ``spec`` (with its sets in ``sets``) has its rows written."""
+    return part_path(out, scene_key(spec, sets.get(spec.scene_id, ()))).exists()
+
+
+def is_settled(out: str | Path, spec: Any, sets: SetsByScene) -> bool:
+    """Whether the scene has its rows or a failure record written (nothing left to run in this run)."""
+    key = scene_key(spec, sets.get(spec.scene_id, ()))
+    return part_path(out, key).exists() or failed_path(out, key).exists()
+
+
+def write_outcome(out: str | Path, o: Any, sets: RemovalSets) -> None:
+    """Write one scene's rows (a ``counterfactual.SceneOutcome``) as its part, atomically, or its
+    failure record."""
+    key = scene_key(o.spec, sets)
+    info = {"scene_id": o.spec.scene_id, "placebo_id": o.placebo_id, "num_agents": o.num_agents,
+            "seconds": o.seconds, "branch_seconds": o.branch_seconds}
+    if o.error:
+        atomic_write_bytes(failed_path(out, key), json.dumps({**info, "error": o.error}).encode())
+        return
+    schema = schemas.counterfactuals(record_agents=bool(o.rows) and "agent_ids" in o.rows[0])
+    rows = [{k: r[k] for k in schema.names} for r in o.rows]
+    table = pa.Table.from_pylist(rows, schema=schema).replace_schema_metadata({"attnimp": json.dumps(info)})
+    atomic_write_bytes(part_path(out, key), _parquet_bytes(table))
+    failed_path(out, key).unlink(missing_ok=True)
+
+
+def merge(out: str | Path, specs: Sequence[Any], sets: SetsByScene,
+          wall_seconds: float = math.nan) -> dict[str, Any]:
+    """Merge the parts of ``specs`` into ``counterfactuals.parquet`` and write ``summary.json``
+    (returned). A scene without a part counts as failed, with its failure record's error or "not run"."""
+    out = Path(out)
+    tables, infos, failed = [], [], []
+    for s in sorted(specs, key=lambda s: s.scene_id):
+        key = scene_key(s, sets.get(s.scene_id, ()))
+        p = part_path(out, key)
+        if p.exists():
+            t = pq.read_table(p)
+            tables.append(t.replace_schema_metadata(None))
+            infos.append(json.loads((t.schema.metadata or {}).get(b"attnimp", b"{}")))
+        elif failed_path(out, key).exists():
+            failed.append(json.loads(failed_path(out, key).read_text()))
+        else:
+            failed.append({"scene_id": s.scene_id, "error": "not run"})
+    table = pa.concat_tables(tables) if tables else schemas.COUNTERFACTUALS.empty_table()
+    atomic_write_bytes(out / "counterfactuals.parquet", _parquet_bytes(table))
+    summary = _summary(table, len(specs), infos, failed, wall_seconds)
+    atomic_write_bytes(out / "summary.json", json.dumps(summary, indent=2).encode())
+    return summary
+
+
+def _summary(table: pa.Table, scenes_total: int, infos: Sequence[Mapping[str, Any]],
+             failed: Sequence[Mapping[str, Any]], wall_seconds: float) -> dict[str, Any]:
+    df = table.select(["scene_id", "branch", "identical_to_control", "ego_arrived", "common_steps"]).to_pandas()
+    c2 = df[df.branch == "control2"]
+    pl = df[df.branch == "placebo"]
+    ctrl = df[df.branch == "control"]
+    bsec = [x for i in infos for x in i.get("branch_seconds", [])]
+    return {
+        "scenes_total": scenes_total, "scenes_done": len(infos), "scenes_failed": len(failed),
+        "failed": [{"scene_id": f["scene_id"], "error": f["error"]} for f in failed],
+        "branches": len(df),
+        "control_pairs": len(c2),
+        "control_pairs_bit_identical": float(c2.identical_to_control.mean()) if len(c2) else None,
+        "placebo_branches": len(pl),
+        "placebo_ego_changed": float((~pl.identical_to_control).mean()) if len(pl) else None,
+        "placebo_unavailable": sorted(i["scene_id"] for i in infos if not i.get("placebo_id")),
+        "ego_arrived_in_control": sorted(ctrl.scene_id[ctrl.ego_arrived].tolist()),
+        "timings": {
+            "wall_seconds_this_run": wall_seconds,
+            "scene_seconds_total": float(sum(i.get("seconds", 0.0) for i in infos)),
+            "branch_seconds_mean": float(np.mean(bsec)) if bsec else None,
+            "branch_seconds_median": float(np.median(bsec)) if bsec else None,
+        },
+    }
+
+
+def _parquet_bytes(table: pa.Table) -> bytes:
+    sink = pa.BufferOutputStream()
+    pq.write_table(table, sink)
+    return sink.getvalue().to_pybytes()
+
+
+def scene_ids(specs: Sequence[Any]) -> list[str]:
+    return [make_scene_id(s.scenario, s.seed, s.t0, s.ego_id) for s in specs]

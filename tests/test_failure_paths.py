@@ -1,0 +1,251 @@
+"""What happens when things go wrong, tried as a new user would: every promise of the README's "What
+happens when things go wrong" section, run through the real command line on the tiny cross scenario.
+
+- an OS error (a read-only folder) is one line naming the path and the OS's reason, exit 1, nothing written;
+- an empty writable ``--out`` under a read-only parent works;
+- outputs follow the user's umask; a rerun removes the temporary leftovers of a killed run;
+- gzipped nets and routes are read by every stage, as SUMO reads them;
+- an option error is one line naming the option; SUMO's refusal keeps SUMO's message;
+- no command writes over one of its inputs; a damaged dataset index is one line naming what is missing;
+- an empty result is an error (or a warning naming the option to change), never a silent success.
+
+Root bypasses file permissions, so as root the read-only cases run the command without the capabilities
+that do (``setpriv`` drops CAP_DAC_OVERRIDE and CAP_DAC_READ_SEARCH), which is what a normal user sees.
+"""
+
+from __future__ import annotations
+
+import gzip
+import os
+import shutil
+import stat
+import subprocess
+import sys
+from pathlib import Path
+
+import pandas as pd
+import pyarrow.parquet as pq
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+CROSS = ROOT / "sumo_scenarios" / "tiny" / "cross"
+PASUBIO_CFG = ROOT / "sumo_scenarios" / "data" / "bologna-pasubio" / "run.sumocfg"
+ATTNIMP = [sys.executable, "-m", "attnimp_sumo"]
+NO_DAC = ["setpriv", "--inh-caps=-dac_override,-dac_read_search", "--bounding-set=-dac_override,-dac_read_search"]
+
+
+def attnimp(*args: str, cwd: Path, unprivileged: bool = False, umask: int | None = None,
+            timeout: float = 300) -> subprocess.CompletedProcess:
+    cmd = [*ATTNIMP, *map(str, args)]
+    if unprivileged and os.geteuid() == 0:
+        if shutil.which("setpriv") is None:
+            pytest.skip("running as root without setpriv: file permissions cannot be tested")
+        cmd = NO_DAC + cmd
+    return subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=timeout,
+                          preexec_fn=(lambda: os.umask(umask)) if umask is not None else None)
+
+
+def error_lines(r: subprocess.CompletedProcess) -> list[str]:
+    """stderr without progress bars and notes: what the user reads as the error."""
+    return [ln for ln in r.stderr.replace("\r", "\n").splitlines()
+            if ln.strip() and ("error" in ln or "Traceback" in ln)]
+
+
+def dead_pid() -> int:
+    p = subprocess.Popen([sys.executable, "-c", "pass"])
+    p.wait()
+    return p.pid
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory) -> dict[str, Path]:
+    """A recorded run, its dataset, a small checkpoint, its scores and a one-scene counterfactual folder."""
+    w = tmp_path_factory.mktemp("world")
+    assert attnimp("simulate", CROSS, "--seed", "0", "--end", "95", "--out", "run", "--quiet", cwd=w,
+                   umask=0o022).returncode == 0
+    assert attnimp("dataset", "build", "run", "--out", "data", cwd=w, umask=0o022).returncode == 0
+    code = ("from attnimp_sumo.common.config import ModelConfig; from attnimp_sumo.model.network import build_model; "
+            "from attnimp_sumo.model.checkpoints import save_checkpoint; "
+            "save_checkpoint('ck.pt', build_model(ModelConfig(hidden=16, actor_channels=(8, 16), num_modes=2), seed=0))")
+    subprocess.run([sys.executable, "-c", code], cwd=w, check=True)
+    assert attnimp("score", "--checkpoint", "ck.pt", "--dataset", "data", "--out", "scores.parquet", "--quiet",
+                   cwd=w, umask=0o022).returncode == 0
+    r = attnimp("counterfactual", "run", "--scenes", "1", "--out", "cf", "--no-progress", cwd=w, umask=0o022)
+    assert r.returncode == 0, r.stderr
+    return {"dir": w, "run": w / "run", "data": w / "data", "ck": w / "ck.pt", "scores": w / "scores.parquet",
+            "cf": w / "cf"}
+
+
+@pytest.fixture()
+def read_only(world) -> Path:
+    d = world["dir"] / "ro"
+    d.mkdir(exist_ok=True)
+    d.chmod(0o555)
+    yield d
+    d.chmod(0o755)
+
+
+STAGES = {
+    "scenarios generate": ["scenarios", "generate", "--family", "grid", "--seed", "1", "--out", "{ro}/x"],
+    "scenarios import": ["scenarios", "import", str(PASUBIO_CFG), "--out", "{ro}/x", "--end", "60"],
+    "simulate": ["simulate", str(CROSS), "--seed", "0", "--end", "95", "--out", "{ro}/x", "--quiet"],
+    "dataset build": ["dataset", "build", "run", "--out", "{ro}/x"],
+    "score": ["score", "--checkpoint", "ck.pt", "--dataset", "data", "--out", "{ro}/x.parquet", "--quiet"],
+    "counterfactual": ["counterfactual", "run", "--scenes", "1", "--out", "{ro}/x", "--no-progress"],
+    "report": ["report", "--scores", "scores.parquet", "--counterfactuals", "cf", "--out", "{ro}/x",
+               "--bootstrap", "20"],
+    "evaluate": ["evaluate", "--checkpoint", "ck.pt", "--dataset", "data", "--out", "{ro}/x"],
+    "demo": ["demo", "--smallest", "--out", "{ro}/x"],
+}
+
+
+@pytest.mark.parametrize("stage", sorted(STAGES))
+def test_a_read_only_folder_is_one_line_naming_it_and_nothing_is_written(world, read_only, stage) -> None:
+    args = [a.replace("{ro}", str(read_only)) for a in STAGES[stage]]
+    r = attnimp(*args, cwd=world["dir"], unprivileged=True)
+    errs = error_lines(r)
+    assert r.returncode == 1, r.stderr
+    assert len(errs) == 1 and "Traceback" not in r.stderr, r.stderr
+    assert str(read_only) in errs[0] or "ro" in errs[0].split(":")[1], errs[0]
+    assert "Permission denied" in errs[0]
+    assert list(read_only.iterdir()) == []
+
+
+@pytest.mark.parametrize("stage", ["simulate", "dataset build"])
+def test_an_empty_writable_out_under_a_read_only_parent_is_built_in_place(world, read_only, stage) -> None:
+    read_only.chmod(0o755)
+    out = read_only / f"out-{stage.replace(' ', '-')}"
+    out.mkdir()
+    out.chmod(0o777)
+    read_only.chmod(0o555)
+    args = [a.replace("{ro}/x", str(out)) for a in STAGES[stage]]
+    r = attnimp(*args, cwd=world["dir"], unprivileged=True)
+    assert r.returncode == 0, r.stderr
+    names = sorted(p.name for p in out.iterdir())
+    assert "config.toml" in names and not [n for n in names if n.endswith(".tmp")]
+    read_only.chmod(0o755)
+    shutil.rmtree(out)
+
+
+def _modes(folder: Path) -> set[int]:
+    return {stat.S_IMODE(p.stat().st_mode) for p in folder.rglob("*") if p.is_file()}
+
+
+def test_outputs_follow_the_umask(world, tmp_path) -> None:
+    # the fixture ran every stage under umask 022: every output file is 0644, whatever wrote it
+    for key in ("run", "data", "cf"):
+        assert _modes(world[key]) == {0o644}, key
+    assert stat.S_IMODE(world["scores"].stat().st_mode) == 0o644
+    assert stat.S_IMODE((world["dir"] / "scores.config.toml").stat().st_mode) == 0o644
+    assert stat.S_IMODE(world["data"].stat().st_mode) == 0o755
+    r = attnimp("dataset", "build", world["run"], "--out", "private", cwd=tmp_path, umask=0o077)
+    assert r.returncode == 0, r.stderr
+    assert _modes(tmp_path / "private") == {0o600}
+    assert stat.S_IMODE((tmp_path / "private").stat().st_mode) == 0o700
+
+
+def test_a_rerun_removes_the_leftovers_of_a_killed_run_and_keeps_a_live_ones(world, tmp_path) -> None:
+    dead, live = dead_pid(), os.getpid()
+    (tmp_path / f".data.{dead}.abc.tmp").mkdir()
+    (tmp_path / f".data.{dead}.abc.tmp" / "shard-00000.npz").write_bytes(b"half")
+    (tmp_path / f".data.{live}.def.tmp").mkdir()
+    (tmp_path / f".s.parquet.{dead}.part.tmp").write_bytes(b"half")
+    assert attnimp("dataset", "build", world["run"], "--out", "data", cwd=tmp_path).returncode == 0
+    r = attnimp("score", "--checkpoint", world["ck"], "--dataset", "data", "--out", "s.parquet", "--quiet",
+                cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    left = sorted(p.name for p in tmp_path.iterdir() if p.name.endswith(".tmp"))
+    assert left == [f".data.{live}.def.tmp"]
+
+
+def test_gzipped_nets_and_routes_are_read_by_every_stage(world, tmp_path) -> None:
+    gz = tmp_path / "cross-gz"
+    shutil.copytree(CROSS, gz)
+    for name in ("cross.net.xml", "cross.rou.xml"):
+        (gz / f"{name}.gz").write_bytes(gzip.compress((gz / name).read_bytes()))
+        (gz / name).unlink()
+    cfg = gz / "scenario.sumocfg"
+    cfg.write_text(cfg.read_text().replace("cross.net.xml", "cross.net.xml.gz").replace("cross.rou.xml", "cross.rou.xml.gz"))
+    r = attnimp("simulate", gz, "--seed", "0", "--end", "95", "--out", "run", "--quiet", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    for table in ("vehicles.parquet", "lanes.parquet", "scenes.parquet"):
+        assert pq.read_table(tmp_path / "run" / table).equals(pq.read_table(world["run"] / table)), table
+    assert attnimp("dataset", "build", "run", "--out", "data", cwd=tmp_path).returncode == 0
+    a, b = pd.read_parquet(tmp_path / "data" / "index.parquet"), pd.read_parquet(world["data"] / "index.parquet")
+    pd.testing.assert_frame_equal(a, b)
+    r = attnimp("counterfactual", "run", "--scenes", "1", "--out", "cf", "--no-progress", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    keep = ["scene_id", "branch", "sim_traj_delta", "ego_x", "ego_y"]
+    pd.testing.assert_frame_equal(pd.read_parquet(tmp_path / "cf" / "counterfactuals.parquet")[keep],
+                                  pd.read_parquet(world["cf"] / "counterfactuals.parquet")[keep])
+
+
+@pytest.mark.parametrize(("args", "option"), [
+    (["simulate", str(CROSS), "--seed", "-1", "--out", "x"], "--seed"),
+    (["simulate", str(CROSS), "--seed", "99999999999", "--out", "x"], "--seed"),
+    (["counterfactual", "run", "--scenes", "abc", "--out", "x"], "--scenes"),
+    (["counterfactual", "run", "--seed", "-1", "--out", "x"], "--seed"),
+    (["score", "--checkpoint", "ck.pt", "--dataset", "data", "--out", "x.parquet", "--batch-size", "0"], "--batch-size"),
+    (["scenarios", "generate", "--family", "grid", "--seed", "-3", "--out", "x"], "--seed"),
+])
+def test_an_option_error_is_one_line_naming_the_option(world, args, option) -> None:
+    r = attnimp(*args, cwd=world["dir"])
+    assert r.returncode == 2
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and option in lines[0] and "usage:" not in r.stderr, r.stderr
+    assert not (world["dir"] / "x").exists()
+
+
+def test_sumos_refusal_keeps_sumos_own_message(tmp_path) -> None:
+    bad = tmp_path / "bad"
+    shutil.copytree(CROSS, bad)
+    rou = bad / "cross.rou.xml"
+    text = rou.read_text()
+    i = text.index('edges="')
+    rou.write_text(text[:i] + 'edges="no_such_edge' + text[text.index('"', i + 7):])
+    r = attnimp("simulate", bad, "--seed", "1", "--out", "run", cwd=tmp_path)
+    errs = error_lines(r)
+    assert r.returncode == 2 and len(errs) == 1, r.stderr
+    assert "no_such_edge" in errs[0] and "is not known" in errs[0]
+    assert not (tmp_path / "run").exists()
+
+
+def test_no_command_writes_over_one_of_its_inputs(world) -> None:
+    index = world["data"] / "index.parquet"
+    before = index.read_bytes()
+    for target in (index, world["run"] / "vehicles.parquet"):
+        old = target.read_bytes()
+        r = attnimp("score", "--checkpoint", "ck.pt", "--dataset", "data", "--out", target, "--quiet",
+                    cwd=world["dir"])
+        assert r.returncode == 2 and "not written by `attnimp score`" in r.stderr, r.stderr
+        assert target.read_bytes() == old
+    assert index.read_bytes() == before
+    # a scores file that `attnimp score` wrote may be written again
+    r = attnimp("score", "--checkpoint", "ck.pt", "--dataset", "data", "--out", "scores.parquet", "--quiet",
+                cwd=world["dir"])
+    assert r.returncode == 0, r.stderr
+
+
+def test_a_damaged_dataset_index_is_one_line_naming_the_file_and_what_is_missing(world, tmp_path) -> None:
+    data = tmp_path / "data"
+    shutil.copytree(world["data"], data)
+    pd.read_parquet(data / "index.parquet").drop(columns=["shard"]).to_parquet(data / "index.parquet")
+    for args in (["dataset", "info", data], ["score", "--checkpoint", world["ck"], "--dataset", data,
+                                             "--out", tmp_path / "s.parquet"]):
+        r = attnimp(*args, cwd=tmp_path)
+        errs = error_lines(r)
+        assert r.returncode == 2 and len(errs) == 1 and "Traceback" not in r.stderr, r.stderr
+        assert "index.parquet" in errs[0] and "'shard'" in errs[0]
+
+
+def test_an_empty_result_says_why_and_names_the_option(world, tmp_path) -> None:
+    r = attnimp("simulate", CROSS, "--seed", "0", "--end", "30", "--out", "early", "--quiet", cwd=tmp_path)
+    assert r.returncode == 0 and "0 branch points" in r.stderr and "--end" in r.stderr, r.stderr
+    r = attnimp("dataset", "build", "early", "--out", "data", cwd=tmp_path)
+    errs = error_lines(r)
+    assert r.returncode == 2 and len(errs) == 1 and "no scene built" in errs[0] and "--end" in errs[0], r.stderr
+    assert not (tmp_path / "data").exists()
+    r = attnimp("score", "--checkpoint", world["ck"], "--dataset", world["data"], "--split", "train",
+                "--out", "s.parquet", cwd=tmp_path)
+    assert r.returncode == 2 and "no scenes to score" in r.stderr, r.stderr
+    assert not (tmp_path / "s.parquet").exists()
