@@ -1,5 +1,6 @@
 """Read and join the report's inputs: scores files (``attnimp score``) and counterfactuals folders
-(``attnimp counterfactual``), following their file contracts (README; ``attnimp_sumo.sim.runner.batch.SCHEMA``).
+(``attnimp counterfactual``), following their file contracts (``attnimp_sumo.common.schemas``: the definition
+the writers use).
 
 The join: agent rows of a scores file meet the ``loo`` branch whose ``removed_ids == [agent_id]`` of the
 same scene; the scene's ``remove_all`` score row meets the ``remove_all`` branch; the ``control`` branch
@@ -15,12 +16,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-SCORE_REQUIRED = ("scene_id", "scenario", "row_kind", "agent_id", "a2a_kind", "x", "y", "distance",
-                  "gamma_l1", "gamma_l2", "attention_last", "attention_max", "attention_mean",
-                  "pred_traj_delta", "pred_error_delta", "pred_angular_delta",
-                  "pred_after_x", "pred_after_y", "pred_before_x", "pred_before_y")
-CF_REQUIRED = ("scene_id", "scenario", "ego_id", "branch", "removed_ids", "sim_traj_delta",
-               "sim_angular_delta", "common_steps", "ego_x", "ego_y")
+from attnimp_sumo.common import schemas
+
+SCORE_REQUIRED = schemas.SCORES_REQUIRED
+CF_REQUIRED = schemas.COUNTERFACTUALS_REQUIRED
 FAMILIES = ("grid", "spider", "rand", "arterial")
 
 
@@ -158,12 +157,61 @@ def _cf_errors(df: pd.DataFrame, ctrl: pd.DataFrame, horizon: int) -> pd.DataFra
     return df.assign(cf_ade=after, cf_ade_before=before, cf_error_delta=after - before)
 
 
+#: What defines a scene's agents and window: inputs that disagree on these do not join.
+SCENE_KEYS = {"scene": ("radius", "max_agents"), "horizon": ("history_steps", "future_steps")}
+
+
+def _read_toml(path: Path) -> dict:
+    import tomllib
+
+    try:
+        with path.open("rb") as fh:
+            return tomllib.load(fh)
+    except (OSError, tomllib.TOMLDecodeError):
+        return {}
+
+
+def scene_definition(path: Path, kind: str) -> tuple[dict, str] | None:
+    """The recorded ``[scene]``/``[horizon]`` values that define a scene, for a scores file (from its
+    ``scores.config.toml``'s dataset, or the cosim folder it lies in) or a counterfactuals folder, with
+    the file they come from; None when the input records none (e.g. synthetic data)."""
+    candidates: list[Path] = []
+    if kind == "scores":
+        own = _read_toml(path.with_name(f"{path.stem}.config.toml"))
+        ds = own.get("score", {}).get("dataset")
+        if ds:
+            candidates.append(Path(ds) / "config.toml")
+        candidates.append(path.parent / "config.toml")  # a cosim folder's scores
+    else:
+        candidates.append(path / "config.toml")
+    for c in candidates:
+        data = _read_toml(c) if c.is_file() else {}
+        if "scene" in data:
+            return {f"[{sec}] {k}": data.get(sec, {}).get(k) for sec, keys in SCENE_KEYS.items() for k in keys}, str(c)
+    return None
+
+
+def check_scene_definitions(scores_paths: list[str | Path], cf_dirs: list[str | Path]) -> None:
+    """Refuse, in one line with both values, inputs whose recorded configs disagree on what defines a scene
+    (``SCENE_KEYS``): their agent sets or horizons differ, so joining them would compare unlike things."""
+    seen = [(d, src, str(p)) for kind, paths in (("scores", scores_paths), ("counterfactuals", cf_dirs))
+            for p in paths if (r := scene_definition(Path(p), kind)) is not None for d, src in [r]]
+    for d, src, p in seen[1:]:
+        d0, src0, p0 = seen[0]
+        diff = [k for k in d0 if d0.get(k) is not None and d.get(k) is not None and d0[k] != d[k]]
+        if diff:
+            k = diff[0]
+            raise ValueError(f"{p} and {p0} were made with different scenes: {k} = {d[k]} ({src}) vs {d0[k]} "
+                             f"({src0}); rebuild one of them with the other's config")
+
+
 def load_inputs(scores_paths: list[str | Path], cf_dirs: list[str | Path]) -> Inputs:
     """Read every input, check it, and join scores with the simulation (see :class:`Inputs`)."""
     if not scores_paths:
         raise ValueError("--scores: at least one scores file is needed")
     if not cf_dirs:
         raise ValueError("--counterfactuals: at least one counterfactuals folder is needed")
+    check_scene_definitions(scores_paths, cf_dirs)
     cf = read_counterfactuals(cf_dirs)
     cf_desc = ", ".join(str(d) for d in cf_dirs)
     sc = read_scores(scores_paths, set(cf["scene_id"].astype(str)), cf_desc)

@@ -1,7 +1,7 @@
 """A synthetic ``scores.parquet`` + ``counterfactuals/`` pair with known relationships.
 
 For tests of the report and for a demo fixture: the files follow the contracts of ``attnimp score`` and
-``attnimp counterfactual`` (README and ``attnimp_sumo.sim.runner.batch.SCHEMA``), and the relationships the report must recover are built in:
+``attnimp counterfactual`` (README and ``attnimp_sumo.common.schemas``), and the relationships the report must recover are built in:
 
 - per scene, the most attended agent T (``attention_last``) has normalised attention
   ``a = 0.35 + 0.06 z1`` and sim traj delta ``d = 2.0 + 0.5 z2`` [m], with corr(z1, z2) = ``rho_sim``

@@ -35,7 +35,8 @@ from attnimp_sumo.common.config import (
     to_dict,
     write_config,
 )
-from attnimp_sumo.common.files import atomic_write_bytes
+from attnimp_sumo.common.files import atomic_write_bytes, lock_folder
+from attnimp_sumo.common.processes import die_with_parent
 
 SHIPPED_CHECKPOINTS = Path(__file__).parent / "checkpoints"
 
@@ -212,7 +213,7 @@ def _run(stage: Stage, log: Callable[[str], None]) -> None:
         return
     log(f"[run ] {stage.name}: attnimp {' '.join(stage.argv)}")
     t = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-m", "attnimp_sumo", *stage.argv], check=False)
+    proc = subprocess.run([sys.executable, "-m", "attnimp_sumo", *stage.argv], check=False, preexec_fn=die_with_parent)
     if proc.returncode != 0:
         raise StageFailed(f"stage {stage.name!r} failed (exit {proc.returncode}; its own message is above); "
                           f"rerun the same command to resume after fixing it")
@@ -264,7 +265,7 @@ def _drive(queue: list[Stage], running: dict[subprocess.Popen, tuple[Stage, floa
             path = logs / f"{_slug(st.name)}.log"
             log(f"[run ] {st.name} (side by side; log {path}): attnimp {' '.join(st.argv)}")
             with path.open("wb") as fh:
-                proc = subprocess.Popen([sys.executable, "-m", "attnimp_sumo", *st.argv], stdout=fh,
+                proc = subprocess.Popen([sys.executable, "-m", "attnimp_sumo", *st.argv], preexec_fn=die_with_parent, stdout=fh,
                                         stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
             running[proc] = (st, time.perf_counter(), path)
         time.sleep(0.2)
@@ -294,6 +295,14 @@ def run_study(study: Study, work: Path, *, train: bool = False, log: Callable[[s
     """Run (or resume) every stage; returns the report's index.html."""
     work = work.resolve()
     work.mkdir(parents=True, exist_ok=True)
+    lock = lock_folder(work)  # a second live study on this folder is refused; a killed one's lock is taken over
+    try:
+        return _run_study(study, work, train, log)
+    finally:
+        os.close(lock)
+
+
+def _run_study(study: Study, work: Path, train: bool, log: Callable[[str], None]) -> Path:
     cfg = work / "study.toml"
     wanted = to_dict(study.sections())
     if cfg.exists():

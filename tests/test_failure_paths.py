@@ -22,6 +22,8 @@ import stat
 import subprocess
 import sys
 from pathlib import Path
+from time import monotonic as time_now
+from time import sleep
 
 import pandas as pd
 import pyarrow.parquet as pq
@@ -249,3 +251,109 @@ def test_an_empty_result_says_why_and_names_the_option(world, tmp_path) -> None:
                 "--out", "s.parquet", cwd=tmp_path)
     assert r.returncode == 2 and "no scenes to score" in r.stderr, r.stderr
     assert not (tmp_path / "s.parquet").exists()
+
+
+# ------------------------------------------------------------------------------ runs that fail or die
+
+
+def test_a_start_that_did_no_work_leaves_nothing_and_the_corrected_rerun_runs(world, tmp_path) -> None:
+    bad = tmp_path / "bad"
+    shutil.copytree(CROSS, bad)
+    rou = bad / "cross.rou.xml"
+    text = rou.read_text()
+    i = text.index('edges="')
+    rou.write_text(text[:i] + 'edges="no_such_edge' + text[text.index('"', i + 7):])
+    r = attnimp("counterfactual", bad, "--scenes", "1", "--out", "cf", "--no-progress", cwd=tmp_path)
+    assert r.returncode == 2 and "no_such_edge" in r.stderr
+    assert not (tmp_path / "cf").exists()
+    # too early an --end: no scene to run; the corrected command then runs in the same --out
+    r = attnimp("counterfactual", CROSS, "--scenes", "1", "--end", "20", "--out", "cf", "--no-progress", cwd=tmp_path)
+    assert r.returncode == 2 and "no scenes" in r.stderr, r.stderr
+    assert not (tmp_path / "cf").exists()
+    r = attnimp("counterfactual", CROSS, "--scenes", "1", "--end", "95", "--out", "cf", "--no-progress", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+
+
+def test_cosim_after_a_rejected_checkpoint_accepts_the_corrected_rerun(world, tmp_path) -> None:
+    (tmp_path / "broken.pt").write_bytes(b"not a checkpoint")
+    r = attnimp("cosim", CROSS, "--checkpoint", "broken.pt", "--end", "75", "--out", "co", cwd=tmp_path)
+    assert r.returncode != 0 and len(error_lines(r)) == 1, r.stderr
+    assert not (tmp_path / "co").exists() or not any((tmp_path / "co").iterdir())
+    r = attnimp("cosim", CROSS, "--checkpoint", world["ck"], "--end", "75", "--out", "co", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+
+
+def _parts(out: Path) -> set[str]:
+    return {p.name for p in (out / "parts").glob("*.parquet")} if (out / "parts").is_dir() else set()
+
+
+def test_an_out_in_use_is_refused_and_killing_the_command_stops_its_workers(world, tmp_path) -> None:
+    args = [*ATTNIMP, "counterfactual", str(world["run"]), "--out", "cf", "--no-progress", "--workers", "1"]
+    main = subprocess.Popen(args, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time_now() + 120
+        while not _parts(tmp_path / "cf") and time_now() < deadline and main.poll() is None:
+            sleep(0.1)
+        assert _parts(tmp_path / "cf"), "no part appeared before the kill"
+        r = attnimp("counterfactual", world["run"], "--out", "cf", "--no-progress", cwd=tmp_path)
+        assert r.returncode == 2 and f"process {main.pid}" in r.stderr and "in use" in r.stderr, r.stderr
+        main.kill()  # the main process only: its worker must stop on its own
+        main.wait()
+        sleep(3.0)  # the worker notices within its 0.5 s watch interval
+        before = _parts(tmp_path / "cf")
+        sleep(3.0)
+        assert _parts(tmp_path / "cf") == before, "a worker went on writing parts after the command was killed"
+    finally:
+        if main.poll() is None:
+            main.kill()
+    r = attnimp("counterfactual", world["run"], "--out", "cf", "--no-progress", cwd=tmp_path)  # the lock is taken over
+    assert r.returncode == 0, r.stderr
+    ref = attnimp("counterfactual", world["run"], "--out", "cf-ref", "--no-progress", cwd=tmp_path)
+    assert ref.returncode == 0
+    assert pq.read_table(tmp_path / "cf" / "counterfactuals.parquet").equals(
+        pq.read_table(tmp_path / "cf-ref" / "counterfactuals.parquet"))
+
+
+def test_every_retry_is_in_the_summary(world, tmp_path) -> None:
+    from attnimp_sumo.common.config import RunnerConfig
+    from attnimp_sumo.sim import runner
+
+    settings = runner.Settings(*_default_sim_settings(), RunnerConfig(workers=1, task_retries=1))
+    victim = runner.resolve_source(world["run"]).scenes[0].scene_id
+    s = runner.run_batch([world["run"]], tmp_path / "a", settings, scenes_n=2, progress=False,
+                         fault={"scene_id": victim, "branch": "control2", "mode": "exit", "times": 1})
+    branch = [r for r in s["retries"] if r["what"] == "branch"]
+    assert s["scenes_failed"] == 0 and len(branch) == 1
+    assert branch[0]["scene_id"] == victim and branch[0]["attempt"] == 1 and branch[0]["retried"]
+    assert "exited with code 3" in branch[0]["error"] and branch[0]["time"] > 0
+    s = runner.run_batch([world["run"]], tmp_path / "b", settings, scenes_n=2, progress=False,
+                         fault={"scene_id": victim, "mode": "worker_exit", "times": 1})
+    worker = [r for r in s["retries"] if r["what"] == "worker"]
+    assert s["scenes_failed"] == 0 and len(worker) == 1 and worker[0]["scene_id"] == victim
+    assert "worker died" in worker[0]["error"] and worker[0]["retried"]
+
+
+def _default_sim_settings():
+    from attnimp_sumo.common.config import (
+        CounterfactualConfig,
+        HorizonConfig,
+        SamplingConfig,
+        SceneConfig,
+        SimConfig,
+    )
+
+    return SimConfig(), HorizonConfig(), SceneConfig(), SamplingConfig(), CounterfactualConfig()
+
+
+def test_the_report_refuses_scores_and_counterfactuals_of_different_scenes(world, tmp_path) -> None:
+    (tmp_path / "small.toml").write_text("[scene]\nradius = 30.0\n")
+    assert attnimp("dataset", "build", world["run"], "--out", "data30", "--config", "small.toml",
+                   cwd=tmp_path).returncode == 0
+    assert attnimp("score", "--checkpoint", world["ck"], "--dataset", "data30", "--out", "s30.parquet", "--quiet",
+                   cwd=tmp_path).returncode == 0
+    r = attnimp("report", "--scores", "s30.parquet", "--counterfactuals", world["cf"], "--out", "rep",
+                "--bootstrap", "20", cwd=tmp_path)
+    errs = error_lines(r)
+    assert r.returncode == 2 and len(errs) == 1, r.stderr
+    assert "[scene] radius" in errs[0] and "30.0" in errs[0] and "100.0" in errs[0]
+    assert not (tmp_path / "rep").exists()

@@ -242,8 +242,9 @@ class RunnerConfig:
         split in time order into tasks that each simulate from the start to their first scene, so one
         long scenario spreads over all workers instead of holding one while the others idle.
     task_timeout [s]: a task (up to ``chunk_scenes`` scenes of one scenario) running longer is killed and retried.
-    task_retries: a task whose worker died or timed out is retried this many times (resuming from the
-        scenes already written), then its remaining scenes are recorded as failed.
+    task_retries: a task whose worker died or timed out is resubmitted for the scenes not yet written; the
+        scene the worker was on counts an attempt, and after this many retries that scene is recorded as
+        failed while the others go on (both backends).
     address: Ray cluster address (``auto``, ``ray://host:port``); empty = start a local Ray.
     """
 

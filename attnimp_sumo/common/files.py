@@ -8,6 +8,7 @@ and holds anything but the stage's own files is refused (:func:`refuse_occupied`
 
 from __future__ import annotations
 
+import fcntl
 import glob
 import gzip
 import hashlib
@@ -17,6 +18,8 @@ import tempfile
 from collections.abc import Iterable
 from pathlib import Path
 from typing import BinaryIO
+
+from attnimp_sumo.common.processes import alive
 
 
 def umask_mode(folder: bool = False) -> int:
@@ -31,26 +34,19 @@ def tmp_prefix(name: str) -> str:
     return f".{name}.{os.getpid()}."
 
 
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # another user's live process
-        return True
-    return True
-
-
-def clean_stale(parent: str | Path, name: str) -> list[Path]:
-    """Remove the temporary files and folders ``.<name>.<pid>.*.tmp`` in ``parent`` whose process is dead
-    (what a killed stage left behind); those of live processes stay. Returns what was removed."""
+def clean_stale(parent: str | Path, name: str | None = None) -> list[Path]:
+    """Remove the temporary files and folders ``.<name>.<pid>.<random>.tmp`` in ``parent`` (any name when
+    ``name`` is None) whose process is dead: what a killed stage left behind. Those of live processes stay.
+    Returns what was removed."""
     d = Path(parent)
     if not d.is_dir():
         return []
     removed = []
-    for q in d.glob(f".{glob.escape(name)}.*.tmp"):
-        pid = q.name[len(name) + 2:].split(".", 1)[0]
-        if not pid.isdigit() or _alive(int(pid)):
+    pattern = f".{glob.escape(name)}.*.tmp" if name is not None else ".*.tmp"
+    for q in d.glob(pattern):
+        parts = q.name.split(".")
+        pid = parts[-3] if len(parts) >= 4 else ""
+        if not pid.isdigit() or alive(int(pid)):
             continue
         if q.is_dir() and not q.is_symlink():
             shutil.rmtree(q, ignore_errors=True)
@@ -80,8 +76,9 @@ def stage_for(out: str | Path) -> Path:
 
 
 def _is_stale_of(q: Path, name: str) -> bool:
-    pid = q.name[len(name) + 2:].split(".", 1)[0] if q.name.startswith(f".{name}.") else ""
-    return q.name.endswith(".tmp") and pid.isdigit() and not _alive(int(pid))
+    parts = q.name.split(".")
+    pid = parts[-3] if q.name.startswith(f".{name}.") and len(parts) >= 4 else ""
+    return q.name.endswith(".tmp") and pid.isdigit() and not alive(int(pid))
 
 
 def publish(tmp: Path, out: str | Path, last: tuple[str, ...] = ()) -> None:
@@ -196,3 +193,26 @@ def read_input_bytes(path: str | Path) -> bytes:
     """The (decompressed) bytes of a SUMO input file (:func:`open_input`)."""
     with open_input(path) as fh:
         return fh.read()
+
+
+#: The lock file of a folder held by a live run (:func:`lock_folder`).
+LOCK = ".lock"
+
+
+def lock_folder(folder: str | Path) -> int:
+    """Hold ``folder`` (which must exist) for this process: an exclusive ``flock`` on ``folder/.lock``,
+    released by the OS when the process ends however it ends, so a killed run's lock is simply taken over.
+    Returns the file descriptor (close it to release). A folder held by a live process is refused in one
+    line naming that process's id."""
+    d = Path(folder)
+    fd = os.open(d / LOCK, os.O_RDWR | os.O_CREAT, umask_mode())
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+        os.close(fd)
+        raise ValueError(f"{d}: in use by a live run (process {holder}); wait for it to finish or use "
+                         f"another --out") from None
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+    return fd

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from attnimp_sumo.common.config import CounterfactualConfig
+from attnimp_sumo.common.processes import die_with_parent
 from attnimp_sumo.sim import session as simmod
 
 
@@ -120,19 +121,6 @@ def _apply_fault(fault: Fault | None, scene_id: str, branch: str, attempt: int) 
         raise RuntimeError("injected fault")
 
 
-def die_with_parent() -> None:
-    """Linux: the child gets SIGKILL when its parent dies (a killed worker leaves no orphan branches)."""
-    parent = os.getppid()
-    try:
-        import ctypes
-
-        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        return
-    if os.getppid() != parent:  # the parent died before prctl
-        os._exit(4)
-
-
 def _child(session: simmod.SumoSession, w: int, spec: Any, branch: Branch, steps: int,
            agent_ids: Sequence[str], fault: Fault | None, attempt: int) -> None:
     """Body of a forked branch: never returns (``os._exit``)."""
@@ -169,13 +157,15 @@ class _Running:
 def run_forked(session: simmod.SumoSession, spec: Any, branches: Sequence[Branch], steps: int, *,
                cfg: CounterfactualConfig, agent_ids: Sequence[str] = (), concurrency: int = 1,
                fault: Fault | None = None, on_branch: Callable[[], None] | None = None,
-               cpu: list[float] | None = None) -> tuple[list[BranchTrack], list[float]]:
+               cpu: list[float] | None = None, retries: list[dict[str, Any]] | None = None,
+               ) -> tuple[list[BranchTrack], list[float]]:
     """Run ``branches`` as forked children of the live simulation, at most ``concurrency`` at a time.
 
     A child that dies, raises or outlives ``cfg.branch_timeout`` is killed, reaped and retried
     ``cfg.branch_retries`` times; then :class:`BranchFailed` names the branch and the error.
     Returns the tracks in the order of ``branches`` and each branch's wall time [s]; ``cpu``, when
-    given, receives each branch child's CPU time [s] (user + system, page copies included).
+    given, receives each branch child's CPU time [s] (user + system, page copies included); ``retries``,
+    when given, a record of every failed attempt that was retried or gave up (what, when, attempt, error).
     """
     pending = [(i, 0) for i in range(len(branches))]
     pending.reverse()
@@ -210,7 +200,7 @@ def run_forked(session: simmod.SumoSession, spec: Any, branches: Sequence[Branch
                 if cpu is not None and not err:
                     cpu.append(usage.ru_utime + usage.ru_stime)
                 if err:
-                    _retry_or_fail(job, err, branches, cfg, pending)
+                    _retry_or_fail(job, err, branches, cfg, pending, retries)
                 elif on_branch:
                     on_branch()
             now = time.perf_counter()
@@ -218,7 +208,7 @@ def run_forked(session: simmod.SumoSession, spec: Any, branches: Sequence[Branch
                 if fd not in ready and now >= job.deadline:
                     del running[fd]
                     _kill(job)
-                    _retry_or_fail(job, f"timed out after {cfg.branch_timeout:g} s", branches, cfg, pending)
+                    _retry_or_fail(job, f"timed out after {cfg.branch_timeout:g} s", branches, cfg, pending, retries)
     finally:
         for job in running.values():
             _kill(job)
@@ -249,7 +239,12 @@ def _decode(job: _Running, status: int, tracks: list[BranchTrack | None]) -> str
 
 
 def _retry_or_fail(job: _Running, err: str, branches: Sequence[Branch], cfg: CounterfactualConfig,
-                   pending: list[tuple[int, int]]) -> None:
+                   pending: list[tuple[int, int]], retries: list[dict[str, Any]] | None = None) -> None:
+    if retries is not None:
+        b = branches[job.index]
+        retries.append({"what": "branch", "branch": b.name, "removed_ids": list(b.removed_ids),
+                        "attempt": job.attempt + 1, "error": err, "time": time.time(),
+                        "retried": job.attempt < cfg.branch_retries})
     if job.attempt < cfg.branch_retries:
         pending.append((job.index, job.attempt + 1))
         return

@@ -54,12 +54,11 @@ from attnimp_sumo.common.config import (
 from attnimp_sumo.common.geometry import angle_between, wrap_angle_left
 from attnimp_sumo.common.scene import make_scene_id, select_agents
 from attnimp_sumo.sim import session as simmod
-from attnimp_sumo.sim.branching import (  # noqa: F401 - die_with_parent, step_horizon: cosim's holders use them from here
+from attnimp_sumo.sim.branching import (  # noqa: F401 - step_horizon: the bench uses it from here
     Branch,
     BranchFailed,
     BranchTrack,
     Fault,
-    die_with_parent,
     run_forked,
     run_loaded,
     step_horizon,
@@ -92,7 +91,8 @@ class SceneOutcome:
     """What one scene produced: rows (one per branch, :data:`common.schemas.COUNTERFACTUALS`) or an error.
 
     placebo_id: the placebo vehicle ("" when none was far enough). seconds: wall time of the scene's
-    branches [s]. branch_seconds: wall time per branch [s].
+    branches [s]. branch_seconds: wall time per branch [s]. retries: every branch attempt that died or hung
+    (``branching.run_forked``), retried or not.
     """
 
     spec: SceneSpec
@@ -102,6 +102,7 @@ class SceneOutcome:
     num_agents: int = 0
     seconds: float = 0.0
     branch_seconds: list[float] = dataclasses.field(default_factory=list)
+    retries: list[dict[str, Any]] = dataclasses.field(default_factory=list)
 
 
 
@@ -327,25 +328,20 @@ def _run_scene(session: simmod.SumoSession, spec: SceneSpec, live: LiveScene, st
     if on_start:
         on_start(spec, len(branches))
     record = live.agent_ids if cfg.record_agents else ()
+    retries: list[dict[str, Any]] = []
     try:
         if state_file is None:
             tracks, secs = run_forked(session, spec, branches, steps, cfg=cfg, agent_ids=record,
-                                      concurrency=concurrency, fault=fault, on_branch=on_branch)
+                                      concurrency=concurrency, fault=fault, on_branch=on_branch, retries=retries)
         else:
             tracks, secs = run_loaded(session, spec, branches, steps, state_file=state_file,
                                       agent_ids=record, fault=fault, on_branch=on_branch)
     except BranchFailed as e:
-        return SceneOutcome(spec, [], error=str(e), placebo_id=live.placebo_id, num_agents=len(live.agent_ids))
+        return SceneOutcome(spec, [], error=str(e), placebo_id=live.placebo_id, num_agents=len(live.agent_ids),
+                            retries=retries)
     rows = make_rows(spec, branches, tracks, live.p0, live.yaw0)
     if cfg.record_agents:
         for row, tr in zip(rows, tracks, strict=True):
             row.update(agent_columns(tr, live.agent_ids, live.p0, live.yaw0))
     return SceneOutcome(spec, rows, placebo_id=live.placebo_id, num_agents=len(live.agent_ids),
-                        branch_seconds=secs)
-
-
-# ------------------------------------------------------------------------------------ scene sampling
-
-
-
-
+                        branch_seconds=secs, retries=retries)

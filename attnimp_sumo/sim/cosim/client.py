@@ -22,6 +22,7 @@ import pyarrow as pa
 
 from attnimp_sumo.common.config import ImportanceConfig, to_dict
 from attnimp_sumo.common.pipe import FrameReader, write_message
+from attnimp_sumo.common.processes import die_with_parent
 from attnimp_sumo.common.scene import Scene
 
 
@@ -46,7 +47,7 @@ class ScorerClient:
         if threads:
             env.setdefault("OMP_NUM_THREADS", str(threads))
         self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env, bufsize=0,
-                                     close_fds=True)
+                                     close_fds=True, preexec_fn=die_with_parent)
         self.fd = self.proc.stdout.fileno()
         self._frames = FrameReader()
         self.info: dict[str, Any] | None = None

@@ -21,6 +21,7 @@ import pandas as pd
 
 from attnimp_sumo.common.config import CounterfactualConfig
 from attnimp_sumo.common.pipe import FrameReader, encode, read_message
+from attnimp_sumo.common.processes import die_with_parent
 from attnimp_sumo.common.scene import Scene
 from attnimp_sumo.sim import counterfactual as cf
 from attnimp_sumo.sim import session as simmod
@@ -95,7 +96,7 @@ def _holder_body(session: simmod.SumoSession, cmd_r: int, res_w: int, st: CosimS
     """A holder: wait for orders [(spec, expected agent ids, loo ids, sets)], branch each, reply, exit."""
     code = 0
     try:
-        cf.die_with_parent()
+        die_with_parent()
         session.forget_after_fork()
         with os.fdopen(cmd_r, "rb") as fh:
             try:

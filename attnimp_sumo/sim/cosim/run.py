@@ -114,13 +114,13 @@ def run_cosim(inputs: Sequence[str | Path], out: str | Path, st: CosimSettings, 
             import ray  # noqa: F401
         except ImportError:
             raise ValueError("--backend ray: Ray is not installed (pip install 'attnimp-sumo[distributed]')") from None
-    rn.prepare_out(out, _sections(sources, st, ckpt))  # check, config.toml, parts/, earlier failures cleared
-
-    if st.runner.backend == "local" and len(sources) == 1 and "torch" not in sys.modules:
-        results = [run_source(sources[0], out, st, str(ckpt), progress=progress, fault=fault)]
-    else:
-        results = _run_on_executor(sources, out, st, ckpt, fault)
-    return finish(out, results, time.perf_counter() - t_wall)
+    # check, lock, config.toml, parts/, earlier failures cleared; a start that wrote nothing is taken back
+    with rn.claim_out(out, _sections(sources, st, ckpt)):
+        if st.runner.backend == "local" and len(sources) == 1 and "torch" not in sys.modules:
+            results = [run_source(sources[0], out, st, str(ckpt), progress=progress, fault=fault)]
+        else:
+            results = _run_on_executor(sources, out, st, ckpt, fault)
+        return finish(out, results, time.perf_counter() - t_wall)
 
 
 def _run_on_executor(sources: Sequence[rn.Source], out: Path, st: CosimSettings, ckpt: Path,

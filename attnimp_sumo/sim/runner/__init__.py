@@ -26,7 +26,7 @@ from attnimp_sumo.sim.runner.inputs import (
     resolve_source,
     topk_removal_sets,
 )
-from attnimp_sumo.sim.runner.out_folder import check_out, prepare_out
+from attnimp_sumo.sim.runner.out_folder import check_out, claim_out, prepare_out
 from attnimp_sumo.sim.runner.store import failed_path, merge, part_path, scene_key, write_outcome
 from attnimp_sumo.sim.runner.tasks import Settings, Task, run_task, sample_task
 
@@ -35,6 +35,6 @@ _describe = describe_failure
 
 __all__ = [
     "Executor", "Settings", "Source", "Task", "check_out", "chunk_scenes", "describe_failure", "failed_path",
-    "make_executor", "merge", "part_path", "prepare_out", "read_removal_sets", "read_scenes_file",
+    "make_executor", "merge", "part_path", "claim_out", "prepare_out", "read_removal_sets", "read_scenes_file",
     "resolve_source", "run_batch", "run_task", "sample_task", "scene_key", "topk_removal_sets", "write_outcome",
 ]

@@ -36,9 +36,16 @@ from attnimp_sumo.sim.runner.inputs import (
     read_scenes_file,
     resolve_source,
 )
-from attnimp_sumo.sim.runner.out_folder import prepare_out
+from attnimp_sumo.sim.runner.out_folder import claim_out
 from attnimp_sumo.sim.runner.progress import ProgressBar, read_progress
-from attnimp_sumo.sim.runner.store import SetsByScene, has_part, is_settled, merge, write_outcome
+from attnimp_sumo.sim.runner.store import (
+    SetsByScene,
+    has_part,
+    is_settled,
+    merge,
+    record_retry,
+    write_outcome,
+)
 from attnimp_sumo.sim.runner.tasks import Settings, Task, run_task, sample_task
 
 
@@ -68,21 +75,20 @@ def run_batch(inputs: Sequence[str | Path], out: str | Path, settings: Settings,
                 "sampling": settings.sampling, "counterfactual": settings.counterfactual,
                 "runner": settings.runner,
                 "inputs": _inputs_section(sources, scenes_n, scenes_file, removal_sets_file)}
-    prepare_out(out, sections)
-
-    executor = make_executor(settings.runner)
-    try:
-        specs_by_source = _scenes_of(sources, file_specs, scenes_n, settings, executor, out)
-        all_specs = [s for v in specs_by_source for s in v]
-        unknown = sorted(set(sets) - {s.scene_id for s in all_specs})
-        if unknown:
-            raise ValueError(f"{removal_sets_file}: scene_id {unknown[0]!r} is not among the scenes to run")
-        tasks = _plan_tasks(sources, specs_by_source, sets, out, settings.runner.chunk_scenes, fault,
-                            executor.workers)
-        _execute(executor, tasks, settings, out, progress, sets)
-    finally:
-        executor.close()
-    return merge(out, all_specs, sets, wall_seconds=time.perf_counter() - t_wall)
+    with claim_out(out, sections):
+        executor = make_executor(settings.runner)
+        try:
+            specs_by_source = _scenes_of(sources, file_specs, scenes_n, settings, executor, out)
+            all_specs = [s for v in specs_by_source for s in v]
+            unknown = sorted(set(sets) - {s.scene_id for s in all_specs})
+            if unknown:
+                raise ValueError(f"{removal_sets_file}: scene_id {unknown[0]!r} is not among the scenes to run")
+            tasks = _plan_tasks(sources, specs_by_source, sets, out, settings.runner.chunk_scenes, fault,
+                                executor.workers)
+            _execute(executor, tasks, settings, out, progress, sets)
+        finally:
+            executor.close()
+        return merge(out, all_specs, sets, wall_seconds=time.perf_counter() - t_wall)
 
 
 def _sources(inputs: Sequence[str | Path], seed: int | None, end: float | None, settings: Settings) -> list[Source]:
@@ -215,6 +221,9 @@ def _after_failure(task: Task, err: str, attempts: dict[str, int], retries: int,
         return None
     cur = next((s for s in remaining if s.scene_id == current), remaining[0])
     attempts[cur.scene_id] = attempts.get(cur.scene_id, 0) + 1
+    record_retry(out, {"what": "worker", "task": task.name, "scene_id": cur.scene_id,
+                       "attempt": attempts[cur.scene_id], "error": err, "time": time.time(),
+                       "retried": attempts[cur.scene_id] <= retries})
     if attempts[cur.scene_id] > retries:
         write_outcome(out, SceneOutcome(cur, [], error=f"{err} (after {attempts[cur.scene_id]} attempt(s))"),
                       sets.get(cur.scene_id, ()))

@@ -8,9 +8,11 @@ makes its task's future raise ``ProcessExpired`` and is replaced too.
 from __future__ import annotations
 
 import concurrent.futures
+import os
 from collections.abc import Callable
 from typing import Any
 
+from attnimp_sumo.common.processes import watch_process
 from attnimp_sumo.sim.runner.executors import Executor
 
 
@@ -26,7 +28,10 @@ class LocalExecutor(Executor):
         self.timeout = timeout
         # forkserver: workers start from a clean process (no pyarrow / tqdm threads of this one), and each
         # worker holds one libsumo simulation at a time.
-        self.pool = ProcessPool(max_workers=workers, context=multiprocessing.get_context("forkserver"))
+        # Each worker ends itself when this process is gone (a kill -9 of the command leaves no worker
+        # simulating on); its branch children die with it.
+        self.pool = ProcessPool(max_workers=workers, context=multiprocessing.get_context("forkserver"),
+                                initializer=watch_process, initargs=(os.getpid(),))
 
     def submit(self, fn: Callable[..., Any], *args: Any) -> concurrent.futures.Future:
         return self.pool.schedule(fn, args=args, timeout=self.timeout)

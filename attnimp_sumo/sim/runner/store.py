@@ -61,7 +61,7 @@ def write_outcome(out: str | Path, o: Any, sets: RemovalSets) -> None:
     failure record."""
     key = scene_key(o.spec, sets)
     info = {"scene_id": o.spec.scene_id, "placebo_id": o.placebo_id, "num_agents": o.num_agents,
-            "seconds": o.seconds, "branch_seconds": o.branch_seconds}
+            "seconds": o.seconds, "branch_seconds": o.branch_seconds, "retries": getattr(o, "retries", [])}
     if o.error:
         atomic_write_bytes(failed_path(out, key), json.dumps({**info, "error": o.error}).encode())
         return
@@ -92,6 +92,7 @@ def merge(out: str | Path, specs: Sequence[Any], sets: SetsByScene,
     table = pa.concat_tables(tables) if tables else schemas.COUNTERFACTUALS.empty_table()
     atomic_write_bytes(out / "counterfactuals.parquet", _parquet_bytes(table))
     summary = _summary(table, len(specs), infos, failed, wall_seconds)
+    summary["retries"] = _retries(out, infos, failed)
     atomic_write_bytes(out / "summary.json", json.dumps(summary, indent=2).encode())
     return summary
 
@@ -120,6 +121,28 @@ def _summary(table: pa.Table, scenes_total: int, infos: Sequence[Mapping[str, An
             "branch_seconds_median": float(np.median(bsec)) if bsec else None,
         },
     }
+
+
+RETRIES = "retries.jsonl"
+
+
+def record_retry(out: str | Path, record: Mapping[str, Any]) -> None:
+    """Append a worker-level retry (what died, when, which scene, which attempt) to ``OUT/retries.jsonl``
+    (the batch's own process is its only writer)."""
+    with (Path(out) / RETRIES).open("a", encoding="utf-8") as fh:
+        fh.write(json.dumps(dict(record)) + "\n")
+
+
+def _retries(out: Path, infos: Sequence[Mapping[str, Any]], failed: Sequence[Mapping[str, Any]]) -> list[dict]:
+    """Every retry of this folder's runs: workers that died or timed out (``retries.jsonl``) and branch
+    children that died or hung (recorded with their scene's part or failure record), oldest first."""
+    out_l: list[dict] = []
+    p = Path(out) / RETRIES
+    if p.is_file():
+        out_l += [json.loads(ln) for ln in p.read_text().splitlines() if ln.strip()]
+    for i in [*infos, *failed]:
+        out_l += [{**r, "scene_id": i.get("scene_id", "")} for r in i.get("retries", [])]
+    return sorted(out_l, key=lambda r: (r.get("time", 0.0), r.get("scene_id", "")))
 
 
 def _parquet_bytes(table: pa.Table) -> bytes:
