@@ -357,3 +357,39 @@ def test_the_report_refuses_scores_and_counterfactuals_of_different_scenes(world
     assert r.returncode == 2 and len(errs) == 1, r.stderr
     assert "[scene] radius" in errs[0] and "30.0" in errs[0] and "100.0" in errs[0]
     assert not (tmp_path / "rep").exists()
+
+
+def _stage_processes(out: Path, stage: str = "") -> list[int]:
+    """Live ``attnimp`` stage processes (python -m attnimp_sumo [stage] ...) on ``out`` (Linux /proc)."""
+    pids = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit() or int(d.name) == os.getpid():
+            continue
+        try:
+            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            state = (d / "stat").read_text().split(") ", 1)[1][:1]
+        except OSError:
+            continue
+        if f"attnimp_sumo {stage}" in cmd and str(out) in cmd and " demo " not in cmd and state != "Z":
+            pids.append(int(d.name))
+    return pids
+
+
+def test_killing_the_demo_stops_its_stages(tmp_path) -> None:
+    out = tmp_path / "demo-out"
+    demo = subprocess.Popen([*ATTNIMP, "demo", "--smallest", "--out", str(out)], cwd=tmp_path,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time_now() + 300
+        while time_now() < deadline and demo.poll() is None and not _stage_processes(out, "counterfactual"):
+            sleep(0.05)  # the counterfactual stage runs for many seconds: long enough to outlive the demo
+        assert demo.poll() is None and _stage_processes(out, "counterfactual"), "the stage was not seen running"
+        demo.kill()  # the demo's main process only
+        demo.wait()
+        sleep(1.0)  # a stage that dies with its parent is gone at once; the first stage runs for seconds
+        assert _stage_processes(out) == [], "a stage of the killed demo is still running"
+    finally:
+        if demo.poll() is None:
+            demo.kill()
+        for pid in _stage_processes(out):
+            os.kill(pid, 9)
