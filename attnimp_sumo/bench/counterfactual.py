@@ -21,6 +21,7 @@ Timings are printed, never asserted.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import pickle
@@ -51,6 +52,11 @@ def register(bsub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-replay", action="store_true", help="skip the naive replay from t = 0")
     p.add_argument("--config", metavar="FILE", help="TOML with [sim] [horizon] [scene] sections")
     p.add_argument("--json", metavar="FILE", help="also write the measurements as JSON")
+    p.add_argument("--prune", action="store_true", help="instead: full vs pruned branches on the same scenes "
+                   "(branches per core-second, agreement of the deltas; see attnimp_sumo/bench/pruning.py)")
+    p.add_argument("--egos", type=int, default=2, help="with --prune: egos per branch time (default 2)")
+    p.add_argument("--reach", type=float, default=1.0, help="with --prune: counterfactual.prune_reach (default 1)")
+    p.add_argument("--deterministic-drivers", action="store_true", help="sigma = 0 for every driver")
     p.set_defaults(func=main)
 
 
@@ -70,7 +76,17 @@ def main(args: argparse.Namespace) -> int:
     cfg = CounterfactualConfig()
     if args.scenes < 1 or args.branches < 2:
         raise ValueError("--scenes must be >= 1 and --branches >= 2")
+    if args.deterministic_drivers:
+        sim = dataclasses.replace(sim, deterministic_drivers=True)
     src = resolve_source(args.scenario, args.seed)
+    if args.prune:
+        from attnimp_sumo.bench.pruning import compare, print_result
+
+        res = compare(src, sim, horizon, scene_cfg, args.t0, args.scenes, args.egos, args.reach)
+        print_result(res)
+        if args.json:
+            Path(args.json).write_text(json.dumps(res, indent=2, default=float))
+        return 0
     steps = horizon.future_steps
     horizon_s = steps * sim.step_length
     last = args.t0 + 10.0 * (args.scenes - 1) + horizon_s

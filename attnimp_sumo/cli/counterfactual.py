@@ -58,6 +58,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--branch-timeout", type=float, metavar="S", help="per-branch timeout [s]")
     p.add_argument("--branching", choices=("fork", "load"), help="fork (default) or simulation.load of a saved "
                    "state (exact, slower; where fork is unavailable)")
+    p.add_argument("--prune", action="store_true",
+                   help="pruned branches: remove at t0 every vehicle beyond the reach bound (radius + T * v_max), "
+                        "checked per scene against a full control branch (widened, or full, where they differ)")
+    p.add_argument("--prune-validate", type=float, metavar="SHARE",
+                   help="with --prune: this share of scenes also runs every branch full; summary.json reports "
+                        "how the deltas agree")
     add_run_options(p, sections="[sim] [horizon] [scene] [sampling] [counterfactual] [runner]")
     p.set_defaults(func=main)
 
@@ -72,6 +78,10 @@ def settings_from(args: argparse.Namespace):  # noqa: ANN201 - runner.Settings, 
         cf = dataclasses.replace(cf, branching=args.branching)
     if args.branch_timeout is not None:
         cf = dataclasses.replace(cf, branch_timeout=args.branch_timeout)
+    if args.prune:
+        cf = dataclasses.replace(cf, prune=True)
+    if args.prune_validate is not None:
+        cf = dataclasses.replace(cf, prune_validate=args.prune_validate)
     rn = runner_from(data, args, (("task_timeout", args.timeout), ("chunk_scenes", args.chunk_scenes)))
     return Settings(sim, load_section(HorizonConfig, data, "horizon"), load_section(SceneConfig, data, "scene"),
                     load_section(SamplingConfig, data, "sampling"), cf, rn)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import math
 import os
 import pickle
 import select
@@ -28,13 +29,15 @@ from typing import Any
 import numpy as np
 
 from attnimp_sumo.common.config import CounterfactualConfig
+from attnimp_sumo.common.geometry import angle_between
 from attnimp_sumo.common.processes import die_with_parent
 from attnimp_sumo.sim import session as simmod
 
 
 @dataclasses.dataclass(frozen=True)
 class Branch:
-    """One branch of a scene: ``name`` in ``BRANCH_ORDER`` or ``set:<name>``; the vehicles it deletes."""
+    """One branch of a scene: ``name`` in ``counterfactual.BRANCH_ORDER`` or ``set:<name>``; the vehicles
+    it deletes."""
 
     name: str
     removed_ids: tuple[str, ...] = ()
@@ -268,3 +271,34 @@ def run_loaded(session: simmod.SumoSession, spec: Any, branches: Sequence[Branch
         if on_branch:
             on_branch()
     return tracks, secs
+
+
+def _lane_runs(lanes: Sequence[str]) -> list[str]:
+    out: list[str] = []
+    for lane in lanes:
+        if not out or out[-1] != lane:
+            out.append(lane)
+    return out
+
+
+def deltas(control: BranchTrack, branch: BranchTrack, p0: np.ndarray) -> dict[str, Any]:
+    """Deltas of ``branch`` against ``control`` over their common steps (module docstring).
+
+    ``p0`` (2,) the ego centre at t0 [m]. With no common step the metrics are NaN.
+    """
+    n = min(control.steps, branch.steps)
+    out: dict[str, Any] = {"common_steps": n}
+    if n == 0:
+        out.update(sim_traj_delta=math.nan, sim_final_disp=math.nan, sim_max_disp=math.nan,
+                   sim_angular_delta=math.nan, sim_speed_mad=math.nan, lane_seq_changed=False)
+        return out
+    d = np.hypot(control.x[:n] - branch.x[:n], control.y[:n] - branch.y[:n])
+    ac = math.atan2(control.y[n - 1] - p0[1], control.x[n - 1] - p0[0])
+    ab = math.atan2(branch.y[n - 1] - p0[1], branch.x[n - 1] - p0[0])
+    out.update(
+        sim_traj_delta=float(d.mean()), sim_final_disp=float(d[-1]), sim_max_disp=float(d.max()),
+        sim_angular_delta=float(angle_between(ac - ab)),
+        sim_speed_mad=float(np.abs(control.speed[:n] - branch.speed[:n]).mean()),
+        lane_seq_changed=_lane_runs(control.lanes[:n]) != _lane_runs(branch.lanes[:n]),
+    )
+    return out

@@ -51,18 +51,20 @@ from attnimp_sumo.common.config import (
     SceneConfig,
     SimConfig,
 )
-from attnimp_sumo.common.geometry import angle_between, wrap_angle_left
+from attnimp_sumo.common.geometry import wrap_angle_left
 from attnimp_sumo.common.scene import make_scene_id, select_agents
 from attnimp_sumo.sim import session as simmod
-from attnimp_sumo.sim.branching import (  # noqa: F401 - step_horizon: the bench uses it from here
+from attnimp_sumo.sim.branching import (  # noqa: F401 - step_horizon, deltas: the bench and tests use them from here
     Branch,
     BranchFailed,
     BranchTrack,
     Fault,
+    deltas,
     run_forked,
     run_loaded,
     step_horizon,
 )
+from attnimp_sumo.sim.pruning import run_pruned
 
 BRANCH_ORDER = ("control", "control2", "placebo", "loo", "remove_all")
 
@@ -92,7 +94,8 @@ class SceneOutcome:
 
     placebo_id: the placebo vehicle ("" when none was far enough). seconds: wall time of the scene's
     branches [s]. branch_seconds: wall time per branch [s]. retries: every branch attempt that died or hung
-    (``branching.run_forked``), retried or not.
+    (``branching.run_forked``), retried or not. prune: how the scene ran with ``counterfactual.prune``
+    (``pruning.run_pruned``; empty otherwise).
     """
 
     spec: SceneSpec
@@ -103,6 +106,7 @@ class SceneOutcome:
     seconds: float = 0.0
     branch_seconds: list[float] = dataclasses.field(default_factory=list)
     retries: list[dict[str, Any]] = dataclasses.field(default_factory=list)
+    prune: dict[str, Any] = dataclasses.field(default_factory=dict)
 
 
 
@@ -110,35 +114,8 @@ class SceneOutcome:
 # ------------------------------------------------------------------------------------------ deltas
 
 
-def _lane_runs(lanes: Sequence[str]) -> list[str]:
-    out: list[str] = []
-    for lane in lanes:
-        if not out or out[-1] != lane:
-            out.append(lane)
-    return out
 
 
-def deltas(control: BranchTrack, branch: BranchTrack, p0: np.ndarray) -> dict[str, Any]:
-    """Deltas of ``branch`` against ``control`` over their common steps (module docstring).
-
-    ``p0`` (2,) the ego centre at t0 [m]. With no common step the metrics are NaN.
-    """
-    n = min(control.steps, branch.steps)
-    out: dict[str, Any] = {"common_steps": n}
-    if n == 0:
-        out.update(sim_traj_delta=math.nan, sim_final_disp=math.nan, sim_max_disp=math.nan,
-                   sim_angular_delta=math.nan, sim_speed_mad=math.nan, lane_seq_changed=False)
-        return out
-    d = np.hypot(control.x[:n] - branch.x[:n], control.y[:n] - branch.y[:n])
-    ac = math.atan2(control.y[n - 1] - p0[1], control.x[n - 1] - p0[0])
-    ab = math.atan2(branch.y[n - 1] - p0[1], branch.x[n - 1] - p0[0])
-    out.update(
-        sim_traj_delta=float(d.mean()), sim_final_disp=float(d[-1]), sim_max_disp=float(d.max()),
-        sim_angular_delta=float(angle_between(ac - ab)),
-        sim_speed_mad=float(np.abs(control.speed[:n] - branch.speed[:n]).mean()),
-        lane_seq_changed=_lane_runs(control.lanes[:n]) != _lane_runs(branch.lanes[:n]),
-    )
-    return out
 
 
 def to_ego_frame(track: BranchTrack, p0: np.ndarray, yaw0: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -217,6 +194,8 @@ class LiveScene:
     yaw0: float
     agent_ids: tuple[str, ...]
     placebo_id: str
+    others: tuple[str, ...] = ()  # every other vehicle present at t0 ...
+    distances: np.ndarray | None = None  # ... and its centre distance to the ego [m] (for pruning)
 
 
 def live_scene(session: simmod.SumoSession, ego_id: str, scene_cfg: SceneConfig, horizon_s: float,
@@ -239,7 +218,7 @@ def live_scene(session: simmod.SumoSession, ego_id: str, scene_cfg: SceneConfig,
     if far.size:
         names = np.array([ids[others[j]] for j in far])
         placebo = str(names[np.lexsort((names, d[far]))[0]])
-    return LiveScene(p0, float(st["yaw"][k]), agents, placebo)
+    return LiveScene(p0, float(st["yaw"][k]), agents, placebo, tuple(ids[j] for j in others), d)
 
 
 def scene_branches(live: LiveScene, cfg: CounterfactualConfig,
@@ -281,6 +260,7 @@ def run_scenario(sumocfg: str | Path, seed: int, scenes: Sequence[SceneSpec], *,
     with tempfile.TemporaryDirectory(prefix="attnimp-cf-") as tmp, \
             simmod.SumoSession(sumocfg, seed=seed, sim=sim, extra=extra) as session:
         v_max = session.network_max_speed()
+        reach = scene_cfg.radius + cfg.prune_reach * horizon_s * v_max  # the pruning bound R [m]
         # load mode: the forward run only saves a state per t0 (a forward run continued after a reload
         # drifts from the uninterrupted one); the branches are loaded from those states afterwards.
         prepared: list[tuple[SceneSpec, LiveScene, Path, float]] = []
@@ -299,7 +279,7 @@ def run_scenario(sumocfg: str | Path, seed: int, scenes: Sequence[SceneSpec], *,
             if not load or isinstance(live, SceneOutcome):
                 out = live if isinstance(live, SceneOutcome) else _run_scene(
                     session, spec, live, steps, cfg, removal_sets.get(spec.scene_id, ()), concurrency,
-                    fault, None, on_start, on_branch)
+                    fault, None, on_start, on_branch, reach)
                 out.seconds = time.perf_counter() - t_start
                 outcomes.append(out)
                 if on_scene:
@@ -323,14 +303,19 @@ def _run_scene(session: simmod.SumoSession, spec: SceneSpec, live: LiveScene, st
                cfg: CounterfactualConfig, extra_sets: Sequence[tuple[str, Sequence[str]]], concurrency: int,
                fault: Fault | None, state_file: Path | None,
                on_start: Callable[[SceneSpec, int], None] | None,
-               on_branch: Callable[[], None] | None) -> SceneOutcome:
+               on_branch: Callable[[], None] | None, reach: float = 0.0) -> SceneOutcome:
     branches = scene_branches(live, cfg, extra_sets)
     if on_start:
         on_start(spec, len(branches))
     record = live.agent_ids if cfg.record_agents else ()
     retries: list[dict[str, Any]] = []
+    prune: dict[str, Any] = {}
     try:
-        if state_file is None:
+        if state_file is None and cfg.prune:
+            tracks, secs, prune = run_pruned(session, spec, live, branches, steps, cfg=cfg, reach=reach,
+                                             agent_ids=record, concurrency=concurrency, fault=fault,
+                                             on_branch=on_branch, retries=retries)
+        elif state_file is None:
             tracks, secs = run_forked(session, spec, branches, steps, cfg=cfg, agent_ids=record,
                                       concurrency=concurrency, fault=fault, on_branch=on_branch, retries=retries)
         else:
@@ -344,4 +329,4 @@ def _run_scene(session: simmod.SumoSession, spec: SceneSpec, live: LiveScene, st
         for row, tr in zip(rows, tracks, strict=True):
             row.update(agent_columns(tr, live.agent_ids, live.p0, live.yaw0))
     return SceneOutcome(spec, rows, placebo_id=live.placebo_id, num_agents=len(live.agent_ids),
-                        branch_seconds=secs, retries=retries)
+                        branch_seconds=secs, retries=retries, prune=prune)

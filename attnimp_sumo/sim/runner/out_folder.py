@@ -23,7 +23,7 @@ from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
-from attnimp_sumo.common.config import read_toml, to_dict, write_config
+from attnimp_sumo.common.config import SECTIONS, read_toml, to_dict, write_config
 from attnimp_sumo.common.files import LOCK, clean_stale, lock_folder
 
 #: What a run creates in its --out before its first scene (taken back when the start fails).
@@ -59,7 +59,9 @@ def check_out(out: Path, sections: Mapping[str, Any]) -> None:
 def _comparable(d: Mapping[str, Any]) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for sec in RESULT_SECTIONS:
-        v = dict(d.get(sec, {}))
+        cls = SECTIONS.get(sec)
+        # a key a later version added counts as its default, so a folder of an earlier version resumes
+        v = {**(to_dict(cls()) if cls is not None else {}), **dict(d.get(sec, {}))}
         for k in NON_RESULT_KEYS.get(sec, ()):
             v.pop(k, None)
         out[sec] = json.loads(json.dumps(v))

@@ -61,7 +61,8 @@ def write_outcome(out: str | Path, o: Any, sets: RemovalSets) -> None:
     failure record."""
     key = scene_key(o.spec, sets)
     info = {"scene_id": o.spec.scene_id, "placebo_id": o.placebo_id, "num_agents": o.num_agents,
-            "seconds": o.seconds, "branch_seconds": o.branch_seconds, "retries": getattr(o, "retries", [])}
+            "seconds": o.seconds, "branch_seconds": o.branch_seconds, "retries": getattr(o, "retries", []),
+            **({"prune": o.prune} if getattr(o, "prune", None) else {})}
     if o.error:
         atomic_write_bytes(failed_path(out, key), json.dumps({**info, "error": o.error}).encode())
         return
@@ -93,6 +94,8 @@ def merge(out: str | Path, specs: Sequence[Any], sets: SetsByScene,
     atomic_write_bytes(out / "counterfactuals.parquet", _parquet_bytes(table))
     summary = _summary(table, len(specs), infos, failed, wall_seconds)
     summary["retries"] = _retries(out, infos, failed)
+    if any("prune" in i for i in infos):
+        summary.update(_pruning(infos))
     atomic_write_bytes(out / "summary.json", json.dumps(summary, indent=2).encode())
     return summary
 
@@ -119,6 +122,27 @@ def _summary(table: pa.Table, scenes_total: int, infos: Sequence[Mapping[str, An
             "scene_seconds_total": float(sum(i.get("seconds", 0.0) for i in infos)),
             "branch_seconds_mean": float(np.mean(bsec)) if bsec else None,
             "branch_seconds_median": float(np.median(bsec)) if bsec else None,
+        },
+    }
+
+
+def _pruning(infos: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """How the scenes ran with ``counterfactual.prune`` and, for the validation sample, how the pruned
+    deltas agree with the full ones (``sim.pruning``)."""
+    pr = [i["prune"] for i in infos if "prune" in i]
+    modes = {m: sum(p["mode"] == m for p in pr) for m in ("pruned", "widened", "full")}
+    reach = [p["reach_m"] for p in pr if p.get("reach_m") is not None]
+    rows = [{"scene_id": i["scene_id"], **r} for i in infos for r in i.get("prune", {}).get("validation", [])]
+    diffs = np.array([r["diff"] for r in rows], dtype=np.float64)
+    return {
+        "pruning": {"scenes_pruned": modes["pruned"], "scenes_widened": modes["widened"],
+                    "scenes_full": modes["full"], "reach_m_median": float(np.median(reach)) if reach else None,
+                    "vehicles_pruned_mean": float(np.mean([p["pruned"] for p in pr])) if pr else None},
+        "pruning_validation": {
+            "scenes": len({r["scene_id"] for r in rows}), "deltas": int(diffs.size),
+            "agree_within_1mm": float(np.mean(diffs <= 1e-3)) if diffs.size else None,
+            "max_disagreement_m": float(diffs.max()) if diffs.size else None,
+            "disagreements": sorted((r for r in rows if r["diff"] > 1e-3), key=lambda r: -r["diff"]),
         },
     }
 
