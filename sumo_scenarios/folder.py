@@ -29,23 +29,20 @@ MANIFEST = "scenario.toml"
 
 def write_sumocfg(folder: Path, net: str, routes: Sequence[str], additional: Sequence[str], begin: float,
                   end: float, extra: Sequence[tuple[str, str, str]] = ()) -> None:
-    """``scenario.sumocfg``: the inputs (relative names) and ``<time>``; ``extra`` = (section, option,
-    value) kept from an imported config (e.g. ("processing", "ignore-route-errors", "true"))."""
+    """``scenario.sumocfg``: the inputs (relative names, ``/``-separated: files may sit in subfolders) and
+    ``<time>``; ``extra`` = (section, option, value) kept from an imported config (e.g. ("processing",
+    "ignore-route-errors", "true")); those of sections "input" and "time" join the inputs and the time."""
+    sections: dict[str, list[str]] = {"input": [], "time": []}
+    for section, opt, value in extra:
+        sections.setdefault(section, []).append(f"        <{opt} value={quoteattr(value)}/>")
     lines = ['<?xml version="1.0" encoding="UTF-8"?>', "", "<configuration>", "    <input>",
              f"        <net-file value={quoteattr(net)}/>"]
     if routes:
         lines.append(f"        <route-files value={quoteattr(','.join(routes))}/>")
     if additional:
         lines.append(f"        <additional-files value={quoteattr(','.join(additional))}/>")
-    lines += ["    </input>", "    <time>", f'        <begin value="{_num(begin)}"/>',
-              f'        <end value="{_num(end)}"/>']
-    sections: dict[str, list[str]] = {}
-    for section, opt, value in extra:
-        if section == "time":
-            lines.append(f"        <{opt} value={quoteattr(value)}/>")
-        else:
-            sections.setdefault(section, []).append(f"        <{opt} value={quoteattr(value)}/>")
-    lines.append("    </time>")
+    lines += [*sections.pop("input"), "    </input>", "    <time>", f'        <begin value="{_num(begin)}"/>',
+              f'        <end value="{_num(end)}"/>', *sections.pop("time"), "    </time>"]
     for section, opts in sections.items():
         lines += [f"    <{section}>", *opts, f"    </{section}>"]
     lines += ["</configuration>", ""]
@@ -58,11 +55,12 @@ def _num(v: float) -> str:
 
 def write_manifest(folder: Path, *, name: str, family: str, seed: int, split: str, begin: float, end: float,
                    params: dict[str, Any]) -> None:
-    """``scenario.toml`` with the sha256 of every other file in ``folder`` (sorted by name)."""
+    """``scenario.toml`` with the sha256 of every other file in ``folder``, subfolders included (keyed by
+    the ``/``-separated path relative to ``folder``, sorted)."""
     if split not in SPLITS:
         raise ValueError(f"split: expected one of {list(SPLITS)}, got {split!r}")
-    files = {p.name: _sumo.sha256_file(p) for p in sorted(folder.iterdir())
-             if p.is_file() and p.name != MANIFEST}
+    files = {p.relative_to(folder).as_posix(): _sumo.sha256_file(p) for p in sorted(folder.rglob("*"))
+             if p.is_file() and p.relative_to(folder).as_posix() != MANIFEST}
     data = {
         "scenario": {"name": name, "family": family, "seed": int(seed), "split": split,
                      "begin": float(begin), "end": float(end), "sumo_version": _sumo.sumo_version()},
