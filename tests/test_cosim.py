@@ -4,6 +4,8 @@ a dying scorer is one line and the run resumes. One small run of tiny-cross shar
 from __future__ import annotations
 
 import dataclasses
+import json
+import pickle
 import subprocess
 import sys
 from pathlib import Path
@@ -23,11 +25,12 @@ from attnimp_sumo.common.config import (
     SceneConfig,
     SimConfig,
 )
-from attnimp_sumo.sim.cosim.run import CosimSettings, ScorerDied, deletions, run_cosim
+from attnimp_sumo.sim.cosim.run import CosimSettings, deletions, run_cosim
 
 CROSS = Path(__file__).resolve().parents[1] / "sumo_scenarios" / "tiny" / "cross"
 END = 95.0
 SAMPLING = SamplingConfig(warmup=60.0, spacing=10.0, egos_per_t0=2)
+PATHS = ("in-process", "executor")
 METRICS = ["sim_traj_delta", "sim_final_disp", "sim_max_disp", "sim_angular_delta", "sim_speed_mad",
            "lane_seq_changed", "common_steps", "ego_arrived", "identical_to_control"]
 
@@ -48,6 +51,58 @@ def _checkpoint(path: Path) -> Path:
     return path
 
 
+# `run_cosim` drives one local input in its own process only while torch is not loaded there (it forks
+# SUMO), else on the runner's executor: which path a call in this process takes depends on whether some
+# other test imported torch first. So each run goes to a fresh interpreter that sets the condition itself
+# (torch imported or not) and reports the path taken: `_run_on_executor` called, or `run_source` called
+# in the driver's own process.
+DRIVER = r"""
+import json, os, pickle, sys
+with open(sys.argv[1], "rb") as fh:
+    args = pickle.load(fh)
+path = args.pop("path")
+if path == "executor":
+    import torch  # noqa: F401 - torch loaded: run_cosim must hand the run to the executor
+from attnimp_sumo.sim.cosim import run as R
+assert ("torch" in sys.modules) == (path == "executor")
+taken, pid = [], os.getpid()
+real_executor, real_source = R._run_on_executor, R.run_source
+def on_executor(*a, **k):
+    taken.append("executor")
+    return real_executor(*a, **k)
+def run_source(*a, **k):
+    if os.getpid() == pid:
+        taken.append("in-process")
+    return real_source(*a, **k)
+R._run_on_executor, R.run_source = on_executor, run_source
+try:
+    res = {"summary": R.run_cosim(**args)}
+except R.ScorerDied as e:
+    res = {"scorer_died": str(e)}
+except ValueError as e:
+    res = {"value_error": str(e)}
+res["taken"] = taken
+with open(sys.argv[2], "w") as fh:
+    json.dump(res, fh)
+"""
+
+
+def cosim_on(path: str, out: Path, st: CosimSettings, ckpt: Path, *, end: float,
+             fault: dict | None = None) -> dict:
+    """`run_cosim([CROSS], out, ...)` on ``path`` ("in-process" or "executor") in a fresh interpreter:
+    {"summary": ...} or {"scorer_died": message} or {"value_error": message}; fails if another path ran."""
+    assert path in PATHS
+    args, result = out.with_name(out.name + ".args.pkl"), out.with_name(out.name + ".result.json")
+    with args.open("wb") as fh:
+        pickle.dump({"path": path, "inputs": [CROSS], "out": out, "st": st, "checkpoint": ckpt, "end": end,
+                     "progress": False, "fault": fault}, fh)
+    subprocess.run([sys.executable, "-c", DRIVER, str(args), str(result)], check=True)
+    res = json.loads(result.read_text())
+    result.unlink()
+    assert res.pop("taken") == [path], f"run_cosim did not take the {path} path"
+    return res
+
+
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     """A cosim run and the offline pipeline (simulate -> dataset -> score -> counterfactual with the
@@ -55,7 +110,8 @@ def runs(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("cosim")
     ckpt = _checkpoint(tmp / "tiny.pt")
     st = _settings()
-    summary = run_cosim([CROSS], tmp / "cosim", st, ckpt, end=END, progress=False)
+    summary = cosim_on("in-process", tmp / "cosim", st, ckpt, end=END)["summary"]
+    executor = cosim_on("executor", tmp / "cosim-executor", st, ckpt, end=END)["summary"]
 
     from attnimp_sumo.scenes.dataset import build_dataset
     from attnimp_sumo.sim import recorder as record
@@ -82,6 +138,7 @@ def runs(tmp_path_factory):
                                                   RunnerConfig(workers=1)),
               removal_sets_file=tmp / "sets.parquet", progress=False)
     return {"tmp": tmp, "ckpt": ckpt, "summary": summary, "cosim": tmp / "cosim", "st": st,
+            "executor_summary": executor, "cosim_executor": tmp / "cosim-executor",
             "offline_scores": offline_scores, "offline_cf": pd.read_parquet(tmp / "cf" / "counterfactuals.parquet")}
 
 
@@ -151,16 +208,27 @@ def test_cosim_and_the_offline_pipeline_give_identical_deltas_for_the_same_delet
     assert (m.sim_traj_delta > 0).any()  # some deletion moved an ego: the comparison is not all zeros
 
 
-def test_a_dying_scorer_is_one_line_and_the_rerun_resumes_to_the_same_tables(runs, tmp_path):
+def test_the_executor_path_gives_the_in_process_tables_bit_for_bit(runs):
+    a, b = runs["summary"], runs["executor_summary"]
+    assert a["scenes"] == b["scenes"] == a["scenes_done"] == b["scenes_done"] >= 4
+    assert a["scenes_failed"] == b["scenes_failed"] == 0
+    assert a["counterfactual_summary"] == b["counterfactual_summary"]
+    for f in ("counterfactuals.parquet", "scores.parquet", "scenes.parquet"):
+        pd.testing.assert_frame_equal(pd.read_parquet(runs["cosim_executor"] / f), pd.read_parquet(runs["cosim"] / f),
+                                      check_exact=True)
+
+
+@pytest.mark.parametrize("path", PATHS)
+def test_a_dying_scorer_is_one_line_and_the_rerun_resumes_to_the_same_tables(runs, tmp_path, path):
     out = tmp_path / "cosim"
     end = 85.0  # two branch points (t0 = 60, 70 s): the scorer dies on the second batch
-    with pytest.raises(ScorerDied) as e:
-        run_cosim([CROSS], out, runs["st"], runs["ckpt"], end=end, progress=False, fault={"scorer_die_after": 1})
-    msg = str(e.value)
+    died = cosim_on(path, out, runs["st"], runs["ckpt"], end=end, fault={"scorer_die_after": 1})
+    assert "scorer_died" in died, died
+    msg = died["scorer_died"]
     assert "\n" not in msg and "scorer process died" in msg and "resume" in msg
     done_before = len(list((out / "parts").glob("*.parquet")))
     assert done_before == 2  # the first branch point's two scenes (its holder finished after the death)
-    s = run_cosim([CROSS], out, runs["st"], runs["ckpt"], end=end, progress=False)
+    s = cosim_on(path, out, runs["st"], runs["ckpt"], end=end)["summary"]
     assert s["scenes_done"] == s["scenes"] == 4 and s["stats"]["scenes_reused"] == 2 and s["stats"]["holders"] == 1
     for f in ("counterfactuals.parquet", "scores.parquet", "scenes.parquet"):
         a = pd.read_parquet(out / f)
@@ -175,8 +243,10 @@ def test_an_out_folder_of_another_config_is_refused(runs):
         run_cosim([CROSS], runs["cosim"], _settings(top_k=2), runs["ckpt"], end=END, progress=False)
 
 
-def test_a_checkpoint_that_is_not_one_is_refused_in_one_line_naming_it(tmp_path):
+@pytest.mark.parametrize("path", PATHS)
+def test_a_checkpoint_that_is_not_one_is_refused_in_one_line_naming_it(tmp_path, path):
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"not a checkpoint")
-    with pytest.raises(ValueError, match="bad.pt: not a readable torch checkpoint"):
-        run_cosim([CROSS], tmp_path / "out", _settings(), bad, end=75.0, progress=False)
+    res = cosim_on(path, tmp_path / "out", _settings(), bad, end=75.0)
+    assert "value_error" in res, res
+    assert "bad.pt: not a readable torch checkpoint" in res["value_error"] and "\n" not in res["value_error"]

@@ -216,12 +216,40 @@ def test_hung_branch_is_timed_out(grid: Path, grid_scenes: list[cf.SceneSpec]) -
     assert "timed out after 1 s" in o.error
 
 
-def test_deterministic_drivers_keep_controls_identical(grid: Path, grid_scenes: list[cf.SceneSpec]) -> None:
-    sim = dataclasses.replace(SIM, deterministic_drivers=True)
-    outs = run(grid, grid_scenes[:3], sim=sim)
+STRAIGHT = Path(__file__).resolve().parents[1] / "sumo_scenarios" / "tiny" / "straight" / "scenario.sumocfg"
+
+
+def _placebo_moved(sim: SimConfig, t0s: tuple[float, ...]) -> tuple[set[str], set[str], list[cf.SceneOutcome]]:
+    """Every vehicle of tiny-straight (seed 1) at ``t0s`` as an ego, with control2 and placebo branches only:
+    the scene ids, those whose placebo moved the ego, and the outcomes."""
+    specs = []
+    with simmod.SumoSession(STRAIGHT, seed=1, sim=sim) as s:
+        for t0 in t0s:
+            s.step_until(t0)
+            specs += [cf.SceneSpec("tiny-straight", 1, t0, v) for v in sorted(s.vehicle_ids())]
+    cfg = dataclasses.replace(CF, leave_one_out=False, remove_all=False)
+    outs = cf.run_scenario(STRAIGHT, 1, specs, sim=sim, horizon=HORIZON, scene_cfg=SCENE, cfg=cfg)
     for o in outs:
-        assert not o.error
-        assert all(r["identical_to_control"] for r in o.rows if r["branch"] in ("control2", "placebo"))
+        assert not o.error, o.error
+        assert next(r for r in o.rows if r["branch"] == "control2")["identical_to_control"], o.spec.scene_id
+    moved = {o.spec.scene_id for o in outs for r in o.rows if r["branch"] == "placebo"
+             and not r["identical_to_control"]}
+    return {o.spec.scene_id for o in outs if o.placebo_id}, moved, outs
+
+
+def test_deterministic_drivers_leave_the_ego_identical_where_the_noisy_placebo_moves_it() -> None:
+    """On a straight road the placebo (beyond reach) shares the ego's lane, so its lane's random stream:
+    deleting it re-deals the ego's driver noise (module docstring of sim.counterfactual). With sigma = 0
+    there is no noise to re-deal: the same scenes' placebos leave the ego bit-identical."""
+    t0s = (40.0, 60.0)
+    _, noisy_moved, _ = _placebo_moved(SIM, t0s)
+    det_scenes, det_moved, outs = _placebo_moved(dataclasses.replace(SIM, deterministic_drivers=True), t0s)
+    assert len(noisy_moved) >= 5, f"with noise the placebo moved the ego in only {len(noisy_moved)} scenes"
+    both = noisy_moved & det_scenes  # the same scene (ego, t0) has a placebo under both
+    assert len(both) >= 5, both
+    assert not det_moved, (f"with deterministic drivers the placebo moved the ego in {len(det_moved)} scenes, "
+                           f"e.g. {sorted(det_moved)[:3]}")
+    assert sum(r["branch"] == "placebo" for o in outs for r in o.rows) == len(det_scenes) > 20
 
 
 def test_removal_set_branch_removes_the_set_together(grid: Path, fork_outcomes: list[cf.SceneOutcome]) -> None:

@@ -39,7 +39,9 @@ def test_smallest_demo_runs_end_to_end_and_a_rerun_only_resumes(tmp_path: Path, 
     c1 = cf[cf["branch"] == "control"].set_index("scene_id")["ego_x"]
     c2 = cf[cf["branch"] == "control2"].set_index("scene_id")["ego_x"]
     assert all(list(c1[s]) == list(c2[s]) for s in c1.index)
-    assert summary["scenes_failed"] == 0 if "scenes_failed" in summary else True
+    assert "scenes_failed" in summary, f"summary.json has no scenes_failed: {sorted(summary)}"
+    assert summary["scenes_failed"] == 0 and summary["failed"] == []
+    assert summary["scenes_done"] == summary["scenes_total"] == cf["scene_id"].nunique() > 0
 
     # A rerun resumes: every finished stage is skipped, the report is not rewritten.
     mtime = index.stat().st_mtime_ns

@@ -389,6 +389,46 @@ def test_transformer_softmax_weights_into_the_ego_sum_to_one_with_the_self_edge(
     np.testing.assert_allclose(view.softmax, view.mats[-1][0, 1:])
 
 
+@pytest.mark.parametrize("kind", ["lanegcn", "transformer"])
+def test_rollout_and_softmax_scores_equal_the_formula_on_the_models_own_attention(kind: str) -> None:
+    """score_rollout / score_softmax of score_scenes against the formula worked out on a 3-agent scene
+    from the raw attention records of the forward pass (dense, edge by edge; no library helper)."""
+    model = small_model(kind)
+    scene = make_scene([EGO, ("leader", 12.0, 0.0, 0.0, 8.0, "e_in_0"), ("beside", -4.0, 3.2, 0.0, 11.0, "e_in_1")])
+    ((_, scores),) = imp.score_scenes(model, [scene], imp.ImportanceConfig(saliency_probes=1))
+    with torch.no_grad():
+        records = model(collate([scene]), return_attention=True).attention
+    assert len(records) == 2
+    n = scene.num_agents
+    mats = []
+    for rec in records:
+        a = [[0.0] * n for _ in range(n)]  # a[i][j]: edge j -> i
+        for e in range(rec.dst.numel()):
+            i, j = int(rec.dst[e]), int(rec.src[e])
+            if kind == "transformer":
+                a[i][j] += float(rec.weights[e].mean())  # the head-mean softmax weight
+            else:
+                a[i][j] += float(rec.vectors[e].norm())
+        if kind == "lanegcn":  # no softmax: ||g(i, j)|| normalised over the edges into i
+            a = [[v / sum(row) for v in row] if sum(row) > 0 else row for row in a]
+        mats.append(a)
+    if kind == "transformer":
+        assert sum(mats[-1][0]) == pytest.approx(1.0, abs=1e-6)  # the softmax into the ego
+        np.testing.assert_allclose(scores["softmax"], mats[-1][0][1:], rtol=1e-6, atol=1e-9)
+    else:
+        assert "softmax" not in scores
+    # rollout: H_l = 0.5 A_l + 0.5 I with rows renormalised, R = H_2 H_1, the score of j is R[ego, j]
+    hs = []
+    for a in mats:
+        h = [[0.5 * a[i][j] + (0.5 if i == j else 0.0) for j in range(n)] for i in range(n)]
+        hs.append([[v / sum(row) for v in row] for row in h])
+    h1, h2 = hs
+    r0 = [sum(h2[0][m] * h1[m][j] for m in range(n)) for j in range(n)]
+    assert sum(r0) == pytest.approx(1.0)
+    np.testing.assert_allclose(scores["rollout"], r0[1:], rtol=1e-6, atol=1e-9)
+    assert not np.allclose(scores["rollout"], scores["attention_last"])  # a different read-out
+
+
 def test_saliency_of_an_agent_out_of_reach_is_zero() -> None:
     # A2A reaches 100 m; A2M / M2A only a few metres: an agent 200 m away cannot influence the ego at all
     model = small_model("lanegcn")
@@ -423,6 +463,40 @@ def write_dataset(folder, scenes: list[Scene]) -> None:
                  ).to_parquet(folder / "index.parquet")
 
 
+#: scores.parquet columns that are null on the remove_all rows and set on every agent row (and prefixes)
+NULL_ON_REMOVE_ALL = ("x", "y", "distance")
+NULL_ON_REMOVE_ALL_PREFIXES = ("score_", "rank_")
+#: columns that may be null on any row (an angle of a standing ego's prediction is undefined)
+NULLABLE = ("pred_angular_delta",)
+
+
+def assert_null_never_nan(path) -> None:
+    """Read a scores.parquet with pyarrow: no NaN in any floating column or inside any list (an undefined
+    value is null), no null list or null list element, and nulls only where the contract allows them."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(path)
+    remove_all = np.array(table.column("row_kind").to_pylist()) == "remove_all"
+    for name in table.column_names:
+        col = table.column(name).combine_chunks()
+        values = col
+        while pa.types.is_list(values.type):
+            assert values.null_count == 0, f"{name}: {values.null_count} null list(s) or list element(s)"
+            values = pc.list_flatten(values)
+        if pa.types.is_floating(values.type):
+            nan = pc.sum(pc.is_nan(values)).as_py() or 0
+            assert nan == 0, f"{name}: {nan} NaN value(s) (an undefined value must be null)"
+        is_null = col.is_null().to_numpy(zero_copy_only=False)
+        if name in NULLABLE:
+            continue
+        if name in NULL_ON_REMOVE_ALL or name.startswith(NULL_ON_REMOVE_ALL_PREFIXES):
+            np.testing.assert_array_equal(is_null, remove_all, err_msg=f"{name}: null exactly on remove_all rows")
+        else:
+            assert not is_null.any(), f"{name}: {int(is_null.sum())} null(s)"
+
+
 @pytest.mark.parametrize("kind", ["lanegcn", "transformer"])
 def test_score_cli_writes_the_contract_table_without_nan(tmp_path, kind: str) -> None:
     import pandas as pd
@@ -441,9 +515,8 @@ def test_score_cli_writes_the_contract_table_without_nan(tmp_path, kind: str) ->
     assert rc == 0
     assert (tmp_path / "res" / "scores.config.toml").is_file()
     assert not [p for p in (tmp_path / "res").iterdir() if p.name.endswith(".tmp")]
+    assert_null_never_nan(out)
     df = pd.read_parquet(out)
-    num = df.select_dtypes("number")
-    assert not np.isnan(num.to_numpy(dtype=float, na_value=0.0)).any()  # null allowed, NaN never
     agents = df[df.row_kind == "agent"]
     assert len(agents) == 6 + 0 + 1  # the random scene is in the train split
     assert len(df[df.row_kind == "remove_all"]) == 3
@@ -462,6 +535,14 @@ def test_score_cli_writes_the_contract_table_without_nan(tmp_path, kind: str) ->
     assert empty.score_distance is None or pd.isna(empty.score_distance)
     assert len(empty.pred_after_x) == F
     np.testing.assert_allclose(ra.loc[scenes[0].scene_id, "gamma_l2"], 1 - ra.loc[scenes[0].scene_id, "self_share_l2"])
+    # every angular delta undefined (no predicted displacement reaches 1 km): written as null, never NaN
+    cfg = tmp_path / "no-angles.toml"
+    cfg.write_text("[importance]\nmin_angle_displacement = 1000.0\n")
+    out2 = tmp_path / "res2" / "scores.parquet"
+    assert main(["score", "--checkpoint", str(tmp_path / "m.pt"), "--dataset", str(tmp_path / "ds"), "--out",
+                 str(out2), "--split", "test", "--config", str(cfg), "--quiet"]) == 0
+    assert_null_never_nan(out2)
+    assert pd.read_parquet(out2).pred_angular_delta.isna().all()
 
 
 @pytest.mark.parametrize("kind", ["lanegcn", "transformer"])

@@ -101,25 +101,39 @@ def test_chunk_scenes_splits_in_time_order_into_near_equal_chunks() -> None:
     assert runner.chunk_scenes([], 5) == []
 
 
-def test_run_killed_with_sigkill_then_resumed_gives_exactly_the_uninterrupted_table(
+def _parts(out: Path) -> dict[str, tuple[int, int]]:
+    """The part files of a run: name -> (inode, mtime [ns]); a rewritten part (atomic rename) changes both."""
+    return {p.name: (p.stat().st_ino, p.stat().st_mtime_ns) for p in sorted((out / "parts").glob("*.parquet"))}
+
+
+def test_run_killed_with_sigkill_then_resumed_reuses_its_parts_and_gives_exactly_the_uninterrupted_table(
         grid: Path, tmp_path: Path, config_file: Path, reference: pd.DataFrame) -> None:
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "attnimp_sumo", "counterfactual", str(grid), "--scenes", "6", "--out", str(out),
            "--config", str(config_file), "--workers", "1", "--no-progress"]
     proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     want = random.Random(os.getpid()).randint(1, 4)  # parts written before the kill
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and proc.poll() is None:
-        if len(list((out / "parts").glob("*.parquet"))) >= want:
-            break
-        time.sleep(0.02)
-    os.killpg(proc.pid, signal.SIGKILL)  # the CLI, its pool workers and their branch children
-    proc.wait()
-    done_before = len(list((out / "parts").glob("*.parquet")))
-    assert done_before < 6, "the run finished before it could be killed"
+    wait = 180.0
+    deadline = time.monotonic() + wait
+    try:
+        while len(_parts(out)) < want and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.02)
+        exited = proc.poll()
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)  # the CLI, its pool workers and their branch children
+        proc.wait()
+    before = _parts(out)
+    assert before, ("no part was written before the kill " + (f"(the run exited with {exited})" if exited is not None
+                                                               else f"(none within {wait:g} s)"))
+    assert len(before) < 6, "the run finished before it could be killed"
     assert not (out / "counterfactuals.parquet").exists()
     rc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert rc.returncode == 0, rc.stderr
+    after = _parts(out)
+    assert len(after) == 6
+    # the parts written before the kill were reused: the same files, not recomputed and rewritten
+    assert {k: after.get(k) for k in before} == before
     got = pd.read_parquet(out / "counterfactuals.parquet")
     keys = list(zip(got.scene_id, got.branch, got.removed_ids.map(tuple), strict=True))
     assert len(keys) == len(set(keys))

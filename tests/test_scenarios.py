@@ -256,29 +256,31 @@ def _pasubio_copy(tmp_path: Path) -> Path:
 def test_importer_bad_inputs_are_one_line_errors_naming_file_and_field(tmp_path: Path) -> None:
     cfg = _pasubio_copy(tmp_path)
     text = cfg.read_text()
-    cases = []
-    cases.append((tmp_path / "missing.sumocfg", "not found"))
+    cases = []  # (sumocfg, the error, the file the error must name)
+    cases.append((tmp_path / "missing.sumocfg", "not found", "missing.sumocfg"))
     bad = tmp_path / "bad.sumocfg"
     bad.write_text("<configuration><input>")
-    cases.append((bad, "not valid XML"))
+    cases.append((bad, "not valid XML", "bad.sumocfg"))
     nonet = cfg.with_name("nonet.sumocfg")
     nonet.write_text(text.replace("pasubio_buslanes.net.xml", "gone.net.xml"))
-    cases.append((nonet, "net-file 'gone.net.xml' does not exist"))
+    cases.append((nonet, "net-file 'gone.net.xml' does not exist", "nonet.sumocfg"))
     noroute = cfg.with_name("noroute.sumocfg")
     noroute.write_text(text.replace("pasubio.rou.xml", "gone.rou.xml"))
-    cases.append((noroute, "route-files 'gone.rou.xml'"))
+    cases.append((noroute, "route-files 'gone.rou.xml'", "noroute.sumocfg"))
     (cfg.parent / "broken.rou.xml").write_text("<routes><vehicle id='a' depart='0'>")
     broken = cfg.with_name("broken.sumocfg")
     broken.write_text(text.replace("pasubio.rou.xml", "broken.rou.xml"))
-    cases.append((broken, "broken.rou.xml: route-files is not valid XML"))
+    cases.append((broken, "broken.rou.xml: route-files is not valid XML", "broken.rou.xml"))
     (cfg.parent / "notnet.net.xml").write_text("<routes/>")
     notnet = cfg.with_name("notnet.sumocfg")
     notnet.write_text(text.replace("pasubio_buslanes.net.xml", "notnet.net.xml"))
-    cases.append((notnet, "net-file: expected root element <net>"))
-    for path, msg in cases:
+    cases.append((notnet, "net-file: expected root element <net>", "notnet.net.xml"))
+    for path, msg, names in cases:
         with pytest.raises(ValueError, match=msg) as e:
             sumo_scenarios.import_scenario(path, tmp_path / "out")
-        assert "\n" not in str(e.value) and path.name.split(".")[0] in str(e.value) or "rou" in str(e.value)
+        err = str(e.value)
+        assert "\n" not in err, f"{path.name}: not one line: {err!r}"
+        assert names in err, f"{path.name}: the error does not name {names}: {err!r}"
         assert not (tmp_path / "out").exists()
 
 

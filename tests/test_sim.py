@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import json
+import os
 import shutil
 import tomllib
 from pathlib import Path
 
+import libsumo
 import numpy as np
 import pandas as pd
 import pytest
@@ -87,6 +90,89 @@ def test_raw_poll_gives_the_same_centre_as_the_session_poll():
     np.testing.assert_allclose(st["x"], fx - 0.5 * length * np.cos(yaw), atol=1e-9)
     np.testing.assert_allclose(st["y"], fy - 0.5 * length * np.sin(yaw), atol=1e-9)
     assert list(st["lane_id"]) == raw["lane_id"]
+
+
+def _late_type_scenario(folder: Path) -> Path:
+    """The straight road with cars (sigma 0.5) every 5 s from 0 to 300 s and, defined after them in the
+    route file, a type ``late`` (sigma 0.5) departing from 302 s: SUMO reads routes 200 s ahead, so
+    ``late`` is unknown when the session starts and only a reset at departure can zero its sigma."""
+    folder.mkdir()
+    shutil.copy(TINY / "straight" / "straight.net.xml", folder)
+    rows = ['<vType id="car" vClass="passenger" length="5.0" sigma="0.5"/>', '<route id="r" edges="east"/>']
+    rows += [f'<vehicle id="early{i}" type="car" route="r" depart="{5 * i}" departSpeed="max"/>' for i in range(61)]
+    rows += ['<vType id="late" vClass="passenger" length="5.0" sigma="0.5"/>']
+    rows += [f'<vehicle id="late{i}" type="late" route="r" depart="{302 + 5 * i}" departSpeed="max"/>' for i in range(20)]
+    (folder / "late.rou.xml").write_text("<routes>\n" + "\n".join(rows) + "\n</routes>\n")
+    cfg = folder / "scenario.sumocfg"
+    cfg.write_text('<configuration><input><net-file value="straight.net.xml"/><route-files value="late.rou.xml"/>'
+                   '</input></configuration>')
+    return cfg
+
+
+def _vehicle_sigmas() -> dict[str, float]:
+    return {v: float(libsumo.vehicle.getImperfection(v)) for v in libsumo.vehicle.getIDList()}
+
+
+def _step_checking_sigma(s: SumoSession, until: float) -> tuple[float, set[str]]:
+    """Step to ``until`` [s]; the largest sigma of any vehicle after any step, and the vehicles departed."""
+    worst, departed = 0.0, set()
+    while s.time < until - 0.05:
+        s.step()
+        departed |= set(s.events().departed)
+        worst = max(worst, *_vehicle_sigmas().values(), 0.0)
+    return worst, departed
+
+
+def test_deterministic_drivers_give_sigma_0_after_start_departures_a_fork_and_a_load(tmp_path):
+    cfg = _late_type_scenario(tmp_path / "late")
+    noisy_state = tmp_path / "noisy-state.xml"
+    with SumoSession(cfg, seed=1, extra=simmod.EXACT_STATE_OPTIONS) as s:  # with noise: the checks below can fail
+        _step_checking_sigma(s, 250.0)
+        for v in s.vehicle_ids():  # each vehicle its own type (as setImperfection gives it), sigma 0.5
+            libsumo.vehicle.setImperfection(v, 0.5)
+        s.save_state(noisy_state)
+        worst, departed = _step_checking_sigma(s, 320.0)
+        assert worst == 0.5 and any(v.startswith("late") for v in departed)
+    with SumoSession(cfg, seed=1, sim=SimConfig(deterministic_drivers=True), extra=simmod.EXACT_STATE_OPTIONS) as s:
+        types = libsumo.vehicletype.getIDList()
+        assert "car" in types and "late" not in types
+        assert {t: libsumo.vehicletype.getImperfection(t) for t in types} == dict.fromkeys(types, 0.0), "after start"
+        worst, departed = _step_checking_sigma(s, 250.0)
+        assert len(departed) > 40 and worst == 0.0, "after departures"
+        assert "late" in libsumo.vehicletype.getIDList()  # read by now, with its file's sigma
+        state = tmp_path / "state.xml"
+        s.save_state(state)
+        # a forked child (as branching forks): its copy of the simulation, stepped past the late departures
+        r, w = os.pipe()
+        pid = os.fork()
+        if pid == 0:  # child: report and leave without any cleanup
+            try:
+                s.forget_after_fork()
+                at_fork = max(_vehicle_sigmas().values())
+                worst, departed = _step_checking_sigma(s, 330.0)
+                payload = {"at_fork": at_fork, "worst": worst, "late": sorted(v for v in departed if "late" in v)}
+            except BaseException as e:  # noqa: BLE001 - back to the parent as text
+                payload = {"error": repr(e)}
+            try:
+                os.write(w, json.dumps(payload).encode())
+            finally:
+                os._exit(0)
+        os.close(w)
+        with os.fdopen(r, "rb") as fh:
+            child = json.loads(fh.read() or b'{"error": "no result"}')
+        os.waitpid(pid, 0)
+        assert "error" not in child, child
+        assert child["at_fork"] == 0.0 and child["late"] and child["worst"] == 0.0, ("after a fork", child)
+        # a load: the state and the files are read afresh (every type and every vehicle reset), also a
+        # state whose vehicles were saved with their noise
+        for st in (noisy_state, state):
+            s.reload_state(st, 250.0)
+            types = libsumo.vehicletype.getIDList()
+            assert s.time == pytest.approx(250.0) and _vehicle_sigmas() and "late" in types
+            assert max(_vehicle_sigmas().values()) == 0.0, ("after a load", st.name)
+            assert {t: libsumo.vehicletype.getImperfection(t) for t in types} == dict.fromkeys(types, 0.0), st.name
+        worst, departed = _step_checking_sigma(s, 330.0)
+        assert any(v.startswith("late") for v in departed) and worst == 0.0, "after departures after a load"
 
 
 # ------------------------------------------------------------------------------------ attnimp simulate
