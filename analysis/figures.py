@@ -191,3 +191,138 @@ def gallery_scene(agents: pd.DataFrame, cf_scene: pd.DataFrame, attention: str, 
     ax.set_title(title, fontsize=9)
     fig.legend(loc="outside lower center", ncols=2, fontsize=7, frameon=False)
     return _png(fig)
+
+
+HEADLINE_WIDTH = 14.5  # [in]: 1160 px at DPI, the width of the report's page
+
+
+def population_colours(names: list[str]) -> dict[str, str]:
+    """All scenes black, every other population a tab10 colour in order."""
+    cyc = plt.get_cmap("tab10").colors
+    out, i = {}, 0
+    for n in names:
+        if n == "all scenes":
+            out[n] = "black"
+        else:
+            out[n] = matplotlib.colors.to_hex(cyc[i % len(cyc)])
+            i += 1
+    return out
+
+
+def _stat_xy(s) -> tuple[float, float, float]:
+    if not s.ok:
+        return np.nan, np.nan, np.nan
+    lo = s.lo if s.lo is not None else s.value
+    hi = s.hi if s.hi is not None else s.value
+    return s.value, lo, hi
+
+
+def _dot(ax, v: float, lo: float, hi: float, y: float, colour, lw: float, **marker) -> None:
+    """A marker at v with its interval [lo, hi] as a line (drawn as it is: a bootstrap percentile interval
+    need not hold the estimate)."""
+    ax.plot([lo, hi], [y, y], "-", color=colour, lw=lw, zorder=2, solid_capstyle="butt")
+    ax.plot([v], [y], ls="none", zorder=3, **{"color": colour, **marker})
+
+
+def headline(h) -> bytes:
+    """The report's first figure (``h``: :class:`analysis.tables.Headline`): every scorer's precision@1 and
+    per-scene Spearman against the sim truth, one marker per population with its 95% interval, the random
+    scorer's floor as the last row (and a dotted line at its all-scenes expectation), and, beside them, the
+    paper's protocol (Pearson of the most attended agent's attention with the model's own pred traj delta,
+    hollow) next to the same attention against the sim traj delta (filled)."""
+    names = [p for p, _ in h.populations]
+    colours = population_colours(names)
+    shown = [p for p, n in h.populations if n > 0 and h.judged.get(p, 0) > 0]
+    n_rows = len(h.scorers)
+    height = max(3.4, 0.25 * n_rows + 1.5)
+    fig = plt.figure(figsize=(HEADLINE_WIDTH, height))
+    top = 1 - 0.75 / height
+    bottom = (0.5 if len({r["A2A"] for r in h.protocol}) < 2 else 0.68) / height  # room for the protocol legend
+    gs = fig.add_gridspec(1, 3, width_ratios=[1, 1, 0.75], left=0.14, right=0.89, top=top, bottom=bottom, wspace=0.12)
+    axes = [fig.add_subplot(gs[0, i]) for i in range(3)]
+    offsets = dict(zip(shown, np.linspace(-0.3, 0.3, len(shown)) if len(shown) > 1 else [0.0] * len(shown), strict=True))
+    y_of = {s: i for i, s in enumerate(h.scorers)}
+    def span(metric: str, lo: float, hi: float) -> tuple[float, float]:
+        """The metric's range over the shown markers, 0 included, padded, within [lo, hi]."""
+        v = [x for r in h.rows if r["population"] in offsets for x in _stat_xy(r[metric]) if np.isfinite(x)]
+        a, b = min([0.0, *v]), max([0.0, *v])
+        pad = 0.05 * max(b - a, 0.2)
+        return max(lo, a - pad), min(hi, b + pad)
+
+    for ax, metric, lim, title in ((axes[0], "precision@1", (0.0, 1.0), "precision@1: the top-scored vehicle is the one that matters"),
+                                   (axes[1], "Spearman", span("Spearman", -1.0, 1.0), "Spearman per scene with the sim traj delta")):
+        ax.axhspan(n_rows - 1.5, n_rows - 0.5, color="0.92", zorder=0)
+        for r in h.rows:
+            if r["population"] not in offsets or r["scorer"] not in y_of:
+                continue
+            v, lo, hi = _stat_xy(r[metric])
+            if not np.isfinite(v):
+                continue
+            y = y_of[r["scorer"]] + offsets[r["population"]]
+            big = r["population"] == "all scenes"
+            _dot(ax, v, lo, hi, y, colours[r["population"]], 1.6 if big else 0.9, marker="D" if big else "o",
+                 ms=5 if big else 3.5)
+        floor = h.get("all scenes", "random")
+        if floor and floor[metric].ok:
+            ax.axvline(floor[metric].value, color="0.4", ls=":", lw=1, zorder=1)
+        ax.set_yticks(range(n_rows), [s + (" (floor)" if s == "random" else "") for s in h.scorers], fontsize=8)
+        ax.set_ylim(n_rows - 0.5, -0.5)
+        ax.set_xlim(lim[0] - 0.02 * (lim[1] - lim[0]), lim[1] + 0.02 * (lim[1] - lim[0]))
+        ax.grid(axis="x", color="0.85", lw=0.6)
+        ax.set_title(title, fontsize=9)
+        ax.tick_params(axis="x", labelsize=8)
+        if not shown:
+            _empty(ax, "n/a: no scene where a deletion\nmoved the ego above the noise floor")
+    axes[1].set_yticklabels([])
+    # the paper's protocol
+    ax = axes[2]
+    kinds = list(dict.fromkeys(r["A2A"] for r in h.protocol))
+    marks = dict(zip(kinds, "os^vP", strict=False))
+    pops = [p for p, n in h.populations if n > 0]
+    step = 0.35 / max(1, len(kinds))
+    any_ok = False
+    for r in h.protocol:
+        if r["population"] not in pops:
+            continue
+        base = pops.index(r["population"]) + (kinds.index(r["A2A"]) - (len(kinds) - 1) / 2) * step
+        for key, dy, filled in (("Pearson vs pred traj delta (the paper's protocol)", -0.09, False),
+                                ("Pearson vs sim traj delta", 0.09, True)):
+            v, lo, hi = _stat_xy(r[key])
+            if not np.isfinite(v):
+                continue
+            any_ok = True
+            c = colours[r["population"]]
+            _dot(ax, v, lo, hi, base + dy, c, 0.9, marker=marks.get(r["A2A"], "o"), ms=4.5,
+                 mfc=c if filled else "white", mec=c)
+    ax.axvline(0, color="0.4", ls=":", lw=1)
+    ax.set_yticks(range(len(pops)), pops, fontsize=8)
+    ax.yaxis.tick_right()
+    for lbl in ax.get_yticklabels():
+        lbl.set_color(colours.get(lbl.get_text(), "black"))
+    ax.set_ylim(max(len(pops), 1) - 0.5, -0.5)
+    ax.set_xlim(-1.02, 1.02)
+    ax.grid(axis="x", color="0.85", lw=0.6)
+    ax.tick_params(axis="x", labelsize=8)
+    ax.set_title("the paper's protocol: Pearson of the top attention", fontsize=9)
+    from matplotlib.lines import Line2D
+
+    handles = [Line2D([], [], ls="none", marker="o", mfc="white", mec="k", label="vs the model's pred traj delta (paper)"),
+               Line2D([], [], ls="none", marker="o", mfc="k", mec="k", label="vs the sim traj delta")]
+    if len(kinds) > 1:
+        handles += [Line2D([], [], ls="none", marker=marks[k], mfc="0.6", mec="0.6", label=k) for k in kinds]
+    ax.legend(handles=handles, fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.045), ncols=2,
+              frameon=False, handletextpad=0.2, columnspacing=0.8)
+    if not any_ok:
+        _empty(ax, "n/a: no population with 3+ scenes")
+    for a in axes[:2]:
+        a.set_xlabel("mean over scenes, 95% interval", fontsize=8)
+    pop_handles = []
+    for p, n in h.populations:
+        j = h.judged.get(p, 0)
+        lab = f"{p} ({j} of {n} scenes)" if n else f"{p} (no scenes)"
+        pop_handles.append(Line2D([], [], ls="none", marker="D" if p == "all scenes" else "o",
+                                  color=colours[p] if n and j else "0.75", label=lab))
+    fig.legend(handles=pop_handles, loc="upper center", ncols=min(len(pop_handles), 7), fontsize=8, frameon=False,
+               bbox_to_anchor=(0.5, 1.0), title="population (scenes with a deletion above the noise floor, of scored)",
+               title_fontsize=8)
+    return _png(fig)

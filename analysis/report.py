@@ -2,6 +2,13 @@
 
 Reads result files only (never the simulator, never the model). :func:`build_report` is the entry
 point; ``attnimp report`` (attnimp_sumo/cli/report.py) is its command line.
+
+The page leads with the answer: one figure (every scorer's precision@1 and per-scene Spearman against the
+simulated truth per population, the random scorer as the floor, the paper's protocol beside it,
+:func:`analysis.tables.headline`, :func:`analysis.figures.headline`) and three sentences generated from its
+numbers (:func:`headline_sentences`); then the paper's tables and figures; then the details, down to the
+gallery, whose scenes are also animated (:mod:`analysis.animation`). Every section opens with one sentence
+saying what it shows (``Section.lead``).
 """
 
 from __future__ import annotations
@@ -17,7 +24,7 @@ import jinja2
 import numpy as np
 import pandas as pd
 
-from analysis import figures, stats
+from analysis import animation, figures, stats
 from analysis import tables as T
 from analysis.load import Inputs, load_inputs
 from attnimp_sumo.common.config import ReportConfig, write_config
@@ -51,58 +58,227 @@ def noise_floor(placebo: np.ndarray, cfg: ReportConfig) -> tuple[float, str]:
 
 @dataclasses.dataclass
 class Section:
+    """One section of the report: ``lead`` is the one sentence saying what it shows (first under the
+    title), ``text`` the definitions; ``part`` groups the sections ("answer", "paper", "details");
+    ``answer`` the generated sentences of the first screen (the answer section only)."""
+
     title: str
     text: str = ""
     tables: list[T.Table] = dataclasses.field(default_factory=list)
     figures: list[tuple[str, str]] = dataclasses.field(default_factory=list)  # (file name, caption)
+    lead: str = ""
+    part: str = "details"
+    answer: list[str] = dataclasses.field(default_factory=list)
+    layout: str = "figs"  # "figs" (one under the other) | "gallery" (side by side)
+
+
+PARTS = {"paper": "The paper's tables and figures, reproduced and set against the simulation",
+         "details": "Details"}
 
 
 def _with_kind(kind: str, rows: list[dict]) -> list[dict]:
     return [{"A2A": kind, **r} for r in rows]
 
 
-def _lanes_for(dataset: str | None, scene_ids: list[str]) -> tuple[dict[str, list[np.ndarray]], str]:
+def _scenes_for(dataset: str | None, scene_ids: list[str]) -> tuple[dict, dict[str, list[np.ndarray]], str]:
+    """The gallery scenes of the dataset (``attnimp_sumo.common.scene.Scene``) and their lanes as (2, 2)
+    segments in the ego frame, with a sentence for the caption; empty when there is no dataset."""
     if not dataset:
-        return {}, "Lanes are not in the scores or counterfactuals files; pass --dataset DIR to draw them."
+        return {}, {}, "Lanes are not in the scores or counterfactuals files; pass --dataset DIR to draw them."
     try:
         from attnimp_sumo.scenes.shards import load_shard, read_index
     except ImportError as e:
-        return {}, f"Lanes not drawn: attnimp_sumo.scenes.build is not available ({e})."
+        return {}, {}, f"Lanes not drawn: attnimp_sumo.scenes.build is not available ({e})."
     try:  # only the shards that hold gallery scenes are read
         idx = read_index(dataset)
         shards = list(dict.fromkeys(idx.loc[idx["scene_id"].isin(scene_ids), "shard"]))
         scenes = {s.scene_id: s for sh in shards for s in load_shard(Path(dataset) / sh)}
     except Exception as e:  # a broken optional input must not stop the report
-        return {}, f"Lanes not drawn: {dataset} could not be read ({str(e).splitlines()[0] if str(e) else type(e).__name__})."
-    out = {}
+        return {}, {}, f"Lanes not drawn: {dataset} could not be read ({str(e).splitlines()[0] if str(e) else type(e).__name__})."
+    out, found = {}, {}
     for sid in scene_ids:
         s = scenes.get(sid)
         if s is not None:
+            found[sid] = s
             a, b = s.node_ctr - s.node_vec / 2, s.node_ctr + s.node_vec / 2
             out[sid] = [np.stack([a[i], b[i]]) for i in range(s.num_nodes)]
-    return out, f"Lanes from {dataset} ({len(out)} of {len(scene_ids)} gallery scenes found there)."
+    return found, out, f"Lanes from {dataset} ({len(out)} of {len(scene_ids)} gallery scenes found there)."
 
 
-def _headline(rows_sim: list[dict], scorer_rows: list[dict], attention: str) -> str:
-    by = {r["scorer"]: r for r in scorer_rows}
-    parts = [f"Removing the most attended agent: Pearson of its attention with the sim traj delta "
-             f"{rows_sim[0]['Pearson vs sim traj delta'].fmt()}."]
-    for name in (attention, "lane_relation", "distance"):
-        if name in by:
-            parts.append(f"precision@1 of {name}: {by[name]['precision@1'].fmt()}.")
-    a, lr = by.get(attention), by.get("lane_relation")
-    if a and lr and a["precision@1"].ok and lr["precision@1"].ok:
-        pa, pl = a["precision@1"], lr["precision@1"]
-        if pl.lo is not None and pa.hi is not None and pl.lo > pa.hi:
-            parts.append("The lane-relation baseline finds the most influential vehicle more often than attention "
-                         "(the intervals do not overlap).")
-        elif pa.lo is not None and pl.hi is not None and pa.lo > pl.hi:
-            parts.append("Attention finds the most influential vehicle more often than the lane-relation baseline "
-                         "(the intervals do not overlap).")
-        else:
-            parts.append("Attention and the lane-relation baseline are not distinguishable at precision@1 "
-                         "(the intervals overlap).")
-    return " ".join(parts)
+def _step_length(cf_dirs: tuple[str, ...]) -> float:
+    """[s] per simulated step, from the first counterfactuals folder's config.toml (0.1 when not recorded)."""
+    import tomllib
+
+    for d in cf_dirs:
+        try:
+            with (Path(d) / "config.toml").open("rb") as fh:
+                v = tomllib.load(fh).get("sim", {}).get("step_length")
+            if isinstance(v, int | float) and v > 0:
+                return float(v)
+        except (OSError, tomllib.TOMLDecodeError):
+            continue
+    return 0.1
+
+
+def _short(s: stats.Stat) -> str:
+    """``0.28 [0.15, 0.44]`` (no scene count: the sentences give it), or ``n/a``."""
+    if not s.ok:
+        return "n/a"
+    if s.lo is not None and s.hi is not None:
+        return f"{s.value:.2f} [{s.lo:.2f}, {s.hi:.2f}]"
+    return f"{s.value:.2f}"
+
+
+def _and(items: list[str]) -> str:
+    return items[0] if len(items) == 1 else ", ".join(items[:-1]) + " and " + items[-1]
+
+
+def _versus(a: stats.Stat, b: stats.Stat) -> str:
+    """'above' / 'below' when the 95% intervals of a and b do not overlap, else 'level with'."""
+    if a.ok and b.ok and a.lo is not None and b.hi is not None and a.lo > b.hi:
+        return "above"
+    if a.ok and b.ok and a.hi is not None and b.lo is not None and a.hi < b.lo:
+        return "below"
+    return "level with"
+
+
+def headline_sentences(h: T.Headline, attention: str, floor: float) -> list[str]:
+    """The three sentences of the first screen, from the numbers of ``h``: which scorer finds the vehicle
+    that matters best; how attention compares with the best rule and the random floor; how the populations
+    differ. No result is written in here: every name and number comes from ``h``."""
+    ALL = T.ALL_SCENES
+    rows = [r for r in h.rows if r["population"] == ALL and r["role"] != "random"]
+    ok = sorted((r for r in rows if r["precision@1"].ok), key=lambda r: -r["precision@1"].value)
+    n_all = dict(h.populations)[ALL]
+    judged = h.judged.get(ALL, 0)
+    rnd = h.get(ALL, T.RANDOM)
+    pops = [(p, n) for p, n in h.populations if p != ALL]
+    empty = [p for p, n in pops if n == 0]
+    unjudged = [p for p, n in pops if n > 0 and h.judged.get(p, 0) == 0]
+    tail = []
+    if empty:
+        tail.append(f"{_and(empty)} {'has' if len(empty) == 1 else 'have'} no scenes in these inputs")
+    if unjudged:
+        tail.append(f"{_and(unjudged)} {'has' if len(unjudged) == 1 else 'have'} no scene where a deletion moved the "
+                    "ego above the noise floor")
+    if not ok:
+        why = (f"none of the {n_all} scenes has a deletion that moved the ego by more than the noise floor ({floor:.3g} m)"
+               if n_all else "the inputs hold no scene with scored agents")
+        return [f"No scorer can be judged against the simulation yet: {why}.",
+                f"So attention ({attention}), the rules and the random floor have no precision@1 here.",
+                ("Per population: " + "; ".join(tail) + ".") if tail else "No population has a scene to judge."]
+
+    best = ok[0]
+    s1 = (f"Over the {judged} scenes (of {n_all}) where some deletion moved the ego by more than the noise floor "
+          f"({floor:.3g} m), {best['scorer']} is best at finding the vehicle that matters, the one whose deletion moved "
+          f"the ego most: precision@1 {_short(best['precision@1'])}")
+    tied = [r["scorer"] for r in ok[1:] if r["precision@1"].value == best["precision@1"].value]
+    if tied:
+        s1 += f", tied with {_and(tied)}"
+    elif len(ok) > 1:
+        nxt = ok[1]
+        clear = _versus(best["precision@1"], nxt["precision@1"]) == "above"
+        s1 += (f", ahead of {nxt['scorer']} ({_short(nxt['precision@1'])})"
+               + ("; the intervals do not overlap" if clear else " though their intervals overlap"))
+    sp = sorted((r for r in rows if r["Spearman"].ok), key=lambda r: -r["Spearman"].value)
+    if sp:
+        who = "it also ranks" if sp[0]["scorer"] == best["scorer"] else f"{sp[0]['scorer']} ranks"
+        s1 += f"; {who} all the vehicles best (Spearman {_short(sp[0]['Spearman'])})"
+    s1 += "."
+
+    att = [r for r in rows if r["scorer"].split(" · ")[0] == attention]
+    rules = [r for r in ok if r["role"] == "rule"]
+    rule = rules[0] if rules else None
+    clauses = []
+    for r in att:
+        who = r["scorer"].split(" · ")[1] if " · " in r["scorer"] else ""
+        if not r["precision@1"].ok:
+            clauses.append(f"n/a{' with ' + who if who else ''} ({r['precision@1'].reason})")
+            continue
+        v = [f"{_versus(r['precision@1'], rule['precision@1'])} the best rule"] if rule else []
+        fv = _versus(r["precision@1"], rnd["precision@1"])
+        v.append({"above": "above the random floor", "below": "below the random floor"}.get(
+            fv, "not distinguishable from the random floor"))
+        clauses.append(f"{_short(r['precision@1'])}{' with ' + who if who else ''}, {_and(v)}")
+    s2 = f"Attention ({attention}) reaches precision@1 " + ("; and ".join(clauses) if clauses else "n/a (no attention scorer)")
+    if rule:
+        s2 += f"; the best rule is {rule['scorer']} at {_short(rule['precision@1'])}"
+    s2 += f", and a random scorer gets {_short(rnd['precision@1'])} (Spearman 0 by construction)."
+
+    judged_pops = [p for p, n in pops if h.judged.get(p, 0) > 0]
+    parts = []
+    if judged_pops:
+        wins = []  # (population, its best scorer: the overall best where it ties for first)
+        for p in judged_pops:
+            c = [r for r in h.rows if r["population"] == p and r["role"] != "random" and r["precision@1"].ok]
+            if c:
+                top = max(r["precision@1"].value for r in c)
+                first = [r["scorer"] for r in c if r["precision@1"].value == top]
+                wins.append((p, best["scorer"] if best["scorer"] in first else first[0]))
+        same = [p for p, w in wins if w == best["scorer"]]
+        others = {}
+        for p, w in wins:
+            if w != best["scorer"]:
+                others.setdefault(w, []).append(p)
+        other = [f"{w} in {_and(ps)}" for w, ps in others.items()]
+        parts.append(f"{best['scorer']} is also best in {len(same)} of {len(wins)} populations"
+                     + (f" ({_and(other)} otherwise)" if other else ""))
+        if att:
+            a0 = att[0]["scorer"]
+            vals = [(h.get(p, a0)["precision@1"], p) for p in judged_pops if h.get(p, a0)["precision@1"].ok]
+            if len(vals) > 1 and len({v.value for v, _ in vals}) == 1:
+                parts.append(f"{a0}'s precision@1 is {vals[0][0].value:.2f} in each of them")
+            elif len(vals) > 1:
+                lo, hi = min(vals, key=lambda t: t[0].value), max(vals, key=lambda t: t[0].value)
+                parts.append(f"{a0}'s precision@1 runs from {lo[0].value:.2f} in {lo[1]} ({lo[0].n} scenes) to "
+                             f"{hi[0].value:.2f} in {hi[1]} ({hi[0].n} scenes)")
+        ns = [h.judged[p] for p in judged_pops]
+        rests = f"{min(ns)}" + (f" to {max(ns)}" if max(ns) != min(ns) else "")
+        parts.append(f"each population rests on {rests} judged scenes" + (", so its intervals are wide" if min(ns) < 30 else ""))
+    if parts:
+        s3 = "Across populations, " + "; ".join(parts + tail) + "."
+    else:
+        s3 = ("Per population: " + "; ".join(tail) + ".") if tail else "No single population has a scene to judge."
+    return [s1, s2, s3]
+
+ANIMATION_BUDGET = 2_000_000  # [bytes] all the animations of one report together
+
+
+def _animations(a0: pd.DataFrame, inputs: Inputs, chosen: list[str], cf_by: dict, ds_scenes: dict, lanes: dict,
+                attention: str, out_figs: Path) -> tuple[list[tuple[str, tuple[str, str]]], str]:
+    """One animation per gallery scene (figures/gallery_NN_animation.png, APNG), within ANIMATION_BUDGET
+    (an animation that would pass it is drawn again at a lower resolution, else left out and said so);
+    returns [(scene id, (file name, caption))] and a sentence for the gallery's text."""
+    step = _step_length(inputs.cf_dirs)
+    total, out, left_out = 0, [], []
+    for i, sid in enumerate(chosen):
+        name = f"gallery_{i:02d}_animation.png"
+        g, cf = a0[a0["scene_id"] == sid], cf_by.get(sid, inputs.cf.iloc[:0])
+        res = None
+        for dpi in (animation.DPI, animation.DPI * 2 // 3):
+            res = animation.write_scene_animation(out_figs / name, g, cf, attention, sid, lanes.get(sid),
+                                                  ds_scenes.get(sid), step, dpi=dpi)
+            if res is None or total + res.size <= ANIMATION_BUDGET:
+                break
+        if res is None:
+            left_out.append(f"{sid} (no control or leave-one-out branch)")
+            continue
+        if total + res.size > ANIMATION_BUDGET:
+            (out_figs / name).unlink()
+            left_out.append(f"{sid} (the animations of a report are capped at {ANIMATION_BUDGET / 1e6:g} MB)")
+            continue
+        total += res.size
+        out.append((sid, (name, (
+            f"{sid}, {res.horizon:g} s in {res.frames} frames {res.interval:.2g} s apart: left the control branch, right "
+            f"the branch with {res.removed} deleted (the deletion that moved the ego most, sim traj delta {res.delta:.3g} m; "
+            f"red circle: that vehicle, red cross: where it was at t0). Red square: the ego on its simulated track (grey on "
+            f"the right: the control ego); blue: the model's predicted ego trajectory ({a0['a2a_kind'].iloc[0]}), before "
+            f"the deletion on the left and after it on the right, the hollow marker where it puts the ego at that time; "
+            f"{res.agents_source}."))))
+    text = (f" Each scene is also animated ({len(out)} animation(s), {total / 1e3:.0f} kB)." if out else "")
+    if left_out:
+        text += " No animation for " + "; ".join(left_out) + "."
+    return out, text
 
 
 def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | None = None) -> tuple[list[Section], dict]:
@@ -114,7 +290,7 @@ def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | No
     kinds = sorted(set(agents["a2a_kind"]) | set(ra["a2a_kind"])) or ["(none)"]
     figs: dict[str, bytes] = {}
     t1m, t1s, t2, t3, t7, t8, t9, tj = [], [], [], [], [], [], [], []
-    headline = []
+    metrics_by_kind: dict[str, dict[str, pd.DataFrame]] = {}
     for kind in kinds:
         a, r = agents[agents["a2a_kind"] == kind], ra[ra["a2a_kind"] == kind]
         t1m += _with_kind(kind, T.table1_model(a, r, ctx, PAPER_TABLE1))
@@ -127,12 +303,12 @@ def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | No
         if cfg.attention not in cols and f"score_{cfg.attention}" not in cols:
             cols.append(cfg.attention)
         metrics = T.per_scene_metrics(sim_rows, cols, floor)
+        metrics_by_kind[kind] = metrics
         sv = T.scorers_vs_sim(a, ctx, metrics)
         t7 += _with_kind(kind, sv)
         t8 += _with_kind(kind, T.model_vs_sim(a, r, ctx, metrics))
         t9 += _with_kind(kind, T.breakdown(a, ctx, metrics))
         tj += _with_kind(kind, T.joint_removals(a, inputs.cf, ctx))
-        headline.append(f"**{kind}** ({a['scene_id'].nunique()} scenes, {len(a)} agents): " + _headline(s1, sv, cfg.attention))
         sfx = "" if len(kinds) == 1 else f"_{kind}"
         top = T.kth(a, cfg.attention, 1)
         figs[f"delta_distribution{sfx}.png"] = figures.delta_distribution(top, r, floor, cfg.attention)
@@ -141,12 +317,17 @@ def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | No
         figs[f"scorers_spearman{sfx}.png"] = figures.scorer_bars(sv, "Spearman")
         figs[f"model_vs_sim{sfx}.png"] = figures.model_vs_sim_scatter(a, floor)
 
+    # the first screen: every scorer per population against the random floor, the paper's protocol beside it
+    hl = T.headline(agents, metrics_by_kind, ctx, cfg.bootstrap, cfg.seed)
+    figs["headline.png"] = figures.headline(hl)
+    answer = headline_sentences(hl, cfg.attention, floor)
+
     # gallery (first A2A kind): the scenes with the largest and the smallest largest-sim-delta
     a0 = agents[agents["a2a_kind"] == kinds[0]]
     per = a0.groupby("scene_id")["sim_traj_delta"].max().dropna().sort_values()
     n_big = (cfg.gallery + 1) // 2
     chosen = list(per.index[::-1][:n_big]) + [s for s in per.index[: cfg.gallery - n_big] if s not in per.index[::-1][:n_big]]
-    lanes, lanes_text = _lanes_for(dataset, chosen) if chosen else ({}, "")
+    ds_scenes, lanes, lanes_text = _scenes_for(dataset, chosen) if chosen else ({}, {}, "")
     gallery = []
     cf_by = dict(tuple(inputs.cf[inputs.cf["scene_id"].isin(chosen)].groupby("scene_id")))
     for i, sid in enumerate(chosen):
@@ -158,6 +339,11 @@ def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | No
         gallery.append((name, f"{sid}: {kind} effect, the largest sim traj delta of its deletions is {per[sid]:.3g} m"))
     for name, png in figs.items():
         (out_figs / name).write_bytes(png)
+    anims, anim_text = _animations(a0, inputs, chosen, cf_by, ds_scenes, lanes, cfg.attention, out_figs)
+    by_scene = {sid: [] for sid in chosen}
+    for sid, item in anims:
+        by_scene[sid].append(item)
+    gallery = [x for (name, cap), sid in zip(gallery, chosen, strict=True) for x in [(name, cap), *by_scene[sid]]]
 
     def fk(stem: str) -> list[tuple[str, str]]:
         """(figure file, caption prefix) per A2A kind."""
@@ -167,14 +353,41 @@ def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | No
 
     att = cfg.attention
     auroc_n = stats.auroc_resamples(cfg.bootstrap, int(np.isfinite(a0["sim_traj_delta"].to_numpy(float)).sum()))
+    pop_names = [f"{n} ({c} scenes)" if c else f"{n} (no scenes)" for n, c in hl.populations if n != T.ALL_SCENES]
+    answer_section = Section(
+        "The answer",
+        f"Populations: every generated family and every imported scenario, by the scenario name: {', '.join(pop_names)}. "
+        f"precision@1 and Spearman per scene as in section 7 (deltas at or below the noise floor, {floor:.3g} m, count as 0; "
+        f"a scene with no delta above it is not judged); intervals: 95% bootstrap over the population's scenes. The random "
+        f"scorer orders each scene's vehicles at random: its expected precision@1 is the mean over the judged scenes of "
+        f"1 / (number of vehicles) (ties at the largest delta counted), its expected Spearman 0, and its interval the 2.5-97.5 "
+        f"percentiles of the means of {cfg.bootstrap} random scorers (seed {cfg.seed}). The paper's protocol: Pearson over scenes "
+        f"of the most attended vehicle's normalised attention ({att}) with the model's own pred traj delta when it is deleted "
+        f"(Table 1, k = 1, section 1), beside the same attention against the sim traj delta (section 2).",
+        [T.Table("headline", "The numbers of the figure", ["population", "scorer", "A2A", "scenes", "precision@1", "Spearman"],
+                 hl.rows),
+         T.Table("headline_protocol", "The paper's protocol per population",
+                 ["population", "A2A", "scenes", "Pearson vs pred traj delta (the paper's protocol)",
+                  "Pearson vs sim traj delta", "paper"], hl.protocol)],
+        [("headline.png", "Left and middle: every scorer's precision@1 and per-scene Spearman against the simulated truth, "
+                          "one marker per population (black diamond: all scenes) with its 95% interval; the last row is a "
+                          "random scorer, the floor (dotted line: its all-scenes expectation). Right: the paper's protocol "
+                          "(hollow: the most attended vehicle's attention against the model's own pred traj delta) beside "
+                          "the same attention against the simulated delta (filled).")],
+        lead="How often each scorer puts first the vehicle whose deletion changes the ego's simulated future most, and how "
+             "well it orders all of them, per population, against a random scorer and beside the paper's protocol.",
+        part="answer", answer=answer)
     sections = [
+        answer_section,
         Section("1. The paper's protocol (model-side removal)",
                 f"Normalised attention γ̂ ({att}) of the k-th most attended agent against the model's own reaction to deleting it: "
                 "the pred traj delta (mean L2 between the ego's top-mode predictions before and after, over the future) and the "
                 "pred error delta (ADE after − ADE before, against the factual simulated future). Remove all: the attention removed "
                 "(1 − self share) against the deltas of deleting every other agent. Pearson across scenes; R² of the least-squares line. "
                 + PAPER_NOTE,
-                [T.Table("table1_model", "Table 1, model-side", list(t1m[0].keys()), t1m)]),
+                [T.Table("table1_model", "Table 1, model-side", list(t1m[0].keys()), t1m)],
+                lead="What the paper measured: how well the attention an agent gets predicts how much the model's own "
+                     "prediction changes when that agent is deleted.", part="paper"),
         Section("2. The same removals against the simulation",
                 "Attention against the sim traj delta (mean L2 of the ego centre between the control branch and the branch with the agent "
                 "deleted, over the common steps). The counterfactual error delta is ADE(model prediction after the deletion, the simulated "
@@ -183,23 +396,33 @@ def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | No
                 [T.Table("table1_sim", "Table 1, sim-side", list(t1s[0].keys()), t1s),
                  T.Table("joint_removals", "Agents removed together (set:<name> branches)",
                          list(tj[0].keys()) if tj else ["A2A", "removal set", "scenes"], tj,
-                         empty="the counterfactuals hold no set:<name> branch (attnimp counterfactual --removal-sets)")]),
+                         empty="the counterfactuals hold no set:<name> branch (attnimp counterfactual --removal-sets)")],
+                lead="The same removals measured in the simulator instead of the model: does attention predict how much "
+                     "the ego's simulated future changes?", part="paper"),
         Section("3. Table 2: quantiles",
                 "Quantiles (percent) over scenes. Relevant agents: γ̂ ≥ " f"{cfg.relevant_attention:g}. Angular delta: |angle(p_T − p_0) before − after|, "
                 "wrapped to [0, π], of removing the most attended agent.",
-                [T.Table("table2", "Table 2", list(t2[0].keys()), t2)]),
+                [T.Table("table2", "Table 2", list(t2[0].keys()), t2)],
+                lead="How concentrated the attention is and how large the removal effects are, as quantiles over scenes "
+                     "(the paper's Table 2).", part="paper"),
         Section("4. Table 3: layer aggregations",
                 "The most attended agent by each aggregation of the two A2A layers (max, mean, last) against the model-side and the sim-side "
                 "traj delta of deleting it.",
-                [T.Table("table3", "Table 3", list(t3[0].keys()), t3)]),
+                [T.Table("table3", "Table 3", list(t3[0].keys()), t3)],
+                lead="Whether another aggregation of the two attention layers (max, mean, last) changes Table 1's answer "
+                     "(the paper's Table 3).", part="paper"),
         Section("5. Figure: delta distribution", "", [],
                 [(f, k + "Left: the ego's L2 delta after removing the most attended agent, model-side and sim-side (log scale; exact zeros "
-                  "counted in the legend). Right: the attention removed.") for f, k in fk("delta_distribution")]),
+                  "counted in the legend). Right: the attention removed.") for f, k in fk("delta_distribution")],
+                lead="How far the ego's future moves when its most attended agent is deleted, in the model and in the "
+                     "simulation, and how much attention that deletion removes.", part="paper"),
         Section("6. Figure: where attention and influence are",
                 "Every scored agent placed at its centre at t0 in the ego frame (ego at the origin, heading up); each cell shows the mean "
                 "over the agents in it.", [],
                 [(f, k + f"Mean normalised attention (left) and mean sim traj delta (right, log colour) per {cfg.cell:g} x {cfg.cell:g} m cell.")
-                 for f, k in fk("cell_maps")]),
+                 for f, k in fk("cell_maps")],
+                lead="Where around the ego the model looks, and where the vehicles whose deletion moves the ego are.",
+                part="paper"),
         Section("7. Every scorer against the simulated ground truth",
                 f"Per scene: Spearman and Kendall between the score and the sim traj delta of each agent's deletion, NDCG@3 with the sim "
                 f"delta as gain, precision@1 (is the top-scored agent the one whose deletion moved the ego most); means over scenes. "
@@ -211,23 +434,29 @@ def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | No
                          T.sparsity(inputs.cf, floor)),
                  T.Table("scorers_vs_sim", "Scorers against the simulation", list(t7[0].keys()) if t7 else ["A2A", "scorer"], t7)],
                 [(f, k + "precision@1 of every scorer (attention in orange).") for f, k in fk("scorers_precision_at_1")]
-                + [(f, k + "Spearman per scene of every scorer.") for f, k in fk("scorers_spearman")]),
+                + [(f, k + "Spearman per scene of every scorer.") for f, k in fk("scorers_spearman")],
+                lead="Every scorer against the simulated truth over all scenes, with every ranking metric, and how sparse "
+                     "that truth is."),
         Section("8. Model-side against sim-side",
-                "How well the model's own reaction to a deletion predicts the simulated one.",
+                "Pearson across deletions, and the per-scene rank metrics of the model-side delta used as a scorer.",
                 [T.Table("model_vs_sim", "Model-side vs sim-side", list(t8[0].keys()), t8)],
-                [(f, k + "Model-side against sim-side traj delta of every deletion (log-log).") for f, k in fk("model_vs_sim")]),
+                [(f, k + "Model-side against sim-side traj delta of every deletion (log-log).") for f, k in fk("model_vs_sim")],
+                lead="How well the model's own reaction to a deletion predicts the simulated one."),
         Section("9. Breakdowns",
                 "Per scenario family (from the scenario name) and per imported scenario" + (", per A2A kind" if len(kinds) > 1 else "")
                 + ". precision@1 and Spearman as in section 7.",
                 [T.Table("breakdown", "Breakdown", sorted({k for r in t9 for k in r}, key=list(t9[0].keys()).index)
-                         if t9 else ["A2A", "group"], t9)]),
+                         if t9 else ["A2A", "group"], t9)],
+                lead="The main numbers per scenario family and per imported scenario."),
         Section("10. Gallery",
                 "Agents coloured by normalised attention; the ego (red triangle, heading up); the ego's factual simulated future (black), "
                 "its simulated future without the agent whose deletion moved it most (red dashed, that agent circled), the model's "
                 "prediction before (blue) and after that deletion (blue dotted). " + lanes_text
-                + ("" if gallery else " n/a: no scene has a leave-one-out branch."), [], gallery),
+                + anim_text + ("" if gallery else " n/a: no scene has a leave-one-out branch."), [], gallery,
+                lead="Single scenes, the largest and the smallest simulated effects, drawn and animated: watch the "
+                     "counterfactual.", layout="gallery"),
     ]
-    meta = {"floor": floor, "floor_text": floor_text, "kinds": kinds, "headline": headline,
+    meta = {"floor": floor, "floor_text": floor_text, "kinds": kinds, "answer": answer,
             "scenes": int(agents["scene_id"].nunique()), "agents": len(agents)}
     return sections, meta
 
@@ -279,27 +508,44 @@ _ENV = jinja2.Environment(loader=jinja2.PackageLoader("analysis", "."), autoesca
 
 
 def render_html(sections: list[Section], info: dict, fig_dir: Path) -> str:
-    def data_uri(name: str) -> str:
+    def data_uri(name: str) -> str:  # every figure is a PNG, the animations animated PNGs
         return "data:image/png;base64," + base64.b64encode((fig_dir / name).read_bytes()).decode("ascii")
 
-    return _ENV.get_template("report.html.j2").render(sections=sections, info=info, data_uri=data_uri)
+    return _ENV.get_template("report.html.j2").render(sections=sections, info=info, data_uri=data_uri, parts=PARTS)
+
+
+def _md_section(s: Section, heading: bool = True) -> list[str]:
+    lines = [f"## {s.title}", ""] if heading else []
+    if s.lead:
+        lines += [f"*{s.lead}*", ""]
+    if s.text:
+        lines += [s.text, ""]
+    for t in s.tables:
+        lines += [f"**{t.title}** (tables/{t.name}.csv)", "", t.to_markdown(), ""]
+    for f, cap in s.figures:
+        lines += [f"![{cap}](figures/{f})", "", f"*{cap}*", ""]
+    return lines
 
 
 def render_markdown(sections: list[Section], info: dict) -> str:
-    lines = ["# attnimp-sumo: attention importance against counterfactual simulation", "",
-             f"Generated {info['generated']} from {', '.join(info['scores'])} and {', '.join(info['counterfactuals'])}: "
-             f"{info['scenes']} scenes, {info['agents']} scored agents. Intervals: 95% bootstrap over scenes "
-             f"({info['bootstrap']} resamples, seed {info['seed']}); n = scenes.", ""]
-    lines += [f"- {h}" for h in info["headline"]] + [""]
-    lines += [f"> {n}" for n in info["notes"]] + ([""] if info["notes"] else [])
+    lines = ["# attnimp-sumo: attention importance against counterfactual simulation", ""]
     for s in sections:
-        lines += [f"## {s.title}", ""]
-        if s.text:
-            lines += [s.text, ""]
-        for t in s.tables:
-            lines += [f"**{t.title}** (tables/{t.name}.csv)", "", t.to_markdown(), ""]
-        for f, cap in s.figures:
-            lines += [f"![{cap}](figures/{f})", "", f"*{cap}*", ""]
+        if s.part == "answer":  # the first screen: what it shows, the three sentences, the figure
+            lines += [f"*{s.lead}*", "", " ".join(s.answer), ""]
+            lines += [x for f, cap in s.figures for x in (f"![{cap}](figures/{f})", "", f"*{cap}*", "")]
+            lines += _md_section(dataclasses.replace(s, figures=[], lead=""), heading=False)
+    lines += [f"Generated {info['generated']} from {', '.join(info['scores'])} and {', '.join(info['counterfactuals'])}: "
+              f"{info['scenes']} scenes, {info['agents']} scored agents. Intervals: 95% bootstrap over scenes "
+              f"({info['bootstrap']} resamples, seed {info['seed']}); n = scenes.", ""]
+    lines += [f"> {n}" for n in info["notes"]] + ([""] if info["notes"] else [])
+    part = "answer"
+    for s in sections:
+        if s.part == "answer":
+            continue
+        if s.part != part:
+            part = s.part
+            lines += [f"# {PARTS[part]}", ""]
+        lines += _md_section(s)
     return "\n".join(lines)
 
 

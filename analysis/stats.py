@@ -365,3 +365,79 @@ def scene_rank_metrics(g: SceneGroups, score: np.ndarray, gain: np.ndarray, k: i
             "kendall": np.where(undefined, np.nan, np.clip(tau, -1, 1)),
             "ndcg3": np.where(nothing, np.nan, ndcg),
             "p_at_1": np.where(nothing, np.nan, p1)}
+
+
+# ------------------------------------------------------------------------------- the random scorer
+
+
+def random_scorer(codes: np.ndarray, gain: np.ndarray, n_draws: int, rng: np.random.Generator,
+                  chunk: int = 100) -> dict[str, np.ndarray]:
+    """The floor a scorer must beat: a random scorer (every order of a scene's agents equally likely)
+    against ``gain`` (>= 0, e.g. the sim traj delta with the noise floor counted as 0).
+
+    ``codes`` (N,) scene index of each row in [0, S). Returns, per scene (S,):
+      p_at_1_expected: the expected precision@1 = (#agents tied at the highest gain) / #agents, i.e.
+        1 / #agents without ties; NaN where every gain is 0 (as :func:`precision_at_1`);
+      spearman_expected: 0 where Spearman is defined (3+ agents, gain not constant), else NaN (the
+        ranks of a random order are exchangeable, so the expectation is exactly 0);
+    and, per draw and scene (R, S), ``p_at_1`` and ``spearman`` of ``n_draws`` random scorers (uniform
+    random scores drawn from ``rng``), NaN where undefined: their means over a population's scenes give
+    the spread of a random scorer's result there.
+    """
+    codes = np.asarray(codes, dtype=np.int64)
+    gain = np.clip(np.where(np.isfinite(gain), np.asarray(gain, dtype=np.float64), 0.0), 0.0, None)
+    s_n = int(codes.max()) + 1 if codes.size else 0
+    sizes = np.bincount(codes, minlength=s_n).astype(np.float64)
+    gmax = np.full(s_n, -np.inf)
+    np.maximum.at(gmax, codes, gain)
+    gmin = np.full(s_n, np.inf)
+    np.minimum.at(gmin, codes, gain)
+    best = gain == gmax[codes]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        p1_exp = np.where(gmax > 0, np.bincount(codes, best, minlength=s_n) / sizes, np.nan)
+    rho_ok = (sizes >= 3) & (gmax > gmin)
+    out = {"p_at_1_expected": p1_exp, "spearman_expected": np.where(rho_ok, 0.0, np.nan),
+           "p_at_1": np.zeros((0, s_n)), "spearman": np.zeros((0, s_n))}
+    if n_draws <= 0 or s_n == 0:
+        return out
+    rb = _group_avg_rank(codes, gain)
+    db = rb - (np.bincount(codes, rb, minlength=s_n) / sizes)[codes]
+    sbb = np.bincount(codes, db * db, minlength=s_n)
+    start = np.r_[0, np.cumsum(sizes)[:-1]].astype(np.int64)
+    centre = (sizes + 1) / 2
+    saa = sizes * (sizes * sizes - 1) / 12  # sum of squared centred ranks 1..n
+    p1s, rhos = [], []
+    for lo in range(0, n_draws, chunk):
+        r = min(chunk, n_draws - lo)
+        u = rng.random((r, codes.size))
+        order = np.argsort(codes[None, :] + u, axis=1, kind="stable")  # by scene, then by the random score
+        rank = np.empty((r, codes.size))
+        rows = np.arange(r)[:, None]
+        rank[rows, order] = (np.arange(codes.size)[None, :] - start[codes[order]] + 1).astype(np.float64)
+        flat = (codes[None, :] + s_n * np.arange(r)[:, None]).ravel()
+        da = (rank - centre[codes][None, :]).ravel()
+        sab = np.bincount(flat, da * np.tile(db, r), minlength=r * s_n).reshape(r, s_n)
+        top = (rank == sizes[codes][None, :]).ravel()  # the highest random score of its scene
+        hit = np.bincount(flat, top & np.tile(best, r), minlength=r * s_n).reshape(r, s_n)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            rhos.append(np.where(rho_ok, np.clip(sab / np.sqrt(saa * sbb), -1, 1), np.nan))
+        p1s.append(np.where(gmax > 0, hit, np.nan))
+    out["p_at_1"], out["spearman"] = np.concatenate(p1s), np.concatenate(rhos)
+    return out
+
+
+def random_floor(expected: np.ndarray, draws: np.ndarray, what: str = "value") -> Stat:
+    """The random scorer's result over a set of scenes: its expectation (the mean of ``expected`` (S,)
+    over the scenes where it is defined) with the 2.5-97.5 percentiles of the means of the random draws
+    (R, S) over the same scenes as the interval (where a random scorer's result falls 95% of the time)."""
+    e = np.asarray(expected, dtype=np.float64)
+    ok = np.isfinite(e)
+    s = int(ok.sum())
+    if s == 0:
+        return Stat.na(f"no scene where the {what} is defined")
+    m = float(e[ok].mean())
+    if draws.shape[0] == 0:
+        return Stat(m, None, None, s, "no random draws")
+    means = draws[:, ok].mean(axis=1)
+    lo, hi = np.percentile(means, [2.5, 97.5])
+    return Stat(m, float(lo), float(hi), s, "")
