@@ -22,6 +22,7 @@ from attnimp_sumo.cli.args import OneLineParser
 SUBCOMMAND_MODULES = (
     "scenarios", "simulate", "dataset", "train", "evaluate", "score", "counterfactual",
     "report", "demo", "experiment", "cosim", "bench",
+    "export_branch",
 )
 
 

@@ -76,7 +76,7 @@ def run_batch(inputs: Sequence[str | Path], out: str | Path, settings: Settings,
                 "runner": settings.runner,
                 "inputs": _inputs_section(sources, scenes_n, scenes_file, removal_sets_file)}
     with claim_out(out, sections):
-        executor = make_executor(settings.runner)
+        executor = make_executor(settings.runner, fresh_workers=settings.counterfactual.branching == "load")
         try:
             specs_by_source = _scenes_of(sources, file_specs, scenes_n, settings, executor, out)
             all_specs = [s for v in specs_by_source for s in v]

@@ -19,7 +19,7 @@ from attnimp_sumo.sim.runner.executors import Executor
 class LocalExecutor(Executor):
     """pebble ProcessPool: a crashed worker is replaced; ``timeout`` [s] per task."""
 
-    def __init__(self, workers: int, timeout: float) -> None:
+    def __init__(self, workers: int, timeout: float, max_tasks: int = 0) -> None:
         import multiprocessing
 
         from pebble import ProcessPool
@@ -30,7 +30,7 @@ class LocalExecutor(Executor):
         # worker holds one libsumo simulation at a time.
         # Each worker ends itself when this process is gone (a kill -9 of the command leaves no worker
         # simulating on); its branch children die with it.
-        self.pool = ProcessPool(max_workers=workers, context=multiprocessing.get_context("forkserver"),
+        self.pool = ProcessPool(max_workers=workers, max_tasks=max_tasks, context=multiprocessing.get_context("forkserver"),
                                 initializer=watch_process, initargs=(os.getpid(),))
 
     def submit(self, fn: Callable[..., Any], *args: Any) -> concurrent.futures.Future:
