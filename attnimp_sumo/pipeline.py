@@ -7,25 +7,43 @@ outputs atomically, so a stage whose output exists is complete and is skipped on
 study resumes where it stopped (the counterfactual stage also resumes inside itself, per task).
 Independent single-core stages (the simulation runs, the scorers of several checkpoints) run side by
 side, up to ``study.workers`` at a time, each logging to ``logs/<stage>.log`` of the study folder.
+
+Scenarios: the generated suite (``[study] suite_preset``; "" = none) and the scenario entries
+(``[[study.scenario]]``, :class:`attnimp_sumo.common.config.ScenarioEntry`; ``pasubio = true`` is a
+shorthand for the embedded Bologna Pasubio's entry). An entry's ``.sumocfg`` is imported (``attnimp
+scenarios import``) and a scenario folder copied as it is into ``scenarios/<name>``, with the entry's name
+and split in its ``scenario.toml``; each of its seeds is one run (``runs/<name>``, ``runs/<name>-s<seed>``
+with several), and the runs flow through the same later stages as the suite's. Every entry is checked
+before anything is written (:func:`check_scenarios`): the files its config names exist, the net is a
+``<net>``, its route and additional files hold vehicles; each problem is one line naming the entry and
+the file.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import functools
+import gzip
 import os
 import re
+import shutil
 import subprocess
 import sys
 import time
 import tomllib
+import xml.etree.ElementTree as ET
+import xml.parsers.expat
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import tomli_w
 
 from attnimp_sumo.common.config import (
     HorizonConfig,
     SamplingConfig,
+    ScenarioEntry,
     SceneConfig,
     SimConfig,
     StudyConfig,
@@ -35,12 +53,13 @@ from attnimp_sumo.common.config import (
     to_dict,
     write_config,
 )
-from attnimp_sumo.common.files import atomic_write_bytes, lock_folder
+from attnimp_sumo.common.files import atomic_write_bytes, lock_folder, sha256_file
 from attnimp_sumo.common.processes import die_with_parent
 
 SHIPPED_CHECKPOINTS = Path(__file__).parent / "checkpoints"
 
-
+#: An entry path ``builtin:<name>`` is a scenario shipped in ``sumo_scenarios/data/`` (``builtin:bologna-pasubio``).
+BUILTIN = "builtin:"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -82,12 +101,238 @@ PRESETS: dict[str, Study] = {
 
 
 def load_study(path: str | Path) -> Study:
-    """A study TOML: [study] [sim] [horizon] [sampling] [scene]; a preset name is also accepted."""
+    """A study TOML: [study] (with its [[study.scenario]] entries) [sim] [horizon] [sampling] [scene]; a
+    preset name is also accepted. Entry paths are relative to the TOML's folder (resolved here), and every
+    entry is checked (:func:`check_scenarios`): a bad one is one ValueError line."""
     if str(path) in PRESETS:
         return PRESETS[str(path)]
+    if "scenario" in read_toml(path):
+        raise ValueError(f"{path}: scenario entries belong to [study]: write each as [[study.scenario]], "
+                         f"not [[scenario]]")
     data = read_config(path, tuple(f.name for f in dataclasses.fields(Study)))
-    kwargs = {f.name: from_dict(type(f.default), data.get(f.name, {}), f.name) for f in dataclasses.fields(Study)}
-    return Study(**kwargs)
+    try:
+        kwargs = {f.name: from_dict(type(f.default), data.get(f.name, {}), f.name) for f in dataclasses.fields(Study)}
+    except ValueError as e:
+        raise ValueError(f"{path}: {e}") from None
+    study = Study(**kwargs)
+    base = Path(path).absolute().parent
+    entries = tuple(dataclasses.replace(e, path=str(_entry_path(base, e.path))) for e in study.study.scenario)
+    study = dataclasses.replace(study, study=dataclasses.replace(study.study, scenario=entries))
+    check_scenarios(study)
+    return study
+
+
+def _entry_path(base: Path, path: str) -> str | Path:
+    if path.startswith(BUILTIN):
+        return path
+    p = Path(path).expanduser()
+    return Path(os.path.normpath(p if p.is_absolute() else base / p))
+
+
+# ------------------------------------------------------------------------------------- scenario entries
+
+
+def entry_source(entry: ScenarioEntry) -> tuple[str, Path]:
+    """("sumocfg", the config) or ("folder", the scenario folder) an entry's path names; one ValueError
+    line naming the entry and the path when it names neither."""
+    where = f"study.scenario {entry.name!r}"
+    if entry.path.startswith(BUILTIN):
+        from sumo_scenarios import builtin_scenario_cfg
+
+        try:
+            return "sumocfg", builtin_scenario_cfg(entry.path[len(BUILTIN):])
+        except ValueError as e:
+            raise ValueError(f"{where}: path {entry.path!r}: {e}") from None
+    p = Path(entry.path)
+    if p.is_dir():
+        if not (p / "scenario.toml").is_file():
+            cfgs = sorted(p.glob("*.sumocfg"))
+            hint = f"; to import its SUMO config give path = {str(cfgs[0])!r}" if cfgs else ""
+            raise ValueError(f"{where}: {p}: not a scenario folder (no scenario.toml){hint}")
+        return "folder", p
+    if not p.is_file():
+        raise ValueError(f"{where}: {p}: not found (expected a .sumocfg, a scenario folder or builtin:<name>)")
+    return "sumocfg", p
+
+
+class _Found(Exception):
+    pass
+
+
+def _scan_xml(path: Path, wanted: frozenset[str]) -> tuple[str | None, bool]:
+    """(root element, whether an element named in ``wanted`` occurs) of an XML file (gzip allowed),
+    reading only as far as needed (up to the root when ``wanted`` is empty)."""
+    parser = xml.parsers.expat.ParserCreate()
+    root: list[str] = []
+
+    def start(tag: str, _attrs: dict[str, str]) -> None:
+        if not root:
+            root.append(tag)
+        if not wanted or tag in wanted:
+            raise _Found
+
+    parser.StartElementHandler = start
+    opener: Any = gzip.open if path.suffix == ".gz" else open
+    try:
+        with opener(path, "rb") as fh:
+            for chunk in iter(lambda: fh.read(1 << 16), b""):
+                parser.Parse(chunk, False)
+            parser.Parse(b"", True)
+    except _Found:
+        return root[0], True
+    return (root[0] if root else None), False
+
+
+#: The elements that put a vehicle into a simulation (a route file with none drives nothing); an
+#: ``<include>`` may bring some, so a file with one is never called empty.
+VEHICLE_ELEMENTS = frozenset({"vehicle", "trip", "flow", "include"})
+
+
+def check_entry(entry: ScenarioEntry) -> None:
+    """Check one entry before anything runs: its .sumocfg or scenario folder exists, every file the config
+    names (net-file, route-files, additional-files) exists, the net is a ``<net>``, the route and
+    additional files are XML and hold at least one ``<vehicle>``, ``<trip>`` or ``<flow>``, and the time
+    window is not empty. Raises one ValueError line naming the entry and the file."""
+    where = f"study.scenario {entry.name!r}"
+    kind, src = entry_source(entry)
+    window: dict[str, Any] = {}
+    if kind == "folder":
+        from sumo_scenarios.folder import SUMOCFG, read_manifest
+
+        try:
+            window = dict(read_manifest(src)["scenario"])
+        except ValueError as e:
+            raise ValueError(f"{where}: {e}") from None
+        cfg = src / SUMOCFG
+        if not cfg.is_file():
+            raise ValueError(f"{where}: {cfg}: not found (a scenario folder holds {SUMOCFG} and scenario.toml)")
+    else:
+        cfg = src
+    try:
+        inputs, cfg_time = _sumocfg_inputs(cfg)
+    except ValueError as e:
+        raise ValueError(f"{where}: {e}") from None
+    files: list[tuple[str, Path]] = []
+    for field in ("net-file", "route-files", "additional-files"):
+        for rel, f in inputs[field]:
+            if not f.is_file():
+                raise ValueError(f"{where}: {cfg}: {field} {rel!r} does not exist ({f})")
+            if kind == "folder" and not f.resolve().is_relative_to(src.resolve()):
+                raise ValueError(f"{where}: {cfg}: {field} {rel!r} lies outside the scenario folder ({f}); give "
+                                 f"path = {str(cfg)!r} to import the config with its files")
+            files.append((field, f))
+    found = False
+    for field, f in files:  # the net's root element; the route and additional files up to a first vehicle
+        try:
+            root, found = _scan_xml(f, frozenset() if field == "net-file" else VEHICLE_ELEMENTS)
+        except (xml.parsers.expat.ExpatError, OSError, EOFError) as e:
+            raise ValueError(f"{where}: {f}: {field} of {cfg.name} is not valid XML ({e})") from None
+        if field == "net-file":
+            if root != "net":
+                raise ValueError(f"{where}: {f}: net-file of {cfg.name}: root element <{root}> is not a SUMO net "
+                                 f"(expected <net>)")
+            found = False
+        elif found:
+            break
+    if not found:
+        names = ", ".join(f.name for field, f in files if field != "net-file") or "none"
+        raise ValueError(f"{where}: {cfg}: no <vehicle>, <trip> or <flow> in its route-files or additional-files "
+                         f"({names}): nothing would drive")
+    if kind == "sumocfg":  # plain seconds only; other forms (h:m:s, end -1) are the importer's to read
+        for key in ("begin", "end"):
+            with contextlib.suppress(KeyError, TypeError, ValueError):
+                t = float(cfg_time[key])
+                if t >= 0:
+                    window[key] = t
+    begin = entry.begin if entry.begin is not None else window.get("begin", 0.0)
+    end = entry.end if entry.end is not None else window.get("end")
+    if end is not None and not float(end) > float(begin):
+        raise ValueError(f"{where}: {cfg}: end {end} s is not after begin {begin} s")
+
+
+def _sumocfg_inputs(cfg: Path) -> tuple[dict[str, list[tuple[str, Path]]], dict[str, str]]:
+    """{net-file, route-files, additional-files: [(entry as written, resolved path)]} and the <time> options
+    of a .sumocfg, read by the importer's own parser (so what is checked here is what it will copy)."""
+    from sumo_scenarios.importer import parse_sumocfg
+
+    parsed = parse_sumocfg(cfg)
+    return ({k: list(parsed.files.get(k, [])) for k in ("net-file", "route-files", "additional-files")},
+            dict(parsed.time))
+
+
+def check_scenarios(study: Study) -> None:
+    """Check every scenario entry of the study (:func:`check_entry`), the Pasubio shorthand's included."""
+    for e in study.study.entries():
+        check_entry(e)
+
+
+def set_split(folder: Path, split: str) -> None:
+    """Record ``split`` in a scenario folder's ``scenario.toml`` (idempotent; ``attnimp scenarios import``
+    writes "test"). The file holds no hash of itself, so the folder's [files] stay valid."""
+    p = folder / "scenario.toml"
+    data = tomllib.loads(p.read_text(encoding="utf-8"))
+    if data.get("scenario", {}).get("split") != split:
+        data["scenario"]["split"] = split
+        atomic_write_bytes(p, tomli_w.dumps(data).encode())
+
+
+def _set_time(cfg: Path, begin: float | None, end: float | None) -> None:
+    """Set ``<time><begin>``/``<end>`` of a .sumocfg (only the given ones)."""
+    root = ET.parse(cfg).getroot()
+    t = root.find("time")
+    if t is None:
+        t = ET.SubElement(root, "time")
+    for key, short, value in (("begin", "b", begin), ("end", "e", end)):
+        if value is None:
+            continue
+        for old in t.findall(short):
+            t.remove(old)
+        el = t.find(key)
+        if el is None:
+            el = ET.SubElement(t, key)
+        el.text = None
+        el.set("value", repr(float(value)))
+    ET.ElementTree(root).write(cfg, encoding="UTF-8", xml_declaration=True)
+
+
+def copy_scenario_folder(src: Path, out: Path, entry: ScenarioEntry) -> None:
+    """A scenario folder entry into ``out`` as it is: its scenario.toml, its scenario.sumocfg, the files that
+    names and the files its [files] lists, byte for byte; then the entry's name and split (and begin / end
+    when the entry gives them, in scenario.toml and scenario.sumocfg) are set. ``out`` appears complete."""
+    from sumo_scenarios.folder import MANIFEST, SUMOCFG, StagingDir
+
+    data = tomllib.loads((src / MANIFEST).read_text(encoding="utf-8"))
+    inputs, _ = _sumocfg_inputs(src / SUMOCFG)
+    names = {MANIFEST, SUMOCFG, *data.get("files", {})}
+    names |= {str(p.resolve().relative_to(src.resolve())) for field in inputs.values() for _, p in field}
+    with StagingDir(out) as tmp:
+        for name in sorted(names):
+            if (src / name).is_file():
+                (tmp / name).parent.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(src / name, tmp / name)
+        sc = data["scenario"]
+        sc["name"], sc["split"] = entry.name, entry.split
+        if entry.begin is not None or entry.end is not None:
+            _set_time(tmp / SUMOCFG, entry.begin, entry.end)
+            sc.update({k: float(v) for k, v in (("begin", entry.begin), ("end", entry.end)) if v is not None})
+            data.setdefault("files", {})[SUMOCFG] = sha256_file(tmp / SUMOCFG)
+        (tmp / MANIFEST).write_bytes(tomli_w.dumps(data).encode())
+
+
+def entry_stage(entry: ScenarioEntry, out: Path, label: str = "") -> Stage:
+    """The stage that puts an entry's scenario folder at ``out``: ``attnimp scenarios import`` of its
+    .sumocfg (then its split is recorded), or the copy of its scenario folder."""
+    kind, src = entry_source(entry)
+    label = label or entry.name
+    if kind == "folder":
+        return Stage(f"copy {label}", out, ["copy", str(src), "to", str(out)],
+                     action=functools.partial(copy_scenario_folder, src, out, entry))
+    argv = ["scenarios", "import", str(src), "--out", str(out), "--name", entry.name]
+    if entry.begin is not None:
+        argv += ["--begin", repr(entry.begin)]
+    if entry.end is not None:
+        argv += ["--end", repr(entry.end)]
+    return Stage(f"import {label}", out, argv, finish=functools.partial(set_split, out, entry.split))
 
 
 # ------------------------------------------------------------------------------------------------ stages
@@ -103,7 +348,9 @@ class Stage:
 
     ``resumes_itself``: the stage resumes inside itself (the counterfactual runner), so it always runs
     and a finished one returns at once. ``group``: consecutive stages of one non-empty group are
-    independent of each other and may run at the same time.
+    independent of each other and may run at the same time. ``action``: done in this process instead of
+    an ``attnimp`` subprocess (``argv`` then only describes it, for the log). ``finish``: an idempotent step
+    run after the stage, whether it ran or was skipped. Stages with either are never grouped.
     """
 
     name: str
@@ -111,6 +358,12 @@ class Stage:
     argv: list[str]
     resumes_itself: bool = False
     group: str = ""
+    action: Callable[[], None] | None = None
+    finish: Callable[[], None] | None = None
+
+    def __post_init__(self) -> None:
+        if self.group and (self.action or self.finish):
+            raise ValueError(f"stage {self.name!r}: a stage with an action or a finish step cannot be grouped")
 
 
 def checkpoint_path(name: str) -> Path:
@@ -126,35 +379,41 @@ def checkpoint_path(name: str) -> Path:
 
 
 def plan(study: Study, work: Path) -> list[Stage]:
-    """The stages of a study in order (later stages read the outputs of earlier ones)."""
+    """The first stages of a study: the suite, then every entry's scenario folder (later stages read them)."""
     s = study.study
     work = work.resolve()
     scen = work / "scenarios"
-    stages: list[Stage] = [
-        Stage("scenarios", scen / "suite", ["scenarios", "suite", "--preset", s.suite_preset, "--out",
-                                             str(scen / "suite")]),
-    ]
-    if s.pasubio:
-        from sumo_scenarios import builtin_scenario_cfg
-
-        stages.append(Stage("import pasubio", scen / "bologna-pasubio", [
-            "scenarios", "import", str(builtin_scenario_cfg("bologna-pasubio")), "--out",
-            str(scen / "bologna-pasubio"), "--name", "bologna-pasubio",
-            "--begin", repr(s.pasubio_begin), "--end", repr(s.pasubio_end)]))
+    stages: list[Stage] = []
+    if s.suite_preset:
+        stages.append(Stage("scenarios", scen / "suite", ["scenarios", "suite", "--preset", s.suite_preset, "--out",
+                                                           str(scen / "suite")]))
+    for i, e in enumerate(s.entries()):
+        stages.append(entry_stage(e, scen / e.name, "pasubio" if s.pasubio and i == 0 else e.name))
     return stages
+
+
+def study_runs(study: Study, work: Path) -> list[tuple[Path, int, str]]:
+    """(scenario folder, seed, run folder name) of every run, after the first stages ran: the suite's
+    scenarios of ``[study] splits`` (sorted, ``[study] seed``), then every entry's seeds in order."""
+    s = study.study
+    scen = work.resolve() / "scenarios"
+    out: list[tuple[Path, int, str]] = []
+    if s.suite_preset:
+        for toml_path in sorted((scen / "suite").glob("*/scenario.toml")):
+            split = read_toml(toml_path).get("scenario", {}).get("split", "test")
+            if split in s.splits:
+                out.append((toml_path.parent, s.seed, toml_path.parent.name))
+    for e in s.entries():
+        d = scen / e.name
+        if not (d / "scenario.toml").is_file():
+            raise ValueError(f"{d}: the scenario folder of study.scenario {e.name!r} is missing after its stage ran")
+        out += [(d, seed, run) for seed, run in e.runs()]
+    return out
 
 
 def scenario_dirs(work: Path, study: Study) -> list[Path]:
     """The scenario folders a study simulates (after the scenario stages ran)."""
-    scen = work.resolve() / "scenarios"
-    out = []
-    for toml_path in sorted((scen / "suite").glob("*/scenario.toml")):
-        split = read_toml(toml_path).get("scenario", {}).get("split", "test")
-        if split in study.study.splits:
-            out.append(toml_path.parent)
-    if study.study.pasubio and (scen / "bologna-pasubio" / "scenario.toml").is_file():
-        out.append(scen / "bologna-pasubio")
-    return out
+    return list(dict.fromkeys(d for d, _, _ in study_runs(study, work)))
 
 
 def later_stages(study: Study, work: Path, train: bool = False) -> list[Stage]:
@@ -165,14 +424,14 @@ def later_stages(study: Study, work: Path, train: bool = False) -> list[Stage]:
     runs = work / "runs"
     stages: list[Stage] = []
     run_dirs = []
-    for d in scenario_dirs(work, study):
-        run = runs / d.name
+    for d, seed, name in study_runs(study, work):
+        run = runs / name
         run_dirs.append(run)
         end = read_toml(d / "scenario.toml")["scenario"].get("end")
-        argv = ["simulate", str(d), "--seed", str(s.seed), "--config", str(cfgs["simulate"]), "--out", str(run)]
+        argv = ["simulate", str(d), "--seed", str(seed), "--config", str(cfgs["simulate"]), "--out", str(run)]
         if end is not None:
             argv += ["--end", repr(float(end))]
-        stages.append(Stage(f"simulate {d.name}", run, argv, group="simulate"))
+        stages.append(Stage(f"simulate {name}", run, argv, group="simulate"))
     dataset = work / "dataset"
     stages.append(Stage("dataset", dataset, ["dataset", "build", *map(str, run_dirs), "--out", str(dataset),
                                              "--config", str(cfgs["dataset"])]))
@@ -210,14 +469,22 @@ def later_stages(study: Study, work: Path, train: bool = False) -> list[Stage]:
 def _run(stage: Stage, log: Callable[[str], None]) -> None:
     if stage.output.exists() and not stage.resumes_itself:
         log(f"[skip] {stage.name}: {stage.output} exists")
-        return
-    log(f"[run ] {stage.name}: attnimp {' '.join(stage.argv)}")
-    t = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-m", "attnimp_sumo", *stage.argv], check=False, preexec_fn=die_with_parent)
-    if proc.returncode != 0:
-        raise StageFailed(f"stage {stage.name!r} failed (exit {proc.returncode}; its own message is above); "
-                          f"rerun the same command to resume after fixing it")
-    log(f"[done] {stage.name} in {time.perf_counter() - t:.1f} s")
+    elif stage.action is not None:
+        log(f"[run ] {stage.name}: {' '.join(stage.argv)}")
+        t = time.perf_counter()
+        stage.action()
+        log(f"[done] {stage.name} in {time.perf_counter() - t:.1f} s")
+    else:
+        log(f"[run ] {stage.name}: attnimp {' '.join(stage.argv)}")
+        t = time.perf_counter()
+        proc = subprocess.run([sys.executable, "-m", "attnimp_sumo", *stage.argv], check=False,
+                              preexec_fn=die_with_parent)
+        if proc.returncode != 0:
+            raise StageFailed(f"stage {stage.name!r} failed (exit {proc.returncode}; its own message is above); "
+                              f"rerun the same command to resume after fixing it")
+        log(f"[done] {stage.name} in {time.perf_counter() - t:.1f} s")
+    if stage.finish is not None:
+        stage.finish()
 
 
 def _slug(name: str) -> str:
@@ -291,8 +558,19 @@ def _run_all(stages: list[Stage], at_once: int, logs: Path, log: Callable[[str],
         i = j
 
 
+def check_study(study: Study, train: bool = False) -> None:
+    """Everything about a study that can be checked before a stage runs: every scenario entry
+    (:func:`check_scenarios`) and, without ``train``, every checkpoint. One ValueError line each."""
+    check_scenarios(study)
+    if not train:
+        for c in study.study.checkpoints:
+            checkpoint_path(c)
+
+
 def run_study(study: Study, work: Path, *, train: bool = False, log: Callable[[str], None] = print) -> Path:
-    """Run (or resume) every stage; returns the report's index.html."""
+    """Run (or resume) every stage; returns the report's index.html. The study is checked first
+    (:func:`check_study`): a bad one is refused before anything is written under ``work``."""
+    check_study(study, train)
     work = work.resolve()
     work.mkdir(parents=True, exist_ok=True)
     lock = lock_folder(work)  # a second live study on this folder is refused; a killed one's lock is taken over
@@ -304,12 +582,12 @@ def run_study(study: Study, work: Path, *, train: bool = False, log: Callable[[s
 
 def _run_study(study: Study, work: Path, train: bool, log: Callable[[str], None]) -> Path:
     cfg = work / "study.toml"
-    wanted = to_dict(study.sections())
+    wanted = study_record(study)
     if cfg.exists():
-        if read_toml(cfg) != tomllib.loads(tomli_w.dumps(wanted)):
+        if _without_empty_entries(read_toml(cfg)) != tomllib.loads(tomli_w.dumps(wanted)):
             raise ValueError(f"{cfg}: this folder holds a study made with another config; use another --out")
     else:
-        write_config(cfg, study.sections())
+        write_config(cfg, wanted)
     for name, sections in STAGE_SECTIONS.items():
         write_config(work / "stage-configs" / f"{name}.toml", study.sections(*sections))
     t = time.perf_counter()
@@ -318,3 +596,16 @@ def _run_study(study: Study, work: Path, train: bool, log: Callable[[str], None]
     _run_all(later_stages(study, work, train), at_once, work / "logs", log)
     atomic_write_bytes(work / "study-time.txt", f"{time.perf_counter() - t:.1f} s\n".encode())
     return work / "report" / "index.html"
+
+
+def study_record(study: Study) -> dict[str, Any]:
+    """The resolved study as written to ``study.toml`` of its folder. A study without scenario entries
+    writes no ``scenario`` key, so its record is the one written before entries existed."""
+    return _without_empty_entries(to_dict(study.sections()))
+
+
+def _without_empty_entries(data: dict[str, Any]) -> dict[str, Any]:
+    sec = data.get("study")
+    if isinstance(sec, dict) and sec.get("scenario") == []:
+        data = {**data, "study": {k: v for k, v in sec.items() if k != "scenario"}}
+    return data

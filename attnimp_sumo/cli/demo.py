@@ -15,7 +15,9 @@ simulate them, build ego-centric scenes, score every vehicle's importance with t
 correlation report (OUT/report/index.html, report.md, figures/, tables/).
 
 Each stage runs as its own process and writes atomically; rerunning the same command resumes a killed
-demo where it stopped. --smallest runs the same chain on a handful of scenes (what CI runs).
+demo where it stopped. --smallest runs the same chain on a handful of scenes (what CI runs). Bologna
+Pasubio is the study's one scenario entry (pasubio = true); a study of your own scenarios is
+`attnimp experiment` with a study TOML (attnimp_sumo/configs/my-city.toml).
 """
 
 
@@ -27,8 +29,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--smallest", action="store_true", help="a handful of scenes, one checkpoint (CI's setting)")
     p.add_argument("--train", action="store_true",
                    help="train a small model first (config 'demo') instead of using the shipped checkpoints")
-    p.add_argument("--config", metavar="FILE", help="a study TOML ([study] [sim] [horizon] [sampling] [scene]) "
-                   "instead of the preset")
+    p.add_argument("--config", metavar="FILE", help="a study TOML ([study] with its [[study.scenario]] entries, "
+                   "[sim] [horizon] [sampling] [scene]; see attnimp_sumo/configs/my-city.toml) instead of the preset")
     p.set_defaults(func=main)
 
 
