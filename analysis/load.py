@@ -161,7 +161,8 @@ def _cf_errors(df: pd.DataFrame, ctrl: pd.DataFrame, horizon: int) -> pd.DataFra
 SCENE_KEYS = {"scene": ("radius", "max_agents"), "horizon": ("history_steps", "future_steps")}
 
 
-def _read_toml(path: Path) -> dict:
+def read_toml_or_empty(path: Path) -> dict:
+    """A TOML file's content, ``{}`` when it is missing or unreadable (optional metadata of an input)."""
     import tomllib
 
     try:
@@ -177,7 +178,7 @@ def scene_definition(path: Path, kind: str) -> tuple[dict, str] | None:
     the file they come from; None when the input records none (e.g. synthetic data)."""
     candidates: list[Path] = []
     if kind == "scores":
-        own = _read_toml(path.with_name(f"{path.stem}.config.toml"))
+        own = read_toml_or_empty(path.with_name(f"{path.stem}.config.toml"))
         ds = own.get("score", {}).get("dataset")
         if ds:
             candidates.append(Path(ds) / "config.toml")
@@ -185,7 +186,7 @@ def scene_definition(path: Path, kind: str) -> tuple[dict, str] | None:
     else:
         candidates.append(path / "config.toml")
     for c in candidates:
-        data = _read_toml(c) if c.is_file() else {}
+        data = read_toml_or_empty(c) if c.is_file() else {}
         if "scene" in data:
             return {f"[{sec}] {k}": data.get(sec, {}).get(k) for sec, keys in SCENE_KEYS.items() for k in keys}, str(c)
     return None

@@ -24,13 +24,12 @@ family.
 from __future__ import annotations
 
 import dataclasses
-import tomllib
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-from analysis.load import load_inputs
+from analysis.load import load_inputs, read_toml_or_empty
 from analysis.tables import population_of
 
 
@@ -63,14 +62,6 @@ class StudyTables:
     counterfactuals_dir: str
 
 
-def _read_toml(path: Path) -> dict:
-    try:
-        with path.open("rb") as fh:
-            return tomllib.load(fh)
-    except (OSError, tomllib.TOMLDecodeError):
-        return {}
-
-
 def study_scores(study_dir: str | Path, scores: list[str | Path] | None = None) -> list[Path]:
     """The scores files of a study folder: ``scores`` if given (names such as ``"lanegcn"`` for
     ``scores-lanegcn.parquet``, or paths); else those the report was built from (``report/config.toml``),
@@ -83,12 +74,12 @@ def study_scores(study_dir: str | Path, scores: list[str | Path] | None = None) 
             p = Path(s)
             out.append(p if p.suffix == ".parquet" else d / f"scores-{s}.parquet")
         return out
-    reported = _read_toml(d / "report" / "config.toml").get("inputs", {}).get("scores", [])
+    reported = read_toml_or_empty(d / "report" / "config.toml").get("inputs", {}).get("scores", [])
     in_folder = [d / Path(p).name for p in reported]
     if in_folder and all(p.is_file() for p in in_folder):
         return in_folder
     found = sorted(d.glob("scores-*.parquet"))
-    order = [Path(c).stem for c in _read_toml(d / "study.toml").get("study", {}).get("checkpoints", [])] + ["trained"]
+    order = [Path(c).stem for c in read_toml_or_empty(d / "study.toml").get("study", {}).get("checkpoints", [])] + ["trained"]
     rank = {f"scores-{n}.parquet": i for i, n in enumerate(order)}
     return sorted(found, key=lambda p: (rank.get(p.name, len(rank)), p.name))
 
