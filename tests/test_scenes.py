@@ -335,6 +335,8 @@ def write_run(path, vehicles: pd.DataFrame, egos: list[tuple[str, float]], *, na
         "scenario.toml": lambda p: p.write_text(
             f'[scenario]\nname = "{name}"\n' + (f'split = "{split}"\n' if split else "")),
         "run.toml": lambda p: p.write_text(f'scenario = "{name}"\nseed = 1\n'),
+        "tls.parquet": lambda p: schemas.TLS.empty_table().to_pandas().to_parquet(p, index=False),
+        "tls_links.parquet": lambda p: schemas.TLS_LINKS.empty_table().to_pandas().to_parquet(p, index=False),
     }
     for fname, write in files.items():
         if fname != skip:

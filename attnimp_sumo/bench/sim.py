@@ -10,7 +10,10 @@ Runs:
   binary     the ``sumo`` binary alone (subprocess)                       - the anchor
   libsumo    libsumo stepping in Python, no queries
   fcd        the recorder, method "fcd": SUMO writes FCD Parquet, converted to vehicles.parquet
-  poll       the recorder, method "poll": libsumo polls 7 values of every vehicle every step
+             (and the traffic lights' states polled every step into tls.parquet)
+  poll       the recorder, method "poll": libsumo polls 7 values of every vehicle every step (+ tls)
+  fcd-notls  the recorder "fcd" without the traffic lights (the cost of tls.parquet: fcd / fcd-notls)
+  poll-notls the recorder "poll" without the traffic lights
   subscribe  libsumo subscriptions to the same 7 values, results fetched every step (no file written)
   naive      ``SumoSession.poll`` of every vehicle every step (a Python loop, 4 calls per vehicle; no file)
 Times are wall clock of the whole process work (recorder: SUMO run plus conversion to the finished file)
@@ -33,12 +36,15 @@ from typing import Any
 
 from attnimp_sumo.common.config import RecordConfig, SimConfig, load_section, read_config
 
-RUNS = ("binary", "libsumo", "fcd", "poll", "subscribe", "naive")
+RUNS = ("binary", "libsumo", "fcd", "poll", "fcd-notls", "poll-notls", "subscribe", "naive")
+_RECORDER_RUNS = ("fcd", "poll", "fcd-notls", "poll-notls")
 _ABOUT = {
     "binary": "sumo binary (subprocess)",
     "libsumo": "libsumo stepping, no queries",
     "fcd": "recorder: SUMO FCD parquet",
     "poll": "recorder: libsumo polling",
+    "fcd-notls": "recorder: FCD, no traffic lights",
+    "poll-notls": "recorder: polling, no traffic lights",
     "subscribe": "libsumo subscriptions (fetch only)",
     "naive": "SumoSession.poll loop (fetch only)",
 }
@@ -83,17 +89,20 @@ def _measure(kind: str, sumocfg: str, seed: int, end: float, sim: SimConfig, rec
         wall = time.perf_counter() - w0
         r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
         return {"wall": wall, "cpu": (r1.ru_utime + r1.ru_stime) - (r0.ru_utime + r0.ru_stime)}
-    if kind in ("fcd", "poll"):
+    if kind in _RECORDER_RUNS:
         from attnimp_sumo.sim.recorder import record
 
+        method = kind.split("-")[0]
+        folder = Path(tmp) / kind
         w0, c0 = time.perf_counter(), time.process_time()
-        res = record(sumocfg, seed, end, Path(tmp) / f"vehicles-{kind}.parquet", sim=sim,
-                     rec=RecordConfig(method=kind, teleport_margin=rec.teleport_margin, compression=rec.compression),
-                     progress=False)
+        res = record(sumocfg, seed, end, folder / "vehicles.parquet", sim=sim,
+                     rec=RecordConfig(method=method, teleport_margin=rec.teleport_margin, compression=rec.compression),
+                     progress=False, tls=not kind.endswith("-notls"))
         wall, cpu = time.perf_counter() - w0, time.process_time() - c0
-        (Path(tmp) / f"vehicles-{kind}.parquet").unlink(missing_ok=True)
+        for f in folder.iterdir():
+            f.unlink()
         return {"wall": wall, "cpu": cpu, "updates": res.rows, "sim_wall": res.sim_seconds,
-                "convert_wall": res.convert_seconds}
+                "convert_wall": res.convert_seconds, "tls_rows": res.tls_rows}
     w0, c0 = time.perf_counter(), time.process_time()
     updates = 0
     with simmod.SumoSession(sumocfg, seed=seed, sim=sim) as s:
@@ -153,7 +162,7 @@ def _bench(args: argparse.Namespace) -> int:
                 else:
                     best[kind] = {k: min(v, m.get(k, v)) for k, v in best[kind].items()}
     updates = int(best["libsumo"]["updates"])
-    for kind in ("fcd", "poll", "subscribe", "naive"):
+    for kind in (*_RECORDER_RUNS, "subscribe", "naive"):
         if kind in best and int(best[kind]["updates"]) != updates:
             print(f"bench sim: warning: {kind} counted {int(best[kind]['updates'])} updates, libsumo {updates}",
                   file=sys.stderr)
@@ -170,8 +179,14 @@ def _bench(args: argparse.Namespace) -> int:
         rw = f"{anchor['wall'] / m['wall']:.2f}" if anchor else "-"
         rc = f"{anchor['cpu'] / m['cpu']:.2f}" if anchor and m["cpu"] > 0 else "-"
         print(f"{kind:<10} {_ABOUT[kind]:<36} {m['wall']:>9.2f} {m['cpu']:>8.2f} {rate:>10.0f} {rw:>9} {rc:>9}")
-    for kind in ("fcd", "poll"):
+    for kind in _RECORDER_RUNS:
         if kind in best:
             m = best[kind]
             print(f"{kind}: SUMO run {m['sim_wall']:.2f} s + conversion to vehicles.parquet {m['convert_wall']:.2f} s")
+    for kind in ("fcd", "poll"):
+        if kind in best and f"{kind}-notls" in best:
+            on, off = best[kind], best[f"{kind}-notls"]
+            print(f"traffic lights ({kind}): {int(on['tls_rows'])} tls rows; with / without = "
+                  f"{on['wall'] / off['wall']:.3f} wall, {on['cpu'] / max(off['cpu'], 1e-9):.3f} cpu "
+                  f"({on['cpu'] - off['cpu']:+.2f} s cpu)")
     return 0

@@ -17,6 +17,19 @@ VCLASS_OTHER = 6
 NUM_VCLASS_CODES = 7
 
 
+# Traffic-light state codes of a lane node (``Scene.node_tl_state``), from SUMO's signal letters
+# (``schemas.TLS_LETTERS``): 0 no signal (the lane is not controlled), 1 red, 2 yellow or red+yellow,
+# 3 green without priority (g) or the right-turn arrow (s), 4 green with priority (G), 5 off (o, O).
+TL_NONE, TL_RED, TL_YELLOW, TL_GREEN_MINOR, TL_GREEN_MAJOR, TL_OFF = 0, 1, 2, 3, 4, 5
+TL_LETTER_CODES: dict[str, int] = {"r": TL_RED, "y": TL_YELLOW, "u": TL_YELLOW, "g": TL_GREEN_MINOR,
+                                   "s": TL_GREEN_MINOR, "G": TL_GREEN_MAJOR, "o": TL_OFF, "O": TL_OFF}
+#: How permissive a code is, for the "most permissive link" rule of an incoming lane (higher = more):
+#: no signal < red < yellow < off (junction rules) < green minor < green major.
+TL_PERMISSIVENESS = (0, 1, 2, 4, 5, 3)
+#: ``node_tl_since`` looks back at most this far [s] (and no further than the first recorded step).
+TL_SINCE_MAX = 60.0
+
+
 def make_scene_id(scenario: str, seed: int, t0: float, ego_id: str) -> str:
     """The one scene key every stage uses: ``scenario/seed/t0 in deciseconds/ego``."""
     return f"{scenario}/s{seed}/t{round(t0 * 10):07d}/{ego_id}"
@@ -43,6 +56,14 @@ class Scene:
       node_ctr (N, 2) float32 [m]: segment centre; node_vec (N, 2) float32 [m]: segment end - start.
       node_width (N,) float32 [m]; node_speed_limit (N,) float32 [m/s];
       node_is_junction (N,) bool; node_tl_controlled (N,) bool.
+      node_tl_state (N, H) int8: the node's traffic-light code at each history step (TL_* codes: 0 no
+      signal, 1 red, 2 yellow / red+yellow, 3 green minor (g, s), 4 green major (G), 5 off (o, O)).
+      A junction lane takes the state of its link (the connection whose via lane it is, or continues);
+      an incoming lane of links the most permissive state of its links (TL_PERMISSIVENESS).
+      node_tl_since (N,) float32 [s]: at t0, the time since the node's code last changed (the first
+      step of its current run, looked back at most TL_SINCE_MAX s and not before the first recorded
+      step: so the value is capped); 0 for a node without a signal. Both are zeros in scenes built
+      without traffic-light input (and in shards written before these fields existed).
       suc_edges {scale: (E, 2)} int64: (u, v) where v is ``scale`` successor hops from u along lanes
       (predecessor edges are the same pairs reversed). left_edges, right_edges (E, 2) int64:
       (u, v) where v is the nearest node of the left / right neighbour lane of u's lane.
@@ -76,6 +97,15 @@ class Scene:
     suc_edges: dict[int, np.ndarray]
     left_edges: np.ndarray
     right_edges: np.ndarray
+    node_tl_state: np.ndarray | None = None
+    node_tl_since: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        n, h = self.node_ctr.shape[0], self.hist_xy.shape[1]
+        if self.node_tl_state is None:
+            object.__setattr__(self, "node_tl_state", np.zeros((n, h), dtype=np.int8))
+        if self.node_tl_since is None:
+            object.__setattr__(self, "node_tl_since", np.zeros(n, dtype=np.float32))
 
     @property
     def num_agents(self) -> int:
@@ -102,6 +132,7 @@ class Scene:
             "agent_size": (a, 2), "agent_type": (a,), "agent_lane": (a,), "node_lane": (n,),
             "node_ctr": (n, 2), "node_vec": (n, 2), "node_width": (n,), "node_speed_limit": (n,),
             "node_is_junction": (n,), "node_tl_controlled": (n,), "origin": (2,),
+            "node_tl_state": (n, h), "node_tl_since": (n,),
         }
         for name, shape in expect.items():
             got = getattr(self, name).shape
@@ -110,6 +141,12 @@ class Scene:
         for name in ("hist_valid", "fut_valid", "node_is_junction", "node_tl_controlled"):
             if getattr(self, name).dtype != np.bool_:
                 raise ValueError(f"scene {self.scene_id}: {name} must be bool")
+        if self.node_tl_state.dtype != np.int8 or (n and not (
+                (self.node_tl_state >= TL_NONE) & (self.node_tl_state <= TL_OFF)).all()):
+            raise ValueError(f"scene {self.scene_id}: node_tl_state must be int8 codes in [{TL_NONE}, {TL_OFF}]")
+        if self.node_tl_since.dtype != np.float32 or not (
+                np.isfinite(self.node_tl_since).all() and (self.node_tl_since >= 0).all()):
+            raise ValueError(f"scene {self.scene_id}: node_tl_since must be finite float32 >= 0 [s]")
         for name in ("hist_xy", "hist_yaw", "hist_speed", "fut_xy", "fut_yaw", "agent_size", "node_ctr", "node_vec"):
             if not np.all(np.isfinite(getattr(self, name))):
                 raise ValueError(f"scene {self.scene_id}: {name} holds NaN or inf (invalid steps must be zeros)")

@@ -19,11 +19,27 @@ Files of a run folder (``attnimp simulate``):
     light controls a connection leaving or inside it), allows_vehicles bool (False for sidewalks, rail,
     bicycle-only), successors, predecessors list<str>, left, right str ("" when none; the neighbouring
     lane of the same edge).
+``tls.parquet`` (:data:`TLS`) one row per traffic light per step (after the step, like vehicles.parquet):
+    t [s] float64 (the same clock as vehicles.parquet), tls_id str, state str: SUMO's
+    ``trafficlight.getRedYellowGreenState``, one letter per link index of the light. The letters
+    (:data:`TLS_LETTERS`): ``r`` red; ``y`` yellow (amber: stop if possible); ``G`` green with priority;
+    ``g`` green without priority (yield to prioritised streams); ``s`` green right-turn arrow (stop, then
+    go: yield); ``u`` red+yellow (about to turn green); ``o`` off, blinking (yield); ``O`` off, no signal
+    (right of way by the junction's rules). A scenario without traffic lights writes an empty table.
+``tls_links.parquet`` (:data:`TLS_LINKS`) the static link table, one row per controlled connection
+    (``trafficlight.getControlledLinks``): tls_id str, link_index int32, incoming, outgoing, via str (lane
+    ids; via is the junction lane, "" without internal links). The state of a link at a step is
+    ``state[link_index]`` of that light's row. Several connections can share one link index.
 ``scenes.parquet`` (:data:`SCENES`) the branch points: scene_id str (``scene.make_scene_id``),
     scenario str, seed int64, t0 [s] float64, ego_id str.
 
 A dataset folder (``attnimp dataset build``): ``index.parquet`` (:data:`DATASET_INDEX`) one row per
 scene: scene_id, scenario, split, shard (file name), num_agents, num_nodes, seed, t0 [s], ego_id.
+Its shards carry, per lane node, ``node_tl_state`` (N, H) int8 over the history steps and
+``node_tl_since`` (N,) float32 [s], read from tls.parquet and tls_links.parquet (codes: 0 no signal,
+1 red, 2 yellow / red+yellow, 3 green minor (g, s), 4 green major (G), 5 off (o, O); the node rule and
+the cap of ``node_tl_since`` are on ``common.scene.Scene``). A run folder without tls.parquet (recorded
+by an older version) is refused by the dataset builder.
 
 ``scores.parquet`` (``attnimp score``, ``attnimp cosim``; :func:`scores`) one row per scene and non-ego
 agent (``row_kind = "agent"``) plus one ``remove_all`` row per scene: ids, the agent's ego-frame
@@ -62,6 +78,14 @@ LANES = pa.schema([
     ("allows_vehicles", _b), ("successors", pa.list_(_s)), ("predecessors", pa.list_(_s)), ("left", _s),
     ("right", _s),
 ])
+TLS = pa.schema([("t", _f64), ("tls_id", _s), ("state", _s)])
+TLS_LINKS = pa.schema([("tls_id", _s), ("link_index", _i32), ("incoming", _s), ("outgoing", _s), ("via", _s)])
+#: SUMO's signal letters (``getRedYellowGreenState``) and their meaning.
+TLS_LETTERS: dict[str, str] = {
+    "r": "red", "y": "yellow (amber)", "G": "green with priority", "g": "green without priority (yield)",
+    "s": "green right-turn arrow (stop, then go)", "u": "red+yellow (about to turn green)",
+    "o": "off, blinking (yield)", "O": "off, no signal",
+}
 SCENES = pa.schema([("scene_id", _s), ("scenario", _s), ("seed", _i64), ("t0", _f64), ("ego_id", _s)])
 DATASET_INDEX = pa.schema([
     ("scene_id", _s), ("scenario", _s), ("split", _s), ("shard", _s), ("num_agents", _i64), ("num_nodes", _i64),
@@ -88,7 +112,10 @@ INDEX_COLUMNS: tuple[str, ...] = tuple(DATASET_INDEX.names)
 COUNTERFACTUAL_COLUMNS: tuple[str, ...] = tuple(COUNTERFACTUALS.names)
 
 #: The files of a run folder (``attnimp simulate``).
-RUN_FILES = ("vehicles.parquet", "lanes.parquet", "scenes.parquet", "config.toml", "scenario.toml", "run.toml")
+RUN_FILES = ("vehicles.parquet", "lanes.parquet", "scenes.parquet", "config.toml", "scenario.toml", "run.toml",
+             "tls.parquet", "tls_links.parquet")
+TLS_COLUMNS: tuple[str, ...] = tuple(TLS.names)
+TLS_LINK_COLUMNS: tuple[str, ...] = tuple(TLS_LINKS.names)
 
 AGGREGATIONS = ("last", "max", "mean")
 #: Model-side removal columns of scores.parquet.

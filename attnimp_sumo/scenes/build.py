@@ -15,11 +15,16 @@ Agents: every vehicle with a row at t0 (SUMO's vehicles present then, a teleport
 invalid steps masked) within the radius, chosen by :func:`types.select_agents` after ordering the
 candidates by vehicle id, so ties in distance do not depend on row order.
 
+Traffic lights: :class:`TlsStates` turns the recorded (or polled) signal states (``tls.parquet``) and the
+link table (``tls_links.parquet``) into one code per controlled lane per step; :func:`build_scene` reads
+``node_tl_state`` and ``node_tl_since`` from it (zeros without it).
+
 The dataset on disk is :mod:`attnimp_sumo.scenes.shards`; building it from run folders, :mod:`attnimp_sumo.scenes.dataset`.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any
 
@@ -29,6 +34,7 @@ import pandas as pd
 from attnimp_sumo.common import scene as types
 from attnimp_sumo.common.config import HorizonConfig, SceneConfig
 from attnimp_sumo.common.geometry import wrap_angle
+from attnimp_sumo.common.sampling import time_ms
 from attnimp_sumo.common.scene import Scene
 from attnimp_sumo.scenes.segments import LaneSegments, dilated_successors
 from attnimp_sumo.scenes.tracks import Tracks
@@ -42,26 +48,109 @@ class SceneError(ValueError):
         self.reason = reason
 
 
-# ============================================================================================ tracks
+# ==================================================================================== traffic lights
 
 
+@dataclasses.dataclass(frozen=True)
+class TlsStates:
+    """Traffic-light codes per controlled lane per step (``common.scene`` TL_* codes).
 
+    ``codes`` (S, L) int8: the code of lane ``lane_names[j]`` at step ``step0 + i`` (steps contiguous;
+    a step without a row of a light holds 0 for its lanes). The node rule (documented on ``Scene``):
+    a lane's links are the connections it is the incoming lane of, or the via (junction) lane of, or
+    a later piece of a split via lane (followed through the lanes table's internal successors); its code
+    at a step is the most permissive of its links' codes (``TL_PERMISSIVENESS``).
+    """
 
+    step_length: float
+    step0: int
+    codes: np.ndarray
+    lane_names: np.ndarray
+    lane_col: dict[str, int]
 
+    @classmethod
+    def empty(cls, step_length: float) -> TlsStates:
+        return cls(step_length, 0, np.zeros((0, 0), np.int8), np.zeros(0, dtype=object), {})
 
+    @classmethod
+    def from_tables(cls, tls: pd.DataFrame, links: pd.DataFrame, step_length: float,
+                    lanes: pd.DataFrame | None = None) -> TlsStates:
+        """From a tls table (t, tls_id, state) and a link table (tls_id, link_index, incoming, outgoing,
+        via); ``lanes`` (the lanes table) lets a split junction lane's later pieces inherit its links."""
+        if len(tls) == 0 or len(links) == 0:
+            return cls.empty(step_length)
+        dt_ms = time_ms(step_length)
+        k = np.round(tls["t"].to_numpy(np.float64) * 1000.0 / dt_ms).astype(np.int64)
+        step0 = int(k.min())
+        n_steps = int(k.max()) - step0 + 1
+        link_keys = list(dict.fromkeys(zip(links["tls_id"].astype(str), links["link_index"].astype(int),
+                                           strict=True)))
+        link_col = {key: j for j, key in enumerate(link_keys)}
+        link_codes = np.zeros((n_steps, len(link_keys)), dtype=np.int8)
+        tid = np.asarray(tls["tls_id"].astype(str), dtype=object)
+        states = np.asarray(tls["state"].astype(str), dtype=object)
+        for light in dict.fromkeys(lk[0] for lk in link_keys):
+            rows = np.flatnonzero(tid == light)
+            if rows.size == 0:
+                continue
+            idx = [li for (t_id, li) in link_keys if t_id == light]
+            cols = np.array([link_col[(light, li)] for li in idx], dtype=np.int64)
+            inv, uniq = pd.factorize(states[rows])
+            table = np.array([[types.TL_LETTER_CODES.get(u[li], 0) if li < len(u) else 0 for li in idx]
+                              for u in uniq], dtype=np.int8).reshape(len(uniq), len(idx))
+            link_codes[(k[rows] - step0)[:, None], cols[None, :]] = table[inv]
+        # lane -> its link columns
+        lane_links: dict[str, set[int]] = {}
+        for r in links.itertuples(index=False):
+            j = link_col[(str(r.tls_id), int(r.link_index))]
+            lane_links.setdefault(str(r.incoming), set()).add(j)
+            if r.via:
+                lane_links.setdefault(str(r.via), set()).add(j)
+        if lanes is not None and len(lanes):
+            internal = dict(zip(lanes["lane_id"], lanes["is_internal"], strict=True))
+            succ = dict(zip(lanes["lane_id"], lanes["successors"], strict=True))
+            for r in links.itertuples(index=False):
+                j = link_col[(str(r.tls_id), int(r.link_index))]
+                nxt = [x for x in succ.get(str(r.via), ()) if internal.get(x)] if r.via else []
+                seen = {str(r.via)}
+                while len(nxt) == 1 and nxt[0] not in seen:  # a split junction lane: its next piece
+                    seen.add(nxt[0])
+                    lane_links.setdefault(nxt[0], set()).add(j)
+                    nxt = [x for x in succ.get(nxt[0], ()) if internal.get(x)]
+        names = sorted(lane_links)
+        perm = np.asarray(types.TL_PERMISSIVENESS, dtype=np.int8)
+        code_of_rank = np.argsort(perm).astype(np.int8)  # rank -> code
+        ranks = perm[link_codes]
+        codes = np.zeros((n_steps, len(names)), dtype=np.int8)
+        for j, lane in enumerate(names):
+            codes[:, j] = code_of_rank[ranks[:, sorted(lane_links[lane])].max(axis=1)]
+        return cls(step_length, step0, codes, np.asarray(names, dtype=object), {n: j for j, n in enumerate(names)})
 
-
-# ======================================================================================== lane graph
-
-
-
-
-
-
-
-
-
-
+    def node_arrays(self, node_lane: np.ndarray, k0: int, hh: int) -> tuple[np.ndarray, np.ndarray]:
+        """(node_tl_state (N, hh + 1) int8 over steps k0 - hh ... k0, node_tl_since (N,) float32 [s])."""
+        n = node_lane.shape[0]
+        state = np.zeros((n, hh + 1), dtype=np.int8)
+        since = np.zeros(n, dtype=np.float32)
+        if not self.lane_col or n == 0:
+            return state, since
+        col = np.array([self.lane_col.get(str(x), -1) for x in node_lane], dtype=np.int64)
+        s_rows = np.arange(k0 - hh, k0 + 1) - self.step0
+        inside = (s_rows >= 0) & (s_rows < self.codes.shape[0])
+        for c in np.unique(col[col >= 0]):
+            at = col == c
+            series = np.zeros(hh + 1, dtype=np.int8)
+            series[inside] = self.codes[s_rows[inside], c]
+            state[at] = series
+            r0 = k0 - self.step0
+            if not 0 <= r0 < self.codes.shape[0] or self.codes[r0, c] == types.TL_NONE:
+                continue
+            back = int(round(types.TL_SINCE_MAX * 1000.0 / time_ms(self.step_length)))
+            lo = max(0, r0 - back)
+            run = self.codes[lo: r0 + 1, c]
+            diff = np.flatnonzero(run != run[-1])
+            start = lo + (int(diff[-1]) + 1 if diff.size else 0)
+            since[at] = np.float32((r0 - start) * time_ms(self.step_length) / 1000.0)
+        return state, since
 
 
 # ============================================================================================ scenes
@@ -69,12 +158,13 @@ class SceneError(ValueError):
 
 def build_scene(tracks: Tracks | pd.DataFrame, lanes: LaneSegments | pd.DataFrame, ego_id: str, t0: float, *,
                 scenario: str, seed: int, horizon: HorizonConfig, scene_cfg: SceneConfig,
-                step_length: float) -> Scene:
+                step_length: float, tls: TlsStates | None = None) -> Scene:
     """The ego-centric scene of ``ego_id`` at ``t0`` [s] (docs/DESIGN.md, Scene), validated.
 
     ``tracks`` covers at least the window [t0 - H dt, t0 + F dt] (more is fine: the window is sliced by
     step); a DataFrame is indexed on the fly (index a whole run once with :meth:`Tracks.from_frame`).
     ``lanes`` is the lane graph (a DataFrame of :data:`schemas.LANE_COLUMNS` is resampled on the fly).
+    ``tls`` gives ``node_tl_state`` / ``node_tl_since`` (zeros without it).
     Raises :class:`SceneError` (a ValueError with a ``reason``) when the ego is unknown, absent at t0 or
     not valid over the whole window.
     """
@@ -157,6 +247,10 @@ def build_scene(tracks: Tracks | pd.DataFrame, lanes: LaneSegments | pd.DataFram
     lane_codes = tracks.lane[agent_rows]
     agent_lane = np.array([tracks.lane_names[c] if c >= 0 else "" for c in lane_codes], dtype=object)
     graph = _scene_lane_graph(lanes, origin, heading, scene_cfg)
+    if tls is not None:
+        if abs(tls.step_length - step_length) > 1e-9:
+            raise ValueError(f"step_length {step_length} s differs from the traffic lights' {tls.step_length} s")
+        graph["node_tl_state"], graph["node_tl_since"] = tls.node_arrays(graph["node_lane"], k0, hh)
     scene = Scene(
         scene_id=scene_id, scenario=scenario, seed=int(seed), t0=float(t0), ego_id=ego_id,
         origin=origin, heading=heading,

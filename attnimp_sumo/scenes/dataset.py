@@ -21,7 +21,7 @@ from attnimp_sumo.common.config import HorizonConfig, SceneConfig
 from attnimp_sumo.common.files import publish, refuse_occupied, stage_for
 from attnimp_sumo.common.scene import Scene
 from attnimp_sumo.common.schemas import RUN_FILES
-from attnimp_sumo.scenes.build import SceneError, build_scene
+from attnimp_sumo.scenes.build import SceneError, TlsStates, build_scene
 from attnimp_sumo.scenes.lanegraph import read_lanes_table
 from attnimp_sumo.scenes.segments import LaneSegments
 from attnimp_sumo.scenes.shards import shard_bytes
@@ -39,6 +39,7 @@ class RunInputs:
     tracks: Tracks
     lanes: pd.DataFrame
     scenes: pd.DataFrame
+    tls: TlsStates
 
 
 def check_run_dir(path: str | Path) -> Path:
@@ -47,9 +48,26 @@ def check_run_dir(path: str | Path) -> Path:
     if not p.is_dir():
         raise ValueError(f"{p}: run folder not found")
     for f in RUN_FILES:
-        if not (p / f).is_file():
+        if f not in TLS_FILES and not (p / f).is_file():
             raise ValueError(f"{p}: not a run folder (missing {f}; expected {', '.join(RUN_FILES)})")
+    for f in TLS_FILES:
+        if not (p / f).is_file():
+            raise ValueError(f"{p}: recorded by an older version (no {f}); re-simulate it with `attnimp simulate`")
     return p
+
+
+#: The traffic-light files of a run folder (a run folder without them was recorded by an older version).
+TLS_FILES = ("tls.parquet", "tls_links.parquet")
+
+
+def read_tls(path: str | Path, lanes: pd.DataFrame, step_length: float) -> TlsStates:
+    """A run folder's ``tls.parquet`` and ``tls_links.parquet`` as per-lane codes (:class:`TlsStates`)."""
+    p = Path(path)
+    tls = pd.read_parquet(p / "tls.parquet")
+    schemas.require(tls.columns, schemas.TLS_COLUMNS, p / "tls.parquet")
+    links = pd.read_parquet(p / "tls_links.parquet")
+    schemas.require(links.columns, schemas.TLS_LINK_COLUMNS, p / "tls_links.parquet")
+    return TlsStates.from_tables(tls, links, step_length, lanes)
 
 
 def run_split(path: str | Path) -> tuple[str, str]:
@@ -79,7 +97,8 @@ def load_run(path: str | Path) -> RunInputs:
     if missing:
         raise ValueError(f"{p / 'scenes.parquet'}: missing column(s) {missing}; expected {list(schemas.SCENE_COLUMNS)}")
     tracks = Tracks.from_frame(read_vehicles(p / "vehicles.parquet"), step_length)
-    return RunInputs(p, scenario, split, step_length, tracks, read_lanes_table(p / "lanes.parquet"), scenes)
+    lanes = read_lanes_table(p / "lanes.parquet")
+    return RunInputs(p, scenario, split, step_length, tracks, lanes, scenes, read_tls(p, lanes, step_length))
 
 
 def build_dataset(run_dirs: Sequence[str | Path], out: str | Path, *, horizon: HorizonConfig,
@@ -182,7 +201,7 @@ def _build_into(tmp: Path, run_dirs: Sequence[str | Path], horizon: HorizonConfi
                     raise SceneError("duplicate_scene_id", f"scene {sid}: already built from an earlier run")
                 scene = build_scene(run.tracks, graph, str(row.ego_id), float(row.t0), scenario=run.scenario,
                                     seed=int(row.seed), horizon=horizon, scene_cfg=scene_cfg,
-                                    step_length=run.step_length)
+                                    step_length=run.step_length, tls=run.tls)
                 seen.add(sid)
                 built.append(scene)
                 n_built += 1

@@ -20,7 +20,7 @@ SHARD_FORMAT = 1
 _AGENT_FIELDS = ("agent_ids", "hist_xy", "hist_yaw", "hist_speed", "hist_valid", "fut_xy", "fut_yaw",
                  "fut_valid", "agent_size", "agent_type", "agent_lane")
 _NODE_FIELDS = ("node_lane", "node_ctr", "node_vec", "node_width", "node_speed_limit", "node_is_junction",
-                "node_tl_controlled")
+                "node_tl_controlled", "node_tl_state", "node_tl_since")
 _STR_FIELDS = {"agent_ids", "agent_lane", "node_lane"}
 
 
@@ -81,6 +81,11 @@ def load_shard(path: str | Path) -> list[Scene]:
     for name in _STR_FIELDS:
         d[name] = d[name].astype(object)
     ao, no = d["agent_offsets"], d["node_offsets"]
+    # node_tl_state / node_tl_since came later: a shard written before them loads with zeros
+    if "node_tl_state" not in d and "hist_xy" in d:
+        d["node_tl_state"] = np.zeros((int(no[-1]), d["hist_xy"].shape[1]), dtype=np.int8)
+    if "node_tl_since" not in d:
+        d["node_tl_since"] = np.zeros(int(no[-1]), dtype=np.float32)
     scales = [int(k) for k in d["scales"]]
     n_scenes = d["scene_id"].shape[0]
     groups = [("agent_offsets", _AGENT_FIELDS), ("node_offsets", _NODE_FIELDS),

@@ -36,6 +36,13 @@ it left the road to that long after the step at which it came back have ``valid 
 that never ends, because the vehicle arrived while jumping or the run ended, invalidates the rest of the
 vehicle's rows). The margin keeps any finite difference or history window from straddling the jump.
 
+**Traffic lights.** Both methods poll the signal state string of every traffic light after every step
+(``SumoSession.tls_states``: one libsumo call per light and step) and write ``tls.parquet`` (one row per
+light per step, ``t`` on the vehicles' clock) and the static link table ``tls_links.parquet``
+(``SumoSession.tls_links``) beside vehicles.parquet (:data:`schemas.TLS`, :data:`schemas.TLS_LINKS`,
+the letters documented there). A network without traffic lights gives two empty tables. Its cost is
+measured by ``attnimp bench sim`` (runs ``fcd-notls`` / ``poll-notls`` against ``fcd`` / ``poll``).
+
 **Branch points** (:func:`sample_scenes`): the rule of :class:`attnimp_sumo.common.config.SamplingConfig`,
 applied to the recorded table after the run; see the function.
 """
@@ -77,7 +84,8 @@ class RecordResult:
     """What a recording did: ``rows`` vehicle updates over ``steps`` steps of ``vehicles`` vehicles,
     ``teleports`` teleport events; ``sim_seconds`` [s] wall time of the SUMO run (stepping, and for
     "fcd" SUMO writing its file), ``convert_seconds`` [s] turning it into vehicles.parquet; ``end`` [s]
-    the last simulated time (earlier than asked when every vehicle had arrived)."""
+    the last simulated time (earlier than asked when every vehicle had arrived); ``tls_rows`` the rows of
+    tls.parquet (0 without traffic lights or when not recorded)."""
 
     rows: int
     steps: int
@@ -86,6 +94,7 @@ class RecordResult:
     sim_seconds: float
     convert_seconds: float
     end: float
+    tls_rows: int = 0
 
     @property
     def seconds(self) -> float:
@@ -138,10 +147,30 @@ def note_step(s: SumoSession, static: dict[str, tuple[float, float, str]], telep
     return now
 
 
+def tls_table(polls: list[tuple[float, list[str]]], ids: tuple[str, ...]) -> pa.Table:
+    """Polled traffic-light states (``(t, [state of each of ids])`` per step) -> a tls.parquet table."""
+    n = len(ids)
+    t = np.repeat(np.array([p[0] for p in polls], dtype=np.float64), n)
+    states = [st for _, sts in polls for st in sts]
+    tid = pa.DictionaryArray.from_arrays(pa.array(np.tile(np.arange(n, dtype=np.int32), len(polls))),
+                                         pa.array(list(ids), pa.string()))
+    return pa.Table.from_pydict({"t": pa.array(t), "tls_id": pc.cast(tid, pa.string()),
+                                 "state": pa.array(states, pa.string())}, schema=schemas.TLS)
+
+
+def tls_links_table(rows: list[tuple[str, int, str, str, str]]) -> pa.Table:
+    """``SumoSession.tls_links`` rows -> a tls_links.parquet table."""
+    cols = list(zip(*rows, strict=True)) if rows else [[] for _ in schemas.TLS_LINK_COLUMNS]
+    return pa.Table.from_pydict({c: pa.array(list(v), schemas.TLS_LINKS.field(c).type)
+                                 for c, v in zip(schemas.TLS_LINK_COLUMNS, cols, strict=True)}, schema=schemas.TLS_LINKS)
+
+
 def record(sumocfg: str | Path, seed: int, end: float, out: str | Path, *, sim: SimConfig | None = None,
-           rec: RecordConfig | None = None, progress: bool = True) -> RecordResult:
+           rec: RecordConfig | None = None, progress: bool = True, tls: bool = True) -> RecordResult:
     """Run the scenario of ``sumocfg`` with ``seed`` up to ``end`` [s] and write ``vehicles.parquet`` to
-    ``out`` (through a temporary name in the same folder; nothing is left behind on failure).
+    ``out`` (through a temporary name in the same folder; nothing is left behind on failure). With
+    ``tls`` (default), also ``tls.parquet`` and ``tls_links.parquet`` in the same folder (the traffic
+    lights' states after every step; ``tls=False`` is for ``attnimp bench sim`` only).
 
     Stops early when every vehicle of the demand has arrived. Raises ValueError when no vehicle was in
     the simulation up to ``end`` (nothing to record).
@@ -153,14 +182,16 @@ def record(sumocfg: str | Path, seed: int, end: float, out: str | Path, *, sim: 
     tmp_out = out.with_name(f".{out.name}.tmp")
     fcd = out.with_name(f".{out.stem}.fcd.parquet")
     try:
-        return _record(Path(sumocfg), seed, end, out, tmp_out, fcd, sim, rec, progress)
+        return _record(Path(sumocfg), seed, end, out, tmp_out, fcd, sim, rec, progress, tls)
     finally:
         tmp_out.unlink(missing_ok=True)
         fcd.unlink(missing_ok=True)
+        for name in ("tls.parquet", "tls_links.parquet"):
+            out.with_name(f".{name}.tmp").unlink(missing_ok=True)
 
 
 def _record(sumocfg: Path, seed: int, end: float, out: Path, tmp_out: Path, fcd: Path, sim: SimConfig,
-            rec: RecordConfig, progress: bool) -> RecordResult:
+            rec: RecordConfig, progress: bool, tls: bool) -> RecordResult:
     from tqdm import tqdm
 
     dt = sim.step_length
@@ -170,6 +201,7 @@ def _record(sumocfg: Path, seed: int, end: float, out: Path, tmp_out: Path, fcd:
     writer: pq.ParquetWriter | None = None
     rows = 0
     buf: list[tuple[float, tuple[str, ...], dict[str, list]]] = []
+    tls_polls: list[tuple[float, list[str]]] = []
 
     def flush() -> None:
         nonlocal writer, rows
@@ -191,6 +223,8 @@ def _record(sumocfg: Path, seed: int, end: float, out: Path, tmp_out: Path, fcd:
         bar = tqdm(total=round(n_steps * dt, 1), unit="s", desc="simulate", file=sys.stderr, disable=not progress,
                    bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} s simulated [{elapsed}<{remaining}]")
         poll = rec.method == "poll"
+        tls_ids = s.tls_ids() if tls else ()
+        tls_links = s.tls_links(tls_ids) if tls else []
         now = begin
         for k in range(n_steps):
             try:
@@ -200,6 +234,8 @@ def _record(sumocfg: Path, seed: int, end: float, out: Path, tmp_out: Path, fcd:
                 raise ValueError(f"{sumocfg}: SUMO stopped at t = {now:.1f} s ({msg})") from None
             steps += 1
             now = note_step(s, static, teleports)
+            if tls_ids:
+                tls_polls.append((now, s.tls_states(tls_ids)))
             if poll:
                 ids = s.vehicle_ids()
                 if ids:
@@ -232,10 +268,18 @@ def _record(sumocfg: Path, seed: int, end: float, out: Path, tmp_out: Path, fcd:
     if rows == 0:
         raise ValueError(f"--end {end:g} s: no vehicle was in the simulation of {sumocfg} by then "
                          "(choose a later end)")
+    tls_rows = 0
+    if tls:
+        tt = tls_table(tls_polls, tls_ids)
+        tls_rows = tt.num_rows
+        for name, table in (("tls.parquet", tt), ("tls_links.parquet", tls_links_table(tls_links))):
+            pq.write_table(table, out.with_name(f".{name}.tmp"), compression=rec.compression)
+        for name in ("tls.parquet", "tls_links.parquet"):
+            out.with_name(f".{name}.tmp").replace(out.with_name(name))
     tmp_out.replace(out)
     convert += time.perf_counter() - c0
     return RecordResult(rows=rows, steps=steps, vehicles=len(static), teleports=teleports.count,
-                        sim_seconds=sim_seconds, convert_seconds=convert, end=last)
+                        sim_seconds=sim_seconds, convert_seconds=convert, end=last, tls_rows=tls_rows)
 
 
 # ------------------------------------------------------------------------------------ the run folder
@@ -291,7 +335,7 @@ def simulate(scenario_dir: str | Path, seed: int, out: str | Path, *, end: float
         shutil.copyfile(folder / MANIFEST, tmp / "scenario.toml")
         run = {"scenario_dir": str(folder), "scenario": str(meta["name"]), "seed": int(seed), "end": float(end),
                "begin": begin, "last_step": res.end, "step_length": sim.step_length, "method": rec.method,
-               "rows": res.rows, "vehicles": res.vehicles, "teleports": res.teleports, "scenes": len(scenes),
+               "rows": res.rows, "tls_rows": res.tls_rows, "vehicles": res.vehicles, "teleports": res.teleports, "scenes": len(scenes),
                "sim_seconds": round(res.sim_seconds, 3), "convert_seconds": round(res.convert_seconds, 3)}
         write_config(tmp / "run.toml", run)  # top-level keys (contract: scenario_dir, scenario, seed, end)
         for f in tmp.iterdir():

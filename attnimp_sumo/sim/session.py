@@ -249,6 +249,26 @@ class SumoSession:
         return (fx - 0.5 * length * math.cos(h), fy - 0.5 * length * math.sin(h), h,
                 float(v.getSpeed(vid)), str(v.getLaneID(vid)))
 
+    # ------------------------------------------------------------------ traffic lights
+    def tls_ids(self) -> tuple[str, ...]:
+        """The traffic lights of the loaded network, sorted by id (empty without any)."""
+        return tuple(sorted(libsumo.trafficlight.getIDList()))
+
+    def tls_states(self, ids: Sequence[str]) -> list[str]:
+        """SUMO's signal state string of each light ``ids`` now (``getRedYellowGreenState``: one letter per
+        link index; the letters are documented in :data:`attnimp_sumo.common.schemas.TLS_LETTERS`)."""
+        return list(map(_TLS_STATE, ids))
+
+    def tls_links(self, ids: Sequence[str]) -> list[tuple[str, int, str, str, str]]:
+        """The controlled links of the lights ``ids``: (tls_id, link_index, incoming lane, outgoing lane,
+        via lane) per connection (``getControlledLinks``; an unused link index has no row)."""
+        rows = []
+        for tid in ids:
+            for k, conns in enumerate(libsumo.trafficlight.getControlledLinks(tid)):
+                for c in conns:
+                    rows.append((str(tid), k, str(c[0]), str(c[1]), str(c[2])))
+        return rows
+
     def save_state(self, path: str | Path) -> None:
         """Write the simulation state to ``path`` (exact only if the session was started with
         :data:`EXACT_STATE_OPTIONS`)."""
@@ -325,6 +345,17 @@ _RAW_GETTERS = (
     ("signals", _raw("getSignals")),
 )
 
+
+def _tls_state_getter():  # noqa: ANN202 - a SWIG builtin or the wrapper of the same name
+    try:
+        from libsumo.libsumo import _libsumo  # noqa: PLC0415 - private module of the libsumo wheel
+
+        return _libsumo.trafficlight_getRedYellowGreenState
+    except (ImportError, AttributeError):
+        return libsumo.trafficlight.getRedYellowGreenState
+
+
+_TLS_STATE = _tls_state_getter()
 
 _C = libsumo.constants
 _RAW_VARS = (_C.VAR_POSITION, _C.VAR_ANGLE, _C.VAR_SPEED, _C.VAR_ACCELERATION, _C.VAR_LANE_ID,

@@ -17,7 +17,10 @@ so teleport masks are final) its own polls hold the window [t0 - H, t0 + F]: the
 the control branch (fork is exact). The window goes through the recorder's own conversion
 (``record.vehicles_table``), the recorder's sampling rule (``record.sample_scenes``) and the dataset
 builder (``scenes.build_scene``): one code path, the same scene ids and arrays as ``simulate -> dataset
-build``. The scenes go to the scorer while the simulation steps on; when the scores of a t0 are back, the
+build``; the traffic lights' states, polled every step like the recorder's (``SumoSession.tls_states``)
+and kept ``common.scene.TL_SINCE_MAX`` further back than the window, go through the recorder's
+``record.tls_table`` and the builder's ``TlsStates``, so ``node_tl_state`` / ``node_tl_since`` equal the
+dataset's too. The scenes go to the scorer while the simulation steps on; when the scores of a t0 are back, the
 top-k of ``--scorer`` (``runner.topk_removal_sets``'s rule) are sent to that t0's holder, which forks the
 branches from its t0 state with the counterfactual harness (``counterfactual.live_scene`` /
 ``run_forked`` / ``make_rows``): control (+ control2), placebo, each top-k agent alone (``loo``),
@@ -51,7 +54,9 @@ import pyarrow.parquet as pq
 from attnimp_sumo.common.config import RecordConfig
 from attnimp_sumo.common.files import atomic_write_bytes
 from attnimp_sumo.common.sampling import candidate_steps, time_ms
-from attnimp_sumo.scenes.build import SceneError, build_scene
+from attnimp_sumo.common.scene import TL_SINCE_MAX
+from attnimp_sumo.common.schemas import TLS_LINK_COLUMNS
+from attnimp_sumo.scenes.build import SceneError, TlsStates, build_scene
 from attnimp_sumo.scenes.lanegraph import read_lanes_table
 from attnimp_sumo.scenes.segments import LaneSegments
 from attnimp_sumo.scenes.shards import shard_bytes
@@ -114,6 +119,11 @@ class CosimLoop:
         self.static: dict[str, tuple[float, float, str]] = {}
         self.teleports = record.Teleports()
         self.polls: deque = deque(maxlen=self.hh + self.ff + self.margin + 2)
+        self.since_steps = int(round(TL_SINCE_MAX * 1000.0 / self.dt_ms))
+        self.tls_polls: deque = deque(maxlen=self.since_steps + self.ff + self.margin + 2)
+        self.tls_ids: tuple[str, ...] = ()
+        self.tls_links = pd.DataFrame(columns=list(TLS_LINK_COLUMNS))
+        self.lanes: pd.DataFrame | None = None
         self.graph: LaneSegments | None = None
         self.scorer: ScorerClient | None = None
         self.next_rid = 0
@@ -148,7 +158,8 @@ class CosimLoop:
 
         lanes_file = self.out / "lanes" / f"{self.src.scenario}-s{self.src.seed}.parquet"
         write_lanes(simmod.net_file_of(self.src.sumocfg), lanes_file)
-        return LaneSegments.from_frame(read_lanes_table(lanes_file), self.st.scene.lane_segment_length)
+        self.lanes = read_lanes_table(lanes_file)
+        return LaneSegments.from_frame(self.lanes, self.st.scene.lane_segment_length)
 
     def simulate(self, progress: bool) -> None:
         """Step to the scenario's end; fork at branch points, build windows that are complete, serve replies."""
@@ -157,6 +168,8 @@ class CosimLoop:
         dt = self.dt
         with simmod.SumoSession(self.src.sumocfg, seed=self.src.seed, sim=self.st.sim) as s:
             v_max = s.network_max_speed()
+            self.tls_ids = s.tls_ids()
+            self.tls_links = record.tls_links_table(s.tls_links(self.tls_ids)).to_pandas()
             begin = s.time
             n_steps = max(0, int(round((self.src.end - begin) / dt)))
             grid = set(candidate_steps(self.st.sampling, dt, n_steps + int(round(begin / dt))))
@@ -187,6 +200,8 @@ class CosimLoop:
         ids = s.vehicle_ids()
         if ids:
             self.polls.append((now, ids, s.poll_raw(ids)))
+        if self.tls_ids:
+            self.tls_polls.append((now, s.tls_states(self.tls_ids)))
         self.busy["step"] += time.perf_counter() - t
         return time_ms(now) // self.dt_ms
 
@@ -235,12 +250,13 @@ class CosimLoop:
                                           sampling=st.sampling)
             chosen = chosen[np.round(chosen["t0"].to_numpy() * 1000 / dt_ms).astype(np.int64) == h.k0]
             tracks = Tracks.from_frame(df, dt) if len(chosen) else None
+            tls = self.live_tls(h.k0) if len(chosen) else None
             for r in chosen.itertuples():
                 spec = cf.SceneSpec(src.scenario, src.seed, float(r.t0), str(r.ego_id))
                 try:
                     h.scenes[spec.scene_id] = build_scene(tracks, self.graph, spec.ego_id, spec.t0,
                                                           scenario=src.scenario, seed=src.seed, horizon=st.horizon,
-                                                          scene_cfg=st.scene, step_length=dt)
+                                                          scene_cfg=st.scene, step_length=dt, tls=tls)
                 except SceneError:
                     self.stats["scenes_skipped"] += 1
                     continue
@@ -253,6 +269,13 @@ class CosimLoop:
         self.stats["scenes"] += len(specs)
         self.busy["build"] += time.perf_counter() - t
         self.send_scenes(h)
+
+    def live_tls(self, k0: int) -> TlsStates:
+        """The traffic lights' codes from the polls of [t0 - TL_SINCE_MAX, now], as the dataset builds them."""
+        lo = (k0 - self.since_steps) * self.dt_ms
+        polls = [p for p in self.tls_polls if time_ms(p[0]) >= lo]
+        table = record.tls_table(polls, self.tls_ids).to_pandas()
+        return TlsStates.from_tables(table, self.tls_links, self.dt, self.lanes)
 
     def send_scenes(self, h: hd.Holder) -> None:
         """Send the point's scenes that have no scores yet to the scorer (scores written earlier are
