@@ -225,7 +225,8 @@ def test_an_ego_alone_and_a_scene_without_lanes_still_predict(kind):
     e = np.zeros((0, 2), np.int64)
     no_map = dataclasses.replace(
         road, **{n: getattr(road, n)[:0] for n in ("node_lane", "node_ctr", "node_vec", "node_width",
-                                                    "node_speed_limit", "node_is_junction", "node_tl_controlled")},
+                                                    "node_speed_limit", "node_is_junction", "node_tl_controlled",
+                                                    "node_tl_state", "node_tl_since")},
         suc_edges={k: e for k in road.suc_edges}, left_edges=e, right_edges=e).validate()
     out = model(collate([alone, no_map]), return_attention=True)
     assert out.traj.shape == (4, 6, 80, 2) and torch.isfinite(out.traj).all()
