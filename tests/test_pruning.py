@@ -104,3 +104,13 @@ def test_pruning_needs_fork_and_a_positive_reach() -> None:
     with pytest.raises(ValueError, match="prune_validate"):
         CounterfactualConfig(prune_validate=1.5)
     assert dataclasses.asdict(CounterfactualConfig())["prune"] is False
+
+
+def test_a_branch_that_fails_in_the_pruned_holder_is_the_same_failure_record(tmp_path) -> None:
+    st = settings(prune=True, branch_retries=0)
+    victim = runner.resolve_source(CROSS).scenario
+    s = runner.run_batch([CROSS], tmp_path / "f", st, scenes_n=1, end=95.0, progress=False,
+                         fault={"branch": "loo", "mode": "exit"})
+    assert victim and s["scenes_failed"] == 1 and s["scenes_done"] == 0
+    err = s["failed"][0]["error"]
+    assert err.startswith("branch loo") and "exited with code 3" in err and "(after 1 attempt(s))" in err

@@ -67,6 +67,7 @@ def _ms(x: float) -> str:
 def main(args: argparse.Namespace) -> int:
     from attnimp_sumo.sim import counterfactual as cf
     from attnimp_sumo.sim import session as simmod
+    from attnimp_sumo.sim.branching import step_horizon
     from attnimp_sumo.sim.runner import resolve_source
 
     data = read_config(args.config, ("sim", "horizon", "scene", "counterfactual"))
@@ -121,7 +122,7 @@ def main(args: argparse.Namespace) -> int:
         with simmod.SumoSession(src.sumocfg, seed=src.seed, sim=sim, extra=simmod.EXACT_STATE_OPTIONS) as s2:
             s2.step_until(spec.t0)
             s2.remove(br.removed_ids)
-            rep = cf.step_horizon(s2, spec.ego_id, steps)
+            rep = step_horizon(s2, spec.ego_id, steps)
         res["naive_replay_s"] = time.perf_counter() - t
         res["naive_replay_equals_fork"] = rep.identical(tr)
     _print(res)
@@ -132,6 +133,8 @@ def main(args: argparse.Namespace) -> int:
 
 def _scene(session, cf, simmod, src, t0, scene_cfg, horizon_s, v_max, steps, cfg, n_branches) -> dict:  # noqa: ANN001
     """Measure one scene at the session's current time t0 (the session is left at t0 + horizon)."""
+    from attnimp_sumo.sim.branching import step_horizon
+
     ids = session.vehicle_ids()
     st = session.poll(ids)
     xy = np.stack([st["x"], st["y"]], axis=1)
@@ -187,7 +190,7 @@ def _scene(session, cf, simmod, src, t0, scene_cfg, horizon_s, v_max, steps, cfg
                 c = time.process_time()
                 session.load_state_in_process(state)
                 session.remove(b.removed_ids)
-                tr = cf.step_horizon(session, spec.ego_id, steps)
+                tr = step_horizon(session, spec.ego_id, steps)
                 got.append((time.perf_counter() - t, time.process_time() - c, tr))
             loaded, floors = [], []
             for b in branches:  # the exact fallback (--branching load), after the inexact loadState ones
@@ -196,7 +199,7 @@ def _scene(session, cf, simmod, src, t0, scene_cfg, horizon_s, v_max, steps, cfg
                 session.reload_state(state, t0)
                 session.remove(b.removed_ids)
                 ts, cs = time.perf_counter(), time.process_time()
-                tr = cf.step_horizon(session, spec.ego_id, steps)
+                tr = step_horizon(session, spec.ego_id, steps)
                 # the stepping alone: this branch's horizon in-process on memory this process owns
                 floors.append((time.perf_counter() - ts, time.process_time() - cs))
                 loaded.append((time.perf_counter() - t, time.process_time() - c, tr))
@@ -230,7 +233,7 @@ def _scene(session, cf, simmod, src, t0, scene_cfg, horizon_s, v_max, steps, cfg
     # the floor: the same horizon in-process, nothing else (the parent moves on to t0 + horizon)
     t = time.perf_counter()
     c = time.process_time()
-    floor_track = cf.step_horizon(session, spec.ego_id, steps)
+    floor_track = step_horizon(session, spec.ego_id, steps)
     out["floor_s"] = time.perf_counter() - t
     out["floor_cpu_s"] = time.process_time() - c
     out["floor_equals_control"] = floor_track.identical(tracks1[0])

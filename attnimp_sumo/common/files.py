@@ -22,11 +22,18 @@ from typing import BinaryIO
 from attnimp_sumo.common.processes import alive
 
 
-def umask_mode(folder: bool = False) -> int:
-    """The mode a new file (0o666) or folder (0o777) gets under the process's umask."""
-    mask = os.umask(0)
+def _read_umask() -> int:
+    mask = os.umask(0)  # the only way to read it is to set it: done once, at import, before any thread
     os.umask(mask)
-    return (0o777 if folder else 0o666) & ~mask
+    return mask
+
+
+_UMASK = _read_umask()
+
+
+def umask_mode(folder: bool = False) -> int:
+    """The mode a new file (0o666) or folder (0o777) gets under the process's umask (as it was at import)."""
+    return (0o777 if folder else 0o666) & ~_UMASK
 
 
 def tmp_prefix(name: str) -> str:

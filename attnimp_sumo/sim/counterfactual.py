@@ -54,7 +54,7 @@ from attnimp_sumo.common.config import (
 from attnimp_sumo.common.geometry import wrap_angle_left
 from attnimp_sumo.common.scene import make_scene_id, select_agents
 from attnimp_sumo.sim import session as simmod
-from attnimp_sumo.sim.branching import (  # noqa: F401 - step_horizon, deltas: the bench and tests use them from here
+from attnimp_sumo.sim.branching import (
     Branch,
     BranchFailed,
     BranchTrack,
@@ -62,7 +62,6 @@ from attnimp_sumo.sim.branching import (  # noqa: F401 - step_horizon, deltas: t
     deltas,
     run_forked,
     run_loaded,
-    step_horizon,
 )
 from attnimp_sumo.sim.pruning import run_pruned
 

@@ -248,10 +248,6 @@ def matching_row(rows: Sequence[dict[str, Any]], removed: Sequence[str]) -> dict
 _DROP = re.compile(r"^(configuration-file|begin|end|load-state(\..*)?|save-state\..*|save-configuration(\..*)?|"
                    r"save-template(\..*)?|save-schema|output-prefix|log|log-file|message-log|error-log|"
                    r"netstate-dump(\..*)?|.*-output(\..*)?|.*\.output)$")
-_SECTION = {"net-file": "input", "route-files": "input", "additional-files": "input", "weight-files": "input",
-            "step-length": "time", "seed": "random_number", "thread-rngs": "random_number",
-            "random": "random_number", "no-step-log": "report", "no-warnings": "report",
-            "duration-log.disable": "report", "duration-log.statistics": "report", "verbose": "report"}
 _SECTION_ORDER = ("input", "time", "processing", "routing", "report", "random_number")
 
 
@@ -293,6 +289,13 @@ def _config_options(sumocfg: Path) -> list[tuple[str, str, str]]:
             if el is not sec and isinstance(el.tag, str) and "value" in el.attrib:
                 out.append((sec.tag, el.tag, el.get("value", "")))
     return out
+
+
+def _option_section(name: str) -> str:
+    """The section of a SUMO option in SUMO's own template (``importer.sumo_options``), else processing."""
+    from sumo_scenarios.importer import sumo_options
+
+    return sumo_options().get(name, (name, "processing", ""))[1]
 
 
 def _is_input_file(section: str, name: str) -> bool:
@@ -523,7 +526,7 @@ def _write_scenario(tmp: Path, sumocfg: Path, command: Sequence[str], t0: float,
     for sec, name, value in _config_options(sumocfg):
         opts[name] = (sec, value, sumocfg.parent)
     for name, value in command_options(command):
-        sec = opts[name][0] if name in opts else _SECTION.get(name, "processing")
+        sec = opts[name][0] if name in opts else _option_section(name)
         opts[name] = (sec, value, Path.cwd())
     files: list[str] = []
     zeroed: dict[str, int] = {}

@@ -77,6 +77,9 @@ def _in_pruned_holder(session: simmod.SumoSession, far: Sequence[str], body: Cal
             session.forget_after_fork()
             session.remove(far)
             payload = pickle.dumps(("ok", body()), protocol=5)
+        except BranchFailed as e:  # a branch failed after its retries: the same record as without pruning
+            payload = pickle.dumps(("failed", str(e)))
+            code = 1
         except BaseException:  # noqa: BLE001 - everything goes back to the parent
             payload = pickle.dumps(("error", traceback.format_exc(limit=4)))
             code = 1
@@ -105,9 +108,9 @@ def _in_pruned_holder(session: simmod.SumoSession, far: Sequence[str], body: Cal
     if not buf:
         raise BranchFailed("pruned holder died without an answer")
     kind, value = pickle.loads(bytes(buf))
+    if kind == "failed":
+        raise BranchFailed(value)
     if kind != "ok":
-        if "BranchFailed" in value:  # a branch of the holder failed after its retries: the same record
-            raise BranchFailed(value.strip().splitlines()[-1].split("BranchFailed: ", 1)[-1])
         raise BranchFailed("pruned holder: " + value.strip().splitlines()[-1])
     return value
 

@@ -61,8 +61,8 @@ def write_outcome(out: str | Path, o: Any, sets: RemovalSets) -> None:
     failure record."""
     key = scene_key(o.spec, sets)
     info = {"scene_id": o.spec.scene_id, "placebo_id": o.placebo_id, "num_agents": o.num_agents,
-            "seconds": o.seconds, "branch_seconds": o.branch_seconds, "retries": getattr(o, "retries", []),
-            **({"prune": o.prune} if getattr(o, "prune", None) else {})}
+            "seconds": o.seconds, "branch_seconds": o.branch_seconds, "retries": o.retries,
+            **({"prune": o.prune} if o.prune else {})}
     if o.error:
         atomic_write_bytes(failed_path(out, key), json.dumps({**info, "error": o.error}).encode())
         return
