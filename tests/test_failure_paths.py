@@ -189,6 +189,8 @@ def test_gzipped_nets_and_routes_are_read_by_every_stage(world, tmp_path) -> Non
     (["counterfactual", "run", "--seed", "-1", "--out", "x"], "--seed"),
     (["score", "--checkpoint", "ck.pt", "--dataset", "data", "--out", "x.parquet", "--batch-size", "0"], "--batch-size"),
     (["scenarios", "generate", "--family", "grid", "--seed", "-3", "--out", "x"], "--seed"),
+    (["counterfactual", "run", "--prune", "--prune-validate", "2", "--out", "x"], "--prune-validate"),
+    (["bench", "counterfactual", str(CROSS), "--prune", "--t0", "5000"], "--t0"),
 ])
 def test_an_option_error_is_one_line_naming_the_option(world, args, option) -> None:
     r = attnimp(*args, cwd=world["dir"])

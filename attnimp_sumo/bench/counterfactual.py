@@ -80,6 +80,12 @@ def main(args: argparse.Namespace) -> int:
     if args.deterministic_drivers:
         sim = dataclasses.replace(sim, deterministic_drivers=True)
     src = resolve_source(args.scenario, args.seed)
+    steps = horizon.future_steps
+    horizon_s = steps * sim.step_length
+    last = args.t0 + 10.0 * (args.scenes - 1) + horizon_s
+    if last > src.end + 1e-9:
+        raise ValueError(f"{args.scenario}: its end is {src.end:g} s, but --t0 {args.t0:g} with --scenes "
+                         f"{args.scenes} needs the simulation until {last:g} s (import it with a later --end)")
     if args.prune:
         from attnimp_sumo.bench.pruning import compare, print_result
 
@@ -88,12 +94,6 @@ def main(args: argparse.Namespace) -> int:
         if args.json:
             Path(args.json).write_text(json.dumps(res, indent=2, default=float))
         return 0
-    steps = horizon.future_steps
-    horizon_s = steps * sim.step_length
-    last = args.t0 + 10.0 * (args.scenes - 1) + horizon_s
-    if last > src.end + 1e-9:
-        raise ValueError(f"{args.scenario}: its end is {src.end:g} s, but --t0 {args.t0:g} with --scenes "
-                         f"{args.scenes} needs the simulation until {last:g} s (import it with a later --end)")
     res: dict = {"scenario": src.scenario, "t0": args.t0, "steps": steps, "scenes": [],
                  "load_average": os.getloadavg()}
     t = time.perf_counter()

@@ -64,6 +64,8 @@ def compare(src: Any, sim: Any, horizon: Any, scene_cfg: Any, t0: float, scenes:
                              "full_cpu_s": full_cpu, "pruned_cpu_s": pr_cpu, "full_wall_s": full_wall,
                              "pruned_wall_s": pr_wall, "agree_1mm": float(np.mean(diff <= 1e-3)) if diff.size else None,
                              "max_disagreement_m": float(diff.max()) if diff.size else 0.0})
+    if not rows:
+        raise ValueError(f"{src.scenario}: no passenger car in the simulation at t0 = {t0:g} s to branch from")
     n = sum(r["branches"] for r in rows)
     full_cpu, pr_cpu = sum(r["full_cpu_s"] for r in rows), sum(r["pruned_cpu_s"] for r in rows)
     diffs = [r for r in rows if r["agree_1mm"] is not None]

@@ -30,6 +30,17 @@ def seed(text: str) -> int:
     return v
 
 
+def share(text: str) -> float:
+    """A share in [0, 1]."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a share in [0, 1], got {text!r}") from None
+    if not 0.0 <= v <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected a share in [0, 1], got {v:g}")
+    return v
+
+
 def _int_at_least(text: str, low: int, what: str) -> int:
     try:
         v = int(str(text), 10)

@@ -61,7 +61,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--prune", action="store_true",
                    help="pruned branches: remove at t0 every vehicle beyond the reach bound (radius + T * v_max), "
                         "checked per scene against a full control branch (widened, or full, where they differ)")
-    p.add_argument("--prune-validate", type=float, metavar="SHARE",
+    p.add_argument("--prune-validate", type=args_.share, metavar="SHARE",
                    help="with --prune: this share of scenes also runs every branch full; summary.json reports "
                         "how the deltas agree")
     add_run_options(p, sections="[sim] [horizon] [scene] [sampling] [counterfactual] [runner]")
