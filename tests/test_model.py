@@ -11,7 +11,7 @@ import torch
 
 from attnimp_sumo.bench.model import synthetic_scene
 from attnimp_sumo.common.config import ModelConfig
-from attnimp_sumo.common.scene import Scene
+from attnimp_sumo.common.scene import AGENT_FIELDS, Scene
 from attnimp_sumo.model.batch import collate
 from attnimp_sumo.model.layers import Att, Edges, TransformerA2A
 from attnimp_sumo.model.network import build_model
@@ -30,9 +30,7 @@ def small_model(kind: str, **kw) -> torch.nn.Module:
 def keep_agents(scene: Scene, idx) -> Scene:
     """The scene rebuilt with only the agents ``idx`` (in that order)."""
     idx = np.asarray(idx)
-    names = ("agent_ids", "hist_xy", "hist_yaw", "hist_speed", "hist_valid", "fut_xy", "fut_yaw", "fut_valid",
-             "agent_size", "agent_type", "agent_lane")
-    return dataclasses.replace(scene, **{n: getattr(scene, n)[idx] for n in names}).validate()
+    return dataclasses.replace(scene, **{n: getattr(scene, n)[idx] for n in AGENT_FIELDS}).validate()
 
 
 def two_way_road_scenes(n: int = 3, agents: int = 7) -> list[Scene]:

@@ -59,9 +59,9 @@ def _build(args: argparse.Namespace) -> int:
     horizon = load_section(HorizonConfig, data, "horizon")
     scene_cfg = load_section(SceneConfig, data, "scene")
     ds = data.get("dataset", {})
-    unknown = sorted(set(ds) - {"shard_size"})
+    unknown = sorted(set(ds) - {"shard_size", "features"})  # features: what a build wrote, for the record
     if unknown:
-        raise ValueError(f"{args.config}: [dataset] unknown key(s) {unknown}; expected shard_size")
+        raise ValueError(f"{args.config}: [dataset] unknown key(s) {unknown}; expected shard_size (and features, ignored)")
     shard_size = args.shard_size if args.shard_size is not None else int(ds.get("shard_size", 256))
     report = build_dataset(args.runs, args.out, horizon=horizon, scene_cfg=scene_cfg, shard_size=shard_size,
                            progress=not args.quiet)

@@ -36,7 +36,7 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from attnimp_sumo.common import config as cfgmod
-    from attnimp_sumo.model.checkpoints import read_checkpoint
+    from attnimp_sumo.model.checkpoints import check_inputs, read_checkpoint
     from attnimp_sumo.model.evaluate import evaluate_scenes, format_table
     from attnimp_sumo.scenes.shards import load_dataset
 
@@ -51,6 +51,7 @@ def run(args: argparse.Namespace) -> int:
     check_writable(out)
     torch.set_num_threads(max(1, args.threads))
     model, ck = read_checkpoint(args.checkpoint)
+    check_inputs(model.cfg, args.dataset)
     scenes = load_dataset(args.dataset, split=cfg.split)
     if cfg.max_scenes:
         scenes = scenes[: cfg.max_scenes]

@@ -59,6 +59,7 @@ def run(args: argparse.Namespace) -> int:
 
     from attnimp_sumo.common import config as cfgmod
     from attnimp_sumo.common.config import ModelConfig, TrainConfig
+    from attnimp_sumo.model.checkpoints import check_inputs
     from attnimp_sumo.model.train import fit
     from attnimp_sumo.scenes.shards import load_dataset, read_index
 
@@ -87,6 +88,7 @@ def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)
 
     index = read_index(train_cfg.dataset)
+    check_inputs(model_cfg, train_cfg.dataset)
     splits = set(index["split"])
     if train_cfg.train_split not in splits:
         raise ValueError(f"{train_cfg.dataset}: no scenes of split {train_cfg.train_split!r} (has {sorted(splits)})")

@@ -20,6 +20,7 @@ from typing import Any, TypeVar
 import tomli_w
 
 from attnimp_sumo.common.files import atomic_write_bytes
+from attnimp_sumo.common.scene import SCENE_FEATURES
 
 T = TypeVar("T")
 
@@ -329,6 +330,11 @@ class ModelConfig:
     cv_anchor: the head predicts offsets from constant velocity (t0 speed along the agent's own +x), so
         an untrained model starts at the constant-velocity baseline.
     step_length [s]: the time between steps (for the constant-velocity anchor).
+    inputs: the scene features the model reads beyond positions, sizes, types and the static lane graph
+        (names of ``common.scene.SCENE_FEATURES``: ``tl_state`` the lane nodes' signal state, ``signals``
+        the agents' blinkers and brake light over the history, ``lanes`` the lane node each agent is on
+        at each history step). Empty = the first shipped model's inputs. A dataset without one of them is
+        refused (docs/DESIGN.md, "Model inputs").
     """
 
     a2a_kind: str = "lanegcn"
@@ -349,8 +355,12 @@ class ModelConfig:
     heads: int = 4
     cv_anchor: bool = True
     step_length: float = 0.1
+    inputs: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
+        bad = [x for x in self.inputs if x not in SCENE_FEATURES]
+        if bad or len(set(self.inputs)) != len(self.inputs):
+            raise ValueError(f"model.inputs: expected distinct names of {list(SCENE_FEATURES)}, got {list(self.inputs)}")
         if self.a2a_kind not in A2A_KINDS:
             raise ValueError(f"model.a2a_kind: expected one of {A2A_KINDS}, got {self.a2a_kind!r}")
         if self.hidden < 4 or self.num_modes < 1 or self.history_steps < 2 or self.future_steps < 1:
@@ -370,6 +380,8 @@ class ModelConfig:
 
 
 LR_SCHEDULES = ("cosine", "step", "constant")
+CLS_LOSSES = ("max_margin", "cross_entropy")
+PRECISIONS = ("float32", "bfloat16")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -389,6 +401,14 @@ class TrainConfig:
         in index order so that every scenario is represented (for quick runs).
     time_limit [s]: stop after the epoch during which this much wall time has passed (0 = none); the
         checkpoint says so.
+    patience: stop when the validation score has not improved by ``min_improvement`` [m] for this many
+        epochs (a plateau; 0 = never).
+    cls_loss: ``max_margin`` (LaneGCN's, only agents whose best mode ends within cls_threshold) or
+        ``cross_entropy`` (softmax over the modes, target the best mode, every agent with a future).
+    checkpoint_every [s]: also save ``last.pt`` inside an epoch this often (0 = at epoch ends only), so a
+        killed run resumes from the last save, not the last epoch.
+    precision: ``float32``, or ``bfloat16`` (the trunk under CPU autocast, the head in float32; about
+        1.3x faster training on CPUs with AMX / AVX-512 bf16; evaluation is always float32).
     """
 
     dataset: str = ""
@@ -411,8 +431,19 @@ class TrainConfig:
     max_train_scenes: int = 0
     max_val_scenes: int = 0
     time_limit: float = 0.0
+    patience: int = 0
+    min_improvement: float = 0.0
+    cls_loss: str = "max_margin"
+    precision: str = "float32"
+    checkpoint_every: float = 0.0
 
     def __post_init__(self) -> None:
+        if self.cls_loss not in CLS_LOSSES:
+            raise ValueError(f"train.cls_loss: expected one of {CLS_LOSSES}, got {self.cls_loss!r}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"train.precision: expected one of {PRECISIONS}, got {self.precision!r}")
+        if self.patience < 0 or self.min_improvement < 0 or self.checkpoint_every < 0:
+            raise ValueError("train: patience, min_improvement and checkpoint_every must be >= 0")
         if self.epochs < 1 or self.batch_size < 1:
             raise ValueError(f"train: expected epochs >= 1 and batch_size >= 1, got {self.epochs}, {self.batch_size}")
         if not (self.lr > 0):

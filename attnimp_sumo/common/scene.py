@@ -29,6 +29,23 @@ TL_PERMISSIVENESS = (0, 1, 2, 4, 5, 3)
 #: ``node_tl_since`` looks back at most this far [s] (and no further than the first recorded step).
 TL_SINCE_MAX = 60.0
 
+# SUMO's signal bits (``vehicle.getSignals``, the ``signals`` column of vehicles.parquet) a scene's
+# ``hist_signals`` keeps as they are; the model reads these three.
+SIGNAL_BLINKER_RIGHT, SIGNAL_BLINKER_LEFT, SIGNAL_BRAKELIGHT = 1, 2, 8
+
+#: The inputs a scene carries beyond positions, sizes, types and the static lane graph, by name: a
+#: dataset lists those it was built with (``[dataset] features`` of its config.toml) and a checkpoint
+#: those its model reads (``[model] inputs``); a model is refused a dataset that lacks one of its inputs.
+#: ``tl_state``: node_tl_state / node_tl_since; ``signals``: hist_signals; ``lanes``: hist_node.
+SCENE_FEATURES = ("tl_state", "signals", "lanes")
+
+#: The per-agent fields of a :class:`Scene` (first axis A): what dropping an agent slices, what a shard
+#: concatenates. The per-node fields (first axis N) likewise.
+AGENT_FIELDS = ("agent_ids", "hist_xy", "hist_yaw", "hist_speed", "hist_valid", "fut_xy", "fut_yaw",
+                "fut_valid", "agent_size", "agent_type", "agent_lane", "hist_signals", "hist_node")
+NODE_FIELDS = ("node_lane", "node_ctr", "node_vec", "node_width", "node_speed_limit", "node_is_junction",
+               "node_tl_controlled", "node_tl_state", "node_tl_since")
+
 
 def make_scene_id(scenario: str, seed: int, t0: float, ego_id: str) -> str:
     """The one scene key every stage uses: ``scenario/seed/t0 in deciseconds/ego``."""
@@ -51,6 +68,11 @@ class Scene:
       fut_xy (A, F, 2) float32 [m]; fut_yaw (A, F) float32 [rad]; fut_valid (A, F) bool.
       agent_size (A, 2) float32 [m] (length, width); agent_type (A,) int64 (VCLASS_CODES).
       agent_lane (A,) str: SUMO lane id at t0 ("" if unknown).
+      hist_signals (A, H) int32: SUMO's signal bit set at each history step (blinker right 1, left 2,
+      brake light 8, ...; 0 on invalid steps).
+      hist_node (A, H) int64: the lane node the agent is on at each history step: among the nodes of its
+      SUMO lane at that step (internal junction lanes included), the one whose centre is nearest to the
+      agent's centre; -1 when the step is invalid, the lane unknown or none of its nodes in the scene.
     Lane graph
       node_lane (N,) str: the SUMO lane each segment belongs to.
       node_ctr (N, 2) float32 [m]: segment centre; node_vec (N, 2) float32 [m]: segment end - start.
@@ -63,7 +85,8 @@ class Scene:
       node_tl_since (N,) float32 [s]: at t0, the time since the node's code last changed (the first
       step of its current run, looked back at most TL_SINCE_MAX s and not before the first recorded
       step: so the value is capped); 0 for a node without a signal. Both are zeros in scenes built
-      without traffic-light input (and in shards written before these fields existed).
+      without traffic-light input (and in shards written before these fields existed; likewise
+      hist_signals is zeros and hist_node -1 there).
       suc_edges {scale: (E, 2)} int64: (u, v) where v is ``scale`` successor hops from u along lanes
       (predecessor edges are the same pairs reversed). left_edges, right_edges (E, 2) int64:
       (u, v) where v is the nearest node of the left / right neighbour lane of u's lane.
@@ -99,9 +122,16 @@ class Scene:
     right_edges: np.ndarray
     node_tl_state: np.ndarray | None = None
     node_tl_since: np.ndarray | None = None
+    hist_signals: np.ndarray | None = None
+    hist_node: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n, h = self.node_ctr.shape[0], self.hist_xy.shape[1]
+        a = self.hist_xy.shape[0]
+        if self.hist_signals is None:
+            object.__setattr__(self, "hist_signals", np.zeros((a, h), dtype=np.int32))
+        if self.hist_node is None:
+            object.__setattr__(self, "hist_node", np.full((a, h), -1, dtype=np.int64))
         if self.node_tl_state is None:
             object.__setattr__(self, "node_tl_state", np.zeros((n, h), dtype=np.int8))
         if self.node_tl_since is None:
@@ -132,7 +162,7 @@ class Scene:
             "agent_size": (a, 2), "agent_type": (a,), "agent_lane": (a,), "node_lane": (n,),
             "node_ctr": (n, 2), "node_vec": (n, 2), "node_width": (n,), "node_speed_limit": (n,),
             "node_is_junction": (n,), "node_tl_controlled": (n,), "origin": (2,),
-            "node_tl_state": (n, h), "node_tl_since": (n,),
+            "node_tl_state": (n, h), "node_tl_since": (n,), "hist_signals": (a, h), "hist_node": (a, h),
         }
         for name, shape in expect.items():
             got = getattr(self, name).shape
@@ -147,6 +177,11 @@ class Scene:
         if self.node_tl_since.dtype != np.float32 or not (
                 np.isfinite(self.node_tl_since).all() and (self.node_tl_since >= 0).all()):
             raise ValueError(f"scene {self.scene_id}: node_tl_since must be finite float32 >= 0 [s]")
+        if self.hist_signals.dtype != np.int32:
+            raise ValueError(f"scene {self.scene_id}: hist_signals must be int32 (SUMO's signal bits)")
+        if self.hist_node.dtype != np.int64 or (self.hist_node.size and (
+                self.hist_node.min() < -1 or self.hist_node.max() >= n)):
+            raise ValueError(f"scene {self.scene_id}: hist_node must be int64 node indices in [-1, {n})")
         for name in ("hist_xy", "hist_yaw", "hist_speed", "fut_xy", "fut_yaw", "agent_size", "node_ctr", "node_vec"):
             if not np.all(np.isfinite(getattr(self, name))):
                 raise ValueError(f"scene {self.scene_id}: {name} holds NaN or inf (invalid steps must be zeros)")

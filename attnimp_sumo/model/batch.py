@@ -10,14 +10,26 @@ import dataclasses
 from collections.abc import Sequence
 
 import numpy as np
+import pandas as pd
 import torch
 
+from attnimp_sumo.common import scene as types
 from attnimp_sumo.common.scene import Scene
 
 NODE_META_DIM = 4  # width / 4 [m], speed limit / 15 [m/s], junction flag, traffic-light flag
+#: node_tl: one-hot of the signal code at t0 (TL_NONE .. TL_OFF), time since it changed / TL_SINCE_MAX,
+#: and whether it changed within the history.
+NODE_TL_DIM = types.TL_OFF + 3
+#: actor_signals: blinker right, blinker left, brake light (SUMO's bits) per history step.
+SIGNAL_CHANNELS = 3
+#: actor_lanes: on a junction node, and moved to another lane since the previous step, per history step.
+LANE_CHANNELS = 2
 
 
 EDGE_DIM = 4  # relative position (x, y) [m] + a heading or direction (cos, sin)
+#: the lane-membership features of an edge (``lanes`` input): A2M / M2A: the node is on the agent's lane
+#: at t0, the node is the agent's node at t0; A2A: j is on i's lane at t0, j's lane is a successor of i's.
+LANE_EDGE_DIM = 2
 
 
 @dataclasses.dataclass
@@ -41,6 +53,12 @@ class Batch:
     suc (dict scale -> (2, E) long): row 0 = u, row 1 = v, v is ``scale`` successor hops from u.
     left, right (2, E) long: v is the nearest node of u's left / right neighbour lane.
     scene_ids (S,) list of str; agent_ids (A,) numpy str array.
+
+    The inputs a model may or may not read (``ModelConfig.inputs``; docs/DESIGN.md, "Model inputs"):
+    node_tl (N, NODE_TL_DIM) (``tl_state``); actor_signals (A, SIGNAL_CHANNELS, H) (``signals``);
+    actor_lanes (A, LANE_CHANNELS, H), agent_node (A,) long (the agent's node at t0, global, -1 none),
+    agent_lane (A,) long and node_lane (N,) long (lane codes shared by the batch, -1 unknown), and
+    lane_succ (2, P) long: the (lane, successor lane) pairs of the batch's graphs (``lanes``).
     """
 
     agent_offset: torch.Tensor
@@ -66,6 +84,13 @@ class Batch:
     right: torch.Tensor
     scene_ids: list[str]
     agent_ids: np.ndarray
+    node_tl: torch.Tensor
+    actor_signals: torch.Tensor
+    actor_lanes: torch.Tensor
+    agent_node: torch.Tensor
+    agent_lane: torch.Tensor
+    node_lane: torch.Tensor
+    lane_succ: torch.Tensor
 
     @property
     def num_scenes(self) -> int:
@@ -108,6 +133,38 @@ def _actor_input(scene: Scene, pos: np.ndarray, yaw: np.ndarray) -> np.ndarray:
     return np.concatenate([disp.transpose(0, 2, 1), ok[:, None, :].astype(np.float32)], 1).astype(np.float32)
 
 
+def _node_tl(scene: Scene) -> np.ndarray:
+    """(N, NODE_TL_DIM): the node's signal at t0 one-hot, time since it changed, changed in the history."""
+    st = scene.node_tl_state
+    n = st.shape[0]
+    out = np.zeros((n, NODE_TL_DIM), dtype=np.float32)
+    if n == 0:
+        return out
+    out[np.arange(n), st[:, -1].astype(np.int64)] = 1.0
+    out[:, types.TL_OFF + 1] = scene.node_tl_since / types.TL_SINCE_MAX
+    out[:, types.TL_OFF + 2] = (st != st[:, -1:]).any(1)
+    return out
+
+
+def _actor_signals(scene: Scene) -> np.ndarray:
+    """(A, 3, H): SUMO's right / left blinker and brake-light bits per history step (0 where invalid)."""
+    sig = scene.hist_signals * scene.hist_valid
+    bits = (types.SIGNAL_BLINKER_RIGHT, types.SIGNAL_BLINKER_LEFT, types.SIGNAL_BRAKELIGHT)
+    return np.stack([(sig & b) != 0 for b in bits], 1).astype(np.float32)
+
+
+def _actor_lanes(scene: Scene, lane_code: np.ndarray) -> np.ndarray:
+    """(A, 2, H): on a junction node; on another lane than at the previous step (both known)."""
+    node = scene.hist_node
+    known = node >= 0
+    safe = np.maximum(node, 0)
+    junction = known & scene.node_is_junction[safe] if scene.num_nodes else np.zeros_like(known)
+    lane = np.where(known, lane_code[safe] if scene.num_nodes else -1, -1)
+    moved = np.zeros_like(known)
+    moved[:, 1:] = known[:, 1:] & known[:, :-1] & (lane[:, 1:] != lane[:, :-1])
+    return np.stack([junction, moved], 1).astype(np.float32)
+
+
 def collate(scenes: Sequence[Scene]) -> Batch:
     """Concatenate scenes into one :class:`Batch` (agents and nodes stacked, edge indices shifted)."""
     if not scenes:
@@ -138,6 +195,21 @@ def collate(scenes: Sequence[Scene]) -> Batch:
          cat("node_is_junction", np.float32), cat("node_tl_controlled", np.float32)], 1,
     )
     empty = np.zeros((0, 2), dtype=np.int64)
+    # lane ids -> codes shared by the batch (a lane of two scenes is the same lane)
+    node_names = np.concatenate([np.asarray(sc.node_lane, dtype=object) for sc in scenes])
+    agent_names = np.concatenate([np.asarray(sc.agent_lane, dtype=object) for sc in scenes])
+    codes, names = pd.factorize(np.concatenate([node_names, agent_names]))
+    codes = codes.astype(np.int64)
+    if len(names) and "" in set(names.tolist()):
+        codes[codes == int(np.flatnonzero(np.asarray(names, dtype=object) == "")[0])] = -1
+    node_code, agent_code = codes[: node_names.size], codes[node_names.size:]
+    agent_node = np.concatenate([np.where(sc.hist_node[:, -1] >= 0, sc.hist_node[:, -1] + n_off[i], -1)
+                                 for i, sc in enumerate(scenes)]).astype(np.int64)
+    suc1 = np.concatenate([np.asarray(sc.suc_edges.get(1, empty), dtype=np.int64).reshape(-1, 2) + n_off[i]
+                           for i, sc in enumerate(scenes)])
+    pairs = np.stack([node_code[suc1[:, 0]], node_code[suc1[:, 1]]], 1) if suc1.size else empty
+    pairs = np.unique(pairs[pairs[:, 0] != pairs[:, 1]], axis=0) if pairs.size else empty
+    lanes_in = [_actor_lanes(sc, node_code[n_off[i]: n_off[i + 1]]) for i, sc in enumerate(scenes)]
     t = torch.from_numpy
     return Batch(
         agent_offset=t(a_off.astype(np.int64)),
@@ -163,4 +235,9 @@ def collate(scenes: Sequence[Scene]) -> Batch:
         right=edges(lambda sc: sc.right_edges),
         scene_ids=[sc.scene_id for sc in scenes],
         agent_ids=np.concatenate([np.asarray(sc.agent_ids, dtype=str) for sc in scenes]),
+        node_tl=t(np.concatenate([_node_tl(sc) for sc in scenes])),
+        actor_signals=t(np.concatenate([_actor_signals(sc) for sc in scenes])),
+        actor_lanes=t(np.concatenate(lanes_in)),
+        agent_node=t(agent_node), agent_lane=t(agent_code), node_lane=t(node_code),
+        lane_succ=t(np.ascontiguousarray(pairs.T)),
     )

@@ -23,6 +23,20 @@ FORMAT = "attnimp-predictor"
 FORMAT_VERSION = 1
 
 
+def check_inputs(model_cfg: ModelConfig, dataset: str | Path) -> None:
+    """Refuse, in one line naming the first missing one, a dataset built without a scene feature the
+    model reads (``[model] inputs`` against the dataset's ``[dataset] features``)."""
+    from attnimp_sumo.common.scene import SCENE_FEATURES
+    from attnimp_sumo.scenes.shards import dataset_features
+
+    have = dataset_features(dataset)
+    missing = [x for x in model_cfg.inputs if x not in have]
+    if missing:
+        raise ValueError(f"{dataset}: the model reads the scene feature {missing[0]!r} ([model] inputs "
+                         f"{list(model_cfg.inputs)}) but the dataset was built with {list(have) or 'none of them'}; "
+                         f"rebuild it with `attnimp dataset build` (this version writes {list(SCENE_FEATURES)})")
+
+
 def config_dict(cfg: Any) -> dict[str, Any]:
     return cfgmod.to_dict(cfg)
 
@@ -30,8 +44,9 @@ def config_dict(cfg: Any) -> dict[str, Any]:
 def save_checkpoint(path: str | Path, model: Predictor, train_cfg: TrainConfig | None = None,
                     optimizer: torch.optim.Optimizer | None = None, scheduler: Any = None, epoch: int = 0,
                     metrics: dict[str, Any] | None = None, best: float = math.inf,
-                    history: list[dict[str, Any]] | None = None) -> None:
-    """Write a checkpoint atomically (temporary name, then rename)."""
+                    history: list[dict[str, Any]] | None = None, partial: dict[str, Any] | None = None) -> None:
+    """Write a checkpoint atomically (temporary name, then rename). ``partial``: the progress of an epoch
+    saved before its end (steps done, running loss sums, elapsed time), for a mid-epoch resume."""
     payload = {
         "format": FORMAT, "format_version": FORMAT_VERSION,
         "model_config": config_dict(model.cfg),
@@ -40,6 +55,7 @@ def save_checkpoint(path: str | Path, model: Predictor, train_cfg: TrainConfig |
         "optimizer": None if optimizer is None else optimizer.state_dict(),
         "scheduler": None if scheduler is None else scheduler.state_dict(),
         "epoch": epoch, "metrics": metrics or {}, "best": best, "history": history or [],
+        "partial": partial,
     }
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)

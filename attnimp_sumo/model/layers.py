@@ -95,7 +95,8 @@ class LaneConv(nn.Module):
 
 @dataclasses.dataclass
 class Edges:
-    """Directed edges src -> dst (global indices, (E,) long each) with features (E, EDGE_DIM)."""
+    """Directed edges src -> dst (global indices, (E,) long each) with features (E, edge_dim): EDGE_DIM
+    geometric ones, then LANE_EDGE_DIM lane-membership flags when the model reads ``lanes``."""
 
     dst: torch.Tensor
     src: torch.Tensor
@@ -110,9 +111,9 @@ class Att(nn.Module):
     ``sum_j g(i, j)`` is the aggregated message (the ``aggregate`` of its :class:`AttentionRecord`).
     """
 
-    def __init__(self, n_dst: int, n_src: int) -> None:
+    def __init__(self, n_dst: int, n_src: int, edge_dim: int = EDGE_DIM) -> None:
         super().__init__()
-        self.dist = nn.Sequential(nn.Linear(EDGE_DIM, n_src), nn.ReLU(), LinearGN(n_src, n_src))
+        self.dist = nn.Sequential(nn.Linear(edge_dim, n_src), nn.ReLU(), LinearGN(n_src, n_src))
         self.query = LinearGN(n_dst, n_src)
         self.ctx = nn.Sequential(LinearGN(3 * n_src, n_dst), nn.Linear(n_dst, n_dst, bias=False))
         self.agt = nn.Linear(n_dst, n_dst, bias=False)
@@ -152,10 +153,10 @@ class TransformerA2A(nn.Module):
     y_i = x_i + sum_j g(i, j); then y_i += FFN(LN(y_i)). ``aggregate`` = sum_j g(i, j), before the residual.
     """
 
-    def __init__(self, n: int, heads: int) -> None:
+    def __init__(self, n: int, heads: int, edge_dim: int = EDGE_DIM) -> None:
         super().__init__()
         self.heads, self.d = heads, n // heads
-        self.rel = nn.Sequential(nn.Linear(EDGE_DIM, n), nn.ReLU(), nn.Linear(n, n))
+        self.rel = nn.Sequential(nn.Linear(edge_dim, n), nn.ReLU(), nn.Linear(n, n))
         self.q, self.k, self.v = nn.Linear(n, n), nn.Linear(n, n), nn.Linear(n, n)
         self.rk, self.rv = nn.Linear(n, n, bias=False), nn.Linear(n, n, bias=False)
         self.o = nn.Linear(n, n, bias=False)

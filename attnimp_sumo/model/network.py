@@ -31,16 +31,34 @@ from torch import nn
 
 from attnimp_sumo.common.config import ModelConfig
 from attnimp_sumo.common.scene import NUM_VCLASS_CODES
-from attnimp_sumo.model.batch import NODE_META_DIM, Batch
+from attnimp_sumo.model.batch import (
+    EDGE_DIM,
+    LANE_CHANNELS,
+    LANE_EDGE_DIM,
+    NODE_META_DIM,
+    NODE_TL_DIM,
+    SIGNAL_CHANNELS,
+    Batch,
+)
 from attnimp_sumo.model.layers import Att, Edges, LaneConv, LinearGN, LinearRes, Res1d, TransformerA2A
 
 # ----------------------------------------------------------------------------------------------- blocks
 
 
+def actor_channels_in(cfg: ModelConfig) -> int:
+    """Input channels of ActorNet: (dx, dy, valid), then the blinkers and brake light (``signals``),
+    then on-junction and lane-moved (``lanes``)."""
+    return 3 + SIGNAL_CHANNELS * ("signals" in cfg.inputs) + LANE_CHANNELS * ("lanes" in cfg.inputs)
 
 
-
-
+def actor_input(batch: Batch, cfg: ModelConfig) -> torch.Tensor:
+    """(A, actor_channels_in, H): the history channels this model reads."""
+    parts = [batch.actor_input]
+    if "signals" in cfg.inputs:
+        parts.append(batch.actor_signals)
+    if "lanes" in cfg.inputs:
+        parts.append(batch.actor_lanes)
+    return parts[0] if len(parts) == 1 else torch.cat(parts, 1)
 
 
 class ActorNet(nn.Module):
@@ -49,7 +67,7 @@ class ActorNet(nn.Module):
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
         n = cfg.hidden
-        groups, n_in = [], 3
+        groups, n_in = [], actor_channels_in(cfg)
         for i, c in enumerate(cfg.actor_channels):
             groups.append(nn.Sequential(Res1d(n_in, c, stride=1 if i == 0 else 2), Res1d(c, c)))
             n_in = c
@@ -84,11 +102,13 @@ class MapNet(nn.Module):
         n = cfg.hidden
         self.input = nn.Sequential(nn.Linear(2, n), nn.ReLU(), LinearGN(n, n, act=False))
         self.seg = nn.Sequential(nn.Linear(2, n), nn.ReLU(), LinearGN(n, n, act=False))
-        self.meta = nn.Linear(NODE_META_DIM, n, bias=False)
+        self.tl_state = "tl_state" in cfg.inputs
+        self.meta = nn.Linear(NODE_META_DIM + NODE_TL_DIM * self.tl_state, n, bias=False)
         self.conv = LaneConv(n, cfg.dilation_scales, cfg.mapnet_blocks)
 
     def forward(self, batch: Batch) -> torch.Tensor:
-        feat = F.relu(self.input(batch.node_ctr) + self.seg(batch.node_vec) + self.meta(batch.node_meta))
+        meta = torch.cat([batch.node_meta, batch.node_tl], 1) if self.tl_state else batch.node_meta
+        feat = F.relu(self.input(batch.node_ctr) + self.seg(batch.node_vec) + self.meta(meta))
         return self.conv(feat, batch)
 
 
@@ -178,6 +198,17 @@ def _pairs_within(pos_a: torch.Tensor, off_a: torch.Tensor, scene_a: torch.Tenso
     return off_a[si] + ia, off_b[si] + ib
 
 
+def _lane_pair_in(a: torch.Tensor, b: torch.Tensor, pairs: torch.Tensor) -> torch.Tensor:
+    """(E,) bool: (a[e], b[e]) is one of ``pairs`` (2, P) (non-negative lane codes)."""
+    if pairs.shape[1] == 0 or a.numel() == 0:
+        return torch.zeros(a.shape, dtype=torch.bool)
+    m = int(max(int(pairs.max()), int(a.max()), int(b.max()))) + 1
+    keys = torch.sort(pairs[0] * m + pairs[1]).values
+    q = a.clamp_min(0) * m + b.clamp_min(0)
+    pos = torch.searchsorted(keys, q).clamp_max(keys.numel() - 1)
+    return keys[pos] == q
+
+
 class Predictor(nn.Module):
     """The whole network; see the module docstring. ``forward(batch, agent_mask, return_attention)``."""
 
@@ -185,15 +216,17 @@ class Predictor(nn.Module):
         super().__init__()
         self.cfg = cfg
         n = cfg.hidden
+        self.lanes = "lanes" in cfg.inputs
+        ed = EDGE_DIM + LANE_EDGE_DIM * self.lanes
         self.actor_net = ActorNet(cfg)
         self.map_net = MapNet(cfg)
-        self.a2m = nn.ModuleList([Att(n, n) for _ in range(cfg.a2m_layers)])
+        self.a2m = nn.ModuleList([Att(n, n, ed) for _ in range(cfg.a2m_layers)])
         self.m2m = LaneConv(n, cfg.dilation_scales, cfg.m2m_blocks)
-        self.m2a = nn.ModuleList([Att(n, n) for _ in range(cfg.m2a_layers)])
+        self.m2a = nn.ModuleList([Att(n, n, ed) for _ in range(cfg.m2a_layers)])
         if cfg.a2a_kind == "lanegcn":
-            self.a2a = nn.ModuleList([Att(n, n) for _ in range(cfg.a2a_layers)])
+            self.a2a = nn.ModuleList([Att(n, n, ed) for _ in range(cfg.a2a_layers)])
         else:
-            self.a2a = nn.ModuleList([TransformerA2A(n, cfg.heads) for _ in range(cfg.a2a_layers)])
+            self.a2a = nn.ModuleList([TransformerA2A(n, cfg.heads, ed) for _ in range(cfg.a2a_layers)])
         self.pred_net = PredNet(cfg)
 
     def edges(self, batch: Batch, agent_mask: torch.Tensor | None = None) -> dict[str, Edges]:
@@ -215,10 +248,18 @@ class Predictor(nn.Module):
         def sel(*t: torch.Tensor, k: torch.Tensor | None) -> tuple[torch.Tensor, ...]:
             return t if k is None else tuple(x[k] for x in t)
 
+        def on_lane(ag: torch.Tensor, nd: torch.Tensor) -> list[torch.Tensor]:
+            """[the node is on the agent's lane at t0, the node is the agent's node at t0] (lanes input)."""
+            if not self.lanes:
+                return []
+            la = batch.agent_lane[ag]
+            same = ((la >= 0) & (la == batch.node_lane[nd])).float()[:, None]
+            return [same, (batch.agent_node[ag] == nd).float()[:, None]]
+
         # A2M: scene-frame offset of the node from the agent and the agent's heading
         ag, nd = _pairs_within(ap, ao, asc, npos, no, nsc, self.cfg.a2m_dist)
         ag, nd = sel(ag, nd, k=drop(ag))
-        a2m = Edges(nd, ag, torch.cat([npos[nd] - ap[ag], cos[ag, None], sin[ag, None]], 1))
+        a2m = Edges(nd, ag, torch.cat([npos[nd] - ap[ag], cos[ag, None], sin[ag, None], *on_lane(ag, nd)], 1))
         # M2A: the node's offset and direction in the receiving agent's frame
         ag, nd = _pairs_within(ap, ao, asc, npos, no, nsc, self.cfg.m2a_dist)
         ag, nd = sel(ag, nd, k=drop(ag))
@@ -226,14 +267,20 @@ class Predictor(nn.Module):
         rel = _rotate(npos[nd] - ap[ag], c, -s)
         vec = batch.node_vec[nd]
         vec = _rotate(vec / vec.norm(dim=1, keepdim=True).clamp_min(1e-6), c, -s)
-        m2a = Edges(ag, nd, torch.cat([rel, vec], 1))
+        m2a = Edges(ag, nd, torch.cat([rel, vec, *on_lane(ag, nd)], 1))
         # A2A: j's offset and heading in i's frame (i = dst); the self-edge is (0, 0, 1, 0)
         i, j = _pairs_within(ap, ao, asc, ap, ao, asc, self.cfg.a2a_dist)
         i, j = sel(i, j, k=drop(i, j))
         c, s = cos[i], sin[i]
         rel = _rotate(ap[j] - ap[i], c, -s)
         dyaw = batch.agent_yaw[j] - batch.agent_yaw[i]
-        a2a = Edges(i, j, torch.cat([rel, torch.cos(dyaw)[:, None], torch.sin(dyaw)[:, None]], 1))
+        lane_feat: list[torch.Tensor] = []
+        if self.lanes:  # j on i's lane at t0; j's lane a successor of i's (one lane hop)
+            li, lj = batch.agent_lane[i], batch.agent_lane[j]
+            known = (li >= 0) & (lj >= 0)
+            lane_feat.append((known & (li == lj)).float()[:, None])
+            lane_feat.append((known & _lane_pair_in(li, lj, batch.lane_succ)).float()[:, None])
+        a2a = Edges(i, j, torch.cat([rel, torch.cos(dyaw)[:, None], torch.sin(dyaw)[:, None], *lane_feat], 1))
         return {"a2m": a2m, "m2a": m2a, "a2a": a2a}
 
     def forward(self, batch: Batch, agent_mask: torch.Tensor | None = None,
@@ -252,7 +299,7 @@ class Predictor(nn.Module):
         if agent_mask is not None and agent_mask.shape != (batch.num_agents,):
             raise ValueError(f"agent_mask: expected shape ({batch.num_agents},), got {tuple(agent_mask.shape)}")
         edges = self.edges(batch, agent_mask)
-        actors = self.actor_net(batch.actor_input, batch.agent_size, batch.agent_type)  # (A, n)
+        actors = self.actor_net(actor_input(batch, cfg), batch.agent_size, batch.agent_type)  # (A, n)
         nodes = self.map_net(batch)  # (N, n)
         for layer in self.a2m:
             nodes = layer(nodes, actors, edges["a2m"])[0]
@@ -277,7 +324,8 @@ class Predictor(nn.Module):
             speed = batch.hist_speed[torch.arange(batch.num_agents), last] * valid.any(1)
             t = cfg.step_length * torch.arange(1, cfg.future_steps + 1, dtype=torch.float32)
             anchor = torch.stack([speed[:, None] * t, torch.zeros(batch.num_agents, cfg.future_steps)], -1)
-        local, logits = self.pred_net(actors, anchor)  # (A, K, F, 2), (A, K)
+        with torch.autocast("cpu", enabled=False):  # the head in float32 even when training in bfloat16
+            local, logits = self.pred_net(actors.float(), anchor)  # (A, K, F, 2), (A, K)
         c = torch.cos(batch.agent_yaw)[:, None, None]
         s = torch.sin(batch.agent_yaw)[:, None, None]
         traj = _rotate(local, c, s) + batch.agent_pos[:, None, None, :]

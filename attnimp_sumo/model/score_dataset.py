@@ -47,8 +47,10 @@ def write_scores(model: Any, dataset: str | Path, out: Path, cfg: Any, split: st
     import pyarrow.parquet as pq
     from tqdm import tqdm
 
+    from attnimp_sumo.model.checkpoints import check_inputs
     from attnimp_sumo.model.importance import score_scenes, scorers
 
+    check_inputs(model.cfg, dataset)
     kind = model.cfg.a2a_kind
     names = list(scorers(kind, cfg))
     schema = schemas.scores(names, model.cfg.a2a_layers)

@@ -2,8 +2,11 @@
 
 Loss (LaneGCN ``PredLoss``), over every agent with at least one valid future step: the best mode is
 the one whose position at the agent's last valid future step is closest to the truth; regression =
-smooth-L1 of the best mode over the valid steps; classification = max-margin, for each other mode k with
-``d_k - d_best > cls_ignore`` and ``d_best < cls_threshold``: ``max(0, margin - (s_best - s_k))``.
+smooth-L1 of the best mode over the valid steps; classification (``cls_loss``) = LaneGCN's max-margin, for
+each other mode k with ``d_k - d_best > cls_ignore`` and ``d_best < cls_threshold``:
+``max(0, margin - (s_best - s_k))``, or cross-entropy of the mode scores with the best mode as the class.
+
+One optimisation step is :func:`train_step` (the loop and ``attnimp bench model`` share it).
 
 Checkpoint (a ``torch.save`` dict): ``format`` = "attnimp-predictor", ``format_version``
 (:data:`FORMAT_VERSION`), ``model_config``, ``train_config``, ``state_dict``, ``optimizer``,
@@ -50,11 +53,13 @@ def prediction_loss(out: ModelOutput, batch: Batch, cfg: TrainConfig) -> tuple[t
     end = traj[rows, :, last]  # (A', K, 2)
     dist = (end - gt[rows, last][:, None, :]).norm(dim=-1)  # (A', K)
     min_dist, best = dist.min(1)
-    # classification: max-margin between the best mode and the clearly worse ones
-    mgn = logits[rows, best][:, None] - logits  # (A', K)
-    sel = (min_dist < cfg.cls_threshold)[:, None] & (dist - min_dist[:, None] > cfg.cls_ignore)
-    mgn = mgn[sel]
-    cls = (cfg.cls_margin - mgn[mgn < cfg.cls_margin]).sum() / max(1, int(sel.sum()))
+    if cfg.cls_loss == "cross_entropy":  # every agent: the best mode is the class
+        cls = F.cross_entropy(logits, best) if rows.numel() else logits.sum() * 0.0
+    else:  # max-margin between the best mode and the clearly worse ones
+        mgn = logits[rows, best][:, None] - logits  # (A', K)
+        sel = (min_dist < cfg.cls_threshold)[:, None] & (dist - min_dist[:, None] > cfg.cls_ignore)
+        mgn = mgn[sel]
+        cls = (cfg.cls_margin - mgn[mgn < cfg.cls_margin]).sum() / max(1, int(sel.sum()))
     # regression: smooth-L1 on the best mode, valid steps only
     reg_err = F.smooth_l1_loss(traj[rows, best][valid], gt[valid], reduction="sum")
     reg = reg_err / max(1, int(valid.sum()))
@@ -94,7 +99,7 @@ def displacement_metrics(traj: torch.Tensor, logits: torch.Tensor, gt: torch.Ten
 def validate(model: Predictor, scenes: Sequence[Scene], cfg: TrainConfig, batch_size: int) -> dict[str, float]:
     """Mean loss and the ego's minADE6 / minFDE6 at the full horizon over ``scenes``."""
     model.eval()
-    tot, n, ego = 0.0, 0, {"minADE": [], "minFDE": []}
+    tot, n, ego = 0.0, 0, {"minADE": [], "minFDE": [], "ADE1": [], "FDE1": []}
     for i in range(0, len(scenes), batch_size):
         b = collate(scenes[i: i + batch_size])
         out = model(b)
@@ -102,10 +107,11 @@ def validate(model: Predictor, scenes: Sequence[Scene], cfg: TrainConfig, batch_
         n += b.num_scenes
         e = b.ego_index
         m = displacement_metrics(out.traj[e], out.mode_logits[e], b.fut_xy[e], b.fut_valid[e], b.fut_xy.shape[1])
-        ego["minADE"].append(m["minADE"] * m["count"])
-        ego["minFDE"].append(m["minFDE"] * m["count"])
+        for k in ego:
+            ego[k].append(m[k] * m["count"])
     return {"val_loss": tot / max(1, n), "val_ego_minADE6": sum(ego["minADE"]) / max(1, n),
-            "val_ego_minFDE6": sum(ego["minFDE"]) / max(1, n), "val_scenes": n}
+            "val_ego_minFDE6": sum(ego["minFDE"]) / max(1, n), "val_ego_ADE1": sum(ego["ADE1"]) / max(1, n),
+            "val_ego_FDE1": sum(ego["FDE1"]) / max(1, n), "val_scenes": n}
 
 
 # ------------------------------------------------------------------------------------------------ loop
@@ -127,6 +133,19 @@ def _scheduler(opt: torch.optim.Optimizer, cfg: TrainConfig, steps_per_epoch: in
         def factor(step: int) -> float:
             return 1.0
     return torch.optim.lr_scheduler.LambdaLR(opt, factor)
+
+
+def train_step(model: Predictor, opt: torch.optim.Optimizer, batch: Batch, cfg: TrainConfig) -> dict[str, float]:
+    """Forward (under bfloat16 autocast when ``cfg.precision`` says so), loss, backward, clip, Adam step."""
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.precision == "bfloat16"):
+        out = model(batch)
+    loss, stats = prediction_loss(out, batch, cfg)
+    opt.zero_grad()
+    loss.backward()
+    if cfg.grad_clip > 0:
+        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+    opt.step()
+    return stats
 
 
 def epoch_order(n: int, seed: int, epoch: int) -> np.ndarray:
@@ -152,7 +171,7 @@ def fit(model_cfg: ModelConfig, train_cfg: TrainConfig, train_scenes: Sequence[S
     opt = torch.optim.Adam(model.parameters(), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
     steps = math.ceil(len(train_scenes) / train_cfg.batch_size)
     sched = _scheduler(opt, train_cfg, steps)
-    start, best, history, elapsed0 = 0, math.inf, [], 0.0
+    start, best, history, elapsed0, partial = 0, math.inf, [], 0.0, None
     if resume:
         last = out / "last.pt"
         model_l, ck = read_checkpoint(last, expected=model_cfg)
@@ -163,23 +182,26 @@ def fit(model_cfg: ModelConfig, train_cfg: TrainConfig, train_scenes: Sequence[S
         sched.load_state_dict(ck["scheduler"])
         start, best, history = int(ck["epoch"]), float(ck["best"]), list(ck["history"])
         elapsed0 = float(history[-1]["elapsed_s"]) if history else 0.0
+        partial = ck.get("partial")
+        if partial:
+            elapsed0 = float(partial["elapsed_s"])
     t_start = time.perf_counter() - elapsed0
-    stopped_early = False
-    for epoch in range(start, train_cfg.epochs):
+    stopped_early = bool(history) and history[-1].get("stop_reason") == "plateau"
+    if stopped_early:  # a run that ended on a plateau is finished; resuming it trains no further
+        tqdm.write(f"train: {out / 'last.pt'} stopped on a plateau after epoch {start}; nothing to resume")
+    for epoch in range(start, train_cfg.epochs if not stopped_early else start):
         model.train()
         order = epoch_order(len(train_scenes), train_cfg.seed, epoch)
-        sums, n = {"loss": 0.0, "cls": 0.0, "reg": 0.0}, 0
-        bar = tqdm(range(steps), desc=f"epoch {epoch + 1}/{train_cfg.epochs}", disable=not progress,
-                   leave=False, unit="batch")
+        sums, n, first = {"loss": 0.0, "cls": 0.0, "reg": 0.0}, 0, 0
+        if partial and epoch == start:  # a mid-epoch resume: the steps done are skipped, their sums kept
+            sums, n, first = dict(partial["sums"]), int(partial["n"]), int(partial["step"])
+        saved_at = time.perf_counter()
+        bar = tqdm(range(first, steps), desc=f"epoch {epoch + 1}/{train_cfg.epochs}", disable=not progress,
+                   leave=False, unit="batch", initial=first, total=steps)
         for s in bar:
             idx = order[s * train_cfg.batch_size: (s + 1) * train_cfg.batch_size]
             batch = collate([train_scenes[i] for i in idx])
-            loss, stats = prediction_loss(model(batch), batch, train_cfg)
-            opt.zero_grad()
-            loss.backward()
-            if train_cfg.grad_clip > 0:
-                torch.nn.utils.clip_grad_norm_(model.parameters(), train_cfg.grad_clip)
-            opt.step()
+            stats = train_step(model, opt, batch, train_cfg)
             sched.step()
             if not math.isfinite(stats["loss"]):
                 raise ValueError(f"train: the loss became {stats['loss']} at epoch {epoch + 1} step {s + 1}; "
@@ -188,6 +210,12 @@ def fit(model_cfg: ModelConfig, train_cfg: TrainConfig, train_scenes: Sequence[S
                 sums[k] += stats[k] * len(idx)
             n += len(idx)
             bar.set_postfix(loss=f"{sums['loss'] / n:.3f}")
+            if train_cfg.checkpoint_every > 0 and time.perf_counter() - saved_at >= train_cfg.checkpoint_every \
+                    and s + 1 < steps:
+                save_checkpoint(out / "last.pt", model, train_cfg, opt, sched, epoch, history[-1] if history else {},
+                                best, history, partial={"step": s + 1, "sums": sums, "n": n,
+                                                        "elapsed_s": time.perf_counter() - t_start})
+                saved_at = time.perf_counter()
         bar.close()
         rec: dict[str, Any] = {"epoch": epoch + 1, **{f"train_{k}": v / n for k, v in sums.items()},
                                "lr": sched.get_last_lr()[0]}
@@ -199,9 +227,16 @@ def fit(model_cfg: ModelConfig, train_cfg: TrainConfig, train_scenes: Sequence[S
         rec["elapsed_s"] = time.perf_counter() - t_start
         history.append(rec)
         is_best = score < best
+        if score < best - train_cfg.min_improvement or not history[:-1]:
+            rec["plateau_epochs"] = 0
+        else:
+            rec["plateau_epochs"] = int(history[-2].get("plateau_epochs", 0)) + 1
         best = min(best, score)
-        stop = train_cfg.time_limit > 0 and rec["elapsed_s"] >= train_cfg.time_limit and epoch + 1 < train_cfg.epochs
+        timed_out = train_cfg.time_limit > 0 and rec["elapsed_s"] >= train_cfg.time_limit
+        plateau = train_cfg.patience > 0 and rec["plateau_epochs"] >= train_cfg.patience
+        stop = (timed_out or plateau) and epoch + 1 < train_cfg.epochs
         rec["stopped_early"] = stop
+        rec["stop_reason"] = ("plateau" if plateau else "time_limit") if stop else ""
         save_checkpoint(out / "last.pt", model, train_cfg, opt, sched, epoch + 1, rec, best, history)
         if is_best:
             save_checkpoint(out / "best.pt", model, train_cfg, None, None, epoch + 1, rec, best, history)
@@ -209,7 +244,10 @@ def fit(model_cfg: ModelConfig, train_cfg: TrainConfig, train_scenes: Sequence[S
         tqdm.write(f"epoch {epoch + 1}: {msg}{' (best)' if is_best else ''}")
         if stop:
             stopped_early = True
-            tqdm.write(f"train: time limit of {train_cfg.time_limit:.0f} s reached after epoch {epoch + 1}")
+            why = (f"no improvement of the validation score by {train_cfg.min_improvement} for "
+                   f"{train_cfg.patience} epochs" if rec["stop_reason"] == "plateau"
+                   else f"time limit of {train_cfg.time_limit:.0f} s reached")
+            tqdm.write(f"train: {why}; stopped after epoch {epoch + 1}")
             break
     summary = {"epochs_done": len(history), "best": best, "stopped_early": stopped_early,
                "elapsed_s": history[-1]["elapsed_s"] if history else 0.0, "history": history,

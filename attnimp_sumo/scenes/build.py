@@ -227,9 +227,13 @@ def build_scene(tracks: Tracks | pd.DataFrame, lanes: LaneSegments | pd.DataFram
     xy = np.zeros((a, total, 2), dtype=np.float32)
     yaw = np.zeros((a, total), dtype=np.float32)
     speed = np.zeros((a, total), dtype=np.float32)
+    signals = np.zeros((a, total), dtype=np.int32)
+    lane_at = np.full((a, total), -1, dtype=np.int32)  # codes into tracks.lane_names
     ok = tracks.valid[rows]
     ai, si = ai[ok], si[ok]
     valid[ai, si] = True
+    signals[ai, si] = tracks.signals[rows][ok]
+    lane_at[ai, si] = tracks.lane[rows][ok]
     xy[ai, si, 0] = (cos * dx + sin * dy)[ok]
     xy[ai, si, 1] = (-sin * dx + cos * dy)[ok]
     yaw[ai, si] = wrap_angle(tracks.yaw[rows] - heading)[ok]
@@ -247,6 +251,9 @@ def build_scene(tracks: Tracks | pd.DataFrame, lanes: LaneSegments | pd.DataFram
     lane_codes = tracks.lane[agent_rows]
     agent_lane = np.array([tracks.lane_names[c] if c >= 0 else "" for c in lane_codes], dtype=object)
     graph = _scene_lane_graph(lanes, origin, heading, scene_cfg)
+    agent_length = tracks.length[agent_rows].astype(np.float64)
+    hist_node = nodes_of_agents(lane_at[:, : hh + 1], tracks.lane_names, xy[:, : hh + 1], graph["node_lane"],
+                                graph["node_ctr"], scene_cfg.lane_segment_length + 0.5 * agent_length + 2.0)
     if tls is not None:
         if abs(tls.step_length - step_length) > 1e-9:
             raise ValueError(f"step_length {step_length} s differs from the traffic lights' {tls.step_length} s")
@@ -259,9 +266,52 @@ def build_scene(tracks: Tracks | pd.DataFrame, lanes: LaneSegments | pd.DataFram
         fut_xy=future(xy), fut_yaw=future(yaw), fut_valid=future(valid),
         agent_size=np.column_stack([tracks.length[agent_rows], tracks.width[agent_rows]]).astype(np.float32),
         agent_type=tracks.vclass[agent_rows].astype(np.int64), agent_lane=agent_lane,
+        hist_signals=past(signals), hist_node=hist_node,
         **graph,
     )
     return scene.validate()
+
+
+def nodes_of_agents(lane_code: np.ndarray, lane_names: np.ndarray, xy: np.ndarray, node_lane: np.ndarray,
+                    node_ctr: np.ndarray, max_dist: np.ndarray | float) -> np.ndarray:
+    """(A, T) int64: at each step the node of the agent's lane nearest to its centre (``Scene.hist_node``).
+
+    lane_code (A, T) codes into ``lane_names`` (-1 unknown or invalid step); xy (A, T, 2) [m] centres in the
+    scene frame; node_lane (N,) / node_ctr (N, 2) the scene's nodes. -1 where the lane has no node in the
+    scene or its nearest node is farther than ``max_dist`` [m] (per agent (A,) or one value): the lane of a
+    SUMO vehicle is its front bumper's, so at a lane boundary the centre can be a few metres behind it.
+    """
+    a, t = lane_code.shape
+    out = np.full((a, t), -1, dtype=np.int64)
+    n = node_lane.shape[0]
+    if n == 0 or a == 0:
+        return out
+    scene_code, scene_lanes = pd.factorize(np.asarray(node_lane, dtype=object))
+    code_of = {str(name): i for i, name in enumerate(scene_lanes)}
+    used = np.unique(lane_code[lane_code >= 0])
+    to_scene = np.full(int(lane_code.max()) + 2 if used.size else 1, -1, dtype=np.int64)
+    for c in used:
+        to_scene[c] = code_of.get(str(lane_names[c]), -1)
+    q = to_scene[lane_code]  # -1 -> to_scene[-1] = -1 (the spare last slot)
+    ai, ti = np.nonzero(q >= 0)
+    if ai.size == 0:
+        return out
+    order = np.argsort(scene_code, kind="stable")
+    counts = np.bincount(scene_code, minlength=len(scene_lanes))
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    width = int(counts.max())
+    table = np.full((len(scene_lanes), width), -1, dtype=np.int64)  # nodes of each lane, padded
+    slot = np.arange(n) - starts[scene_code[order]]
+    table[scene_code[order], slot] = order
+    cand = table[q[ai, ti]]  # (Q, width)
+    d2 = ((node_ctr[np.maximum(cand, 0)] - xy[ai, ti][:, None, :]) ** 2).sum(-1)
+    d2 = np.where(cand >= 0, d2, np.inf)
+    k = d2.argmin(1)
+    best = cand[np.arange(cand.shape[0]), k]
+    limit = np.broadcast_to(np.asarray(max_dist, dtype=np.float64), (a,))[ai]
+    near = d2[np.arange(cand.shape[0]), k] <= limit * limit
+    out[ai[near], ti[near]] = best[near]
+    return out
 
 
 def _scene_lane_graph(lanes: LaneSegments, origin: np.ndarray, heading: float,

@@ -19,7 +19,7 @@ import pandas as pd
 from attnimp_sumo.common import schemas
 from attnimp_sumo.common.config import HorizonConfig, SceneConfig
 from attnimp_sumo.common.files import publish, refuse_occupied, stage_for
-from attnimp_sumo.common.scene import Scene
+from attnimp_sumo.common.scene import SCENE_FEATURES, Scene
 from attnimp_sumo.common.schemas import RUN_FILES
 from attnimp_sumo.scenes.build import SceneError, TlsStates, build_scene
 from attnimp_sumo.scenes.lanegraph import read_lanes_table
@@ -133,7 +133,8 @@ def build_dataset(run_dirs: Sequence[str | Path], out: str | Path, *, horizon: H
                              f"[sampling] warmup")
         # [sim] step_length is the runs' time grid (a fact of the data, read from their config.toml).
         write_config(tmp / "config.toml", {"horizon": horizon, "scene": scene_cfg,
-                                           "dataset": {"shard_size": shard_size},
+                                           "dataset": {"shard_size": shard_size,
+                                                       "features": list(SCENE_FEATURES)},
                                            "sim": {"step_length": report["step_length"] or 0.0}})
         (tmp / "build_report.json").write_text(json.dumps(report, indent=2))
         refuse_occupied(out, own=(tmp.name,))  # nothing appeared there meanwhile

@@ -14,13 +14,11 @@ import numpy as np
 import pandas as pd
 
 from attnimp_sumo.common import schemas
+from attnimp_sumo.common.scene import AGENT_FIELDS as _AGENT_FIELDS
+from attnimp_sumo.common.scene import NODE_FIELDS as _NODE_FIELDS
 from attnimp_sumo.common.scene import Scene
 
 SHARD_FORMAT = 1
-_AGENT_FIELDS = ("agent_ids", "hist_xy", "hist_yaw", "hist_speed", "hist_valid", "fut_xy", "fut_yaw",
-                 "fut_valid", "agent_size", "agent_type", "agent_lane")
-_NODE_FIELDS = ("node_lane", "node_ctr", "node_vec", "node_width", "node_speed_limit", "node_is_junction",
-                "node_tl_controlled", "node_tl_state", "node_tl_since")
 _STR_FIELDS = {"agent_ids", "agent_lane", "node_lane"}
 
 
@@ -86,6 +84,11 @@ def load_shard(path: str | Path) -> list[Scene]:
         d["node_tl_state"] = np.zeros((int(no[-1]), d["hist_xy"].shape[1]), dtype=np.int8)
     if "node_tl_since" not in d:
         d["node_tl_since"] = np.zeros(int(no[-1]), dtype=np.float32)
+    # hist_signals / hist_node likewise (zeros / -1: "not known")
+    if "hist_signals" not in d and "hist_xy" in d:
+        d["hist_signals"] = np.zeros(d["hist_xy"].shape[:2], dtype=np.int32)
+    if "hist_node" not in d and "hist_xy" in d:
+        d["hist_node"] = np.full(d["hist_xy"].shape[:2], -1, dtype=np.int64)
     scales = [int(k) for k in d["scales"]]
     n_scenes = d["scene_id"].shape[0]
     groups = [("agent_offsets", _AGENT_FIELDS), ("node_offsets", _NODE_FIELDS),
@@ -127,6 +130,21 @@ def read_index(path: str | Path) -> pd.DataFrame:
     schemas.require(df.columns, ("scene_id", "scenario", "split", "shard", "num_agents", "num_nodes"), p,
                     "a damaged dataset index; rebuild the dataset with `attnimp dataset build`")
     return df
+
+
+def dataset_features(path: str | Path) -> tuple[str, ...]:
+    """The scene features (``common.scene.SCENE_FEATURES``) the dataset at ``path`` was built with: its
+    config.toml's ``[dataset] features``; none for a dataset built before features were listed."""
+    import tomllib
+
+    p = Path(path) / "config.toml"
+    if not p.is_file():
+        return ()
+    try:
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as e:
+        raise ValueError(f"{p}: not valid TOML ({e})") from None
+    return tuple(str(f) for f in data.get("dataset", {}).get("features", ()))
 
 
 def _shards_of(path: str | Path, split: str | None) -> list[str]:

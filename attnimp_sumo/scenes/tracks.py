@@ -21,8 +21,9 @@ import pandas as pd
 from attnimp_sumo.common.scene import VCLASS_CODES, VCLASS_OTHER
 from attnimp_sumo.common.schemas import VEHICLE_COLUMNS
 
-# The columns of schemas.VEHICLE_COLUMNS a scene uses (accel, lane_pos, signals are not read).
-TRACK_COLUMNS = ("t", "vehicle_id", "x", "y", "yaw", "speed", "length", "width", "vclass", "lane_id", "valid")
+# The columns of schemas.VEHICLE_COLUMNS a scene uses (accel and lane_pos are not read).
+TRACK_COLUMNS = ("t", "vehicle_id", "x", "y", "yaw", "speed", "length", "width", "vclass", "lane_id", "signals",
+                 "valid")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -32,7 +33,7 @@ class Tracks:
     step (M,) int64: round(t / step_length); vid (M,) int32: index into ``vehicle_names``;
     x, y [m], yaw [rad] (M,) float64 (vehicle centre, world frame); speed [m/s], length, width [m]
     (M,) float32; vclass (M,) int64: VCLASS_CODES; lane (M,) int32: index into ``lane_names``
-    (-1 = unknown); valid (M,) bool. ``step_values`` (S,) the distinct steps present and
+    (-1 = unknown); signals (M,) int32: SUMO's signal bit set; valid (M,) bool. ``step_values`` (S,) the distinct steps present and
     ``step_offsets`` (S + 1,) their row ranges.
     """
 
@@ -47,6 +48,7 @@ class Tracks:
     width: np.ndarray
     vclass: np.ndarray
     lane: np.ndarray
+    signals: np.ndarray
     valid: np.ndarray
     vehicle_names: np.ndarray
     lane_names: np.ndarray
@@ -62,18 +64,19 @@ class Tracks:
                     y: np.ndarray, yaw: np.ndarray, speed: np.ndarray, length: np.ndarray,
                     width: np.ndarray, vclass: Sequence[str] | np.ndarray,
                     lane_id: Sequence[str] | np.ndarray, valid: np.ndarray,
-                    step_length: float) -> Tracks:
-        """Tracks from flat per-row arrays (any order): the live co-simulation's entry point.
+                    step_length: float, signals: np.ndarray | None = None) -> Tracks:
+        """Tracks from flat per-row arrays (any order).
 
         t [s] (M,), vehicle_id (M,) str, x, y [m] centre, yaw [rad], speed [m/s], length, width [m],
-        vclass (M,) SUMO vClass str, lane_id (M,) str, valid (M,) bool.
+        vclass (M,) SUMO vClass str, lane_id (M,) str, valid (M,) bool, signals (M,) int (zeros if None).
         """
         vid_codes, vnames = pd.factorize(np.asarray(vehicle_id, dtype=object), sort=True)
         lane_codes, lnames = pd.factorize(np.asarray(lane_id, dtype=object), sort=True)
         vc_codes, vc_names = pd.factorize(np.asarray(vclass, dtype=object))
         return cls._build(step_length, np.asarray(t, dtype=np.float64), vid_codes, np.asarray(vnames, dtype=object),
                           x, y, yaw, speed, length, width, vc_codes, np.asarray(vc_names, dtype=object),
-                          lane_codes, np.asarray(lnames, dtype=object), valid)
+                          lane_codes, np.asarray(lnames, dtype=object), valid,
+                          np.zeros(len(t), np.int32) if signals is None else signals)
 
     @classmethod
     def from_frame(cls, df: pd.DataFrame, step_length: float) -> Tracks:
@@ -96,12 +99,12 @@ class Tracks:
         return cls._build(step_length, df["t"].to_numpy(np.float64), vid_codes, vnames,
                           df["x"].to_numpy(), df["y"].to_numpy(), df["yaw"].to_numpy(), df["speed"].to_numpy(),
                           df["length"].to_numpy(), df["width"].to_numpy(), vc_codes, vc_names,
-                          lane_codes, lnames, df["valid"].to_numpy(bool))
+                          lane_codes, lnames, df["valid"].to_numpy(bool), df["signals"].to_numpy())
 
     @classmethod
     def _build(cls, step_length: float, t: np.ndarray, vid: np.ndarray, vnames: np.ndarray, x: Any, y: Any,
                yaw: Any, speed: Any, length: Any, width: Any, vc_codes: np.ndarray, vc_names: np.ndarray,
-               lane_codes: np.ndarray, lnames: np.ndarray, valid: Any) -> Tracks:
+               lane_codes: np.ndarray, lnames: np.ndarray, valid: Any, signals: Any) -> Tracks:
         if not step_length > 0:
             raise ValueError(f"step_length: expected > 0 s, got {step_length}")
         step = np.rint(t / step_length).astype(np.int64)
@@ -133,7 +136,8 @@ class Tracks:
             step_length=float(step_length), step=step, vid=vid, x=f64(x), y=f64(y), yaw=f64(yaw),
             speed=f32(speed), length=f32(length), width=f32(width),
             vclass=vclass_map[np.asarray(vc_codes, dtype=np.int64)[order]],
-            lane=lane_codes[order], valid=np.asarray(valid, dtype=bool)[order],
+            lane=lane_codes[order], signals=np.asarray(signals, dtype=np.int32)[order],
+            valid=np.asarray(valid, dtype=bool)[order],
             vehicle_names=vnames, lane_names=lnames, step_values=step_values, step_offsets=step_offsets,
         )
 

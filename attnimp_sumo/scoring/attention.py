@@ -16,7 +16,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from attnimp_sumo.common.geometry import angle_between
-from attnimp_sumo.common.scene import Scene
+from attnimp_sumo.common.scene import AGENT_FIELDS, Scene
 from attnimp_sumo.common.schemas import AGGREGATIONS
 
 ALL_REMOVED = -1  # the removal index of "remove every other agent"
@@ -128,9 +128,7 @@ def drop_agents(scene: Scene, keep: Sequence[int] | np.ndarray) -> Scene:
     keep = np.asarray(keep, dtype=np.int64)
     if keep.size == 0 or keep[0] != 0:
         raise ValueError(f"scene {scene.scene_id}: drop_agents must keep the ego (index 0) first")
-    names = ("agent_ids", "hist_xy", "hist_yaw", "hist_speed", "hist_valid", "fut_xy", "fut_yaw", "fut_valid",
-             "agent_size", "agent_type", "agent_lane")
-    return dataclasses.replace(scene, **{n: getattr(scene, n)[keep] for n in names})
+    return dataclasses.replace(scene, **{n: getattr(scene, n)[keep] for n in AGENT_FIELDS})
 
 
 def removal_copies(num_agents: int) -> list[tuple[int, np.ndarray]]:
