@@ -101,39 +101,74 @@ def synthetic_scene(seed: int, num_agents: int = 8, lanes_per_direction: int = 2
     return scene.validate()
 
 
+#: The training settings of the first shipped checkpoints (batch 16, float32, one thread, no extra inputs):
+#: the reference every training-throughput ratio of this benchmark is measured against, side by side.
+BEFORE = {"batch_size": 16, "precision": "float32", "threads": 1, "inputs": ()}
+
+
 def register(bsub: argparse._SubParsersAction) -> None:
     p = bsub.add_parser(
         "model", help="predictor training throughput and inference latency, both A2A kinds",
-        description="Times a training step (forward + backward + Adam) and an inference pass with attention "
-                    "extraction for the lanegcn and transformer kinds on the same scenes, printed side by side.",
+        description="Times a training step (forward + backward + Adam, the trainer's own train_step) for the "
+                    "lanegcn and transformer kinds on the same scenes, in the settings given here and in the "
+                    "first shipped checkpoints' settings (batch 16, float32, 1 thread, no traffic-light / "
+                    "signal / lane inputs), side by side with their ratio; then inference latency with and "
+                    "without attention extraction.",
     )
     p.add_argument("--dataset", default=None, help="dataset folder to take scenes from (default: synthetic scenes)")
     p.add_argument("--split", default="train", help="split of --dataset to use (default: train)")
-    p.add_argument("--scenes", type=int, default=32, help="number of scenes (default: 32)")
-    p.add_argument("--batch-size", type=int, default=16, help="training batch size (default: 16)")
-    p.add_argument("--repeats", type=int, default=3, help="timed passes over the scenes (default: 3)")
-    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default: 1)")
-    p.add_argument("--config", default=None, help="TOML with a [model] section to start from (a2a_kind is varied)")
+    p.add_argument("--scenes", type=int, default=128, help="number of scenes (default: 128)")
+    p.add_argument("--batch-size", type=int, default=64, help="training batch size (default: 64)")
+    p.add_argument("--precision", default="bfloat16", choices=("float32", "bfloat16"),
+                   help="training precision (default: bfloat16 autocast)")
+    p.add_argument("--repeats", type=int, default=2, help="timed passes over the scenes (default: 2)")
+    p.add_argument("--threads", type=int, default=2, help="torch CPU threads for the new settings (default: 2)")
+    p.add_argument("--config", default=None,
+                   help="TOML with a [model] section to start from (a2a_kind is varied; default: the shipped "
+                        "lanegcn config's [model], all scene features as inputs)")
     p.set_defaults(func=run)
+
+
+def _train_rate(scenes: list, mcfg, batch_size: int, precision: str, threads: int, repeats: int) -> float:
+    """Training scenes/s of ``mcfg`` in these settings (one warm-up step, then ``repeats`` passes)."""
+    import torch
+
+    from attnimp_sumo.common.config import TrainConfig
+    from attnimp_sumo.model.batch import collate
+    from attnimp_sumo.model.network import build_model
+    from attnimp_sumo.model.train import train_step
+
+    torch.set_num_threads(threads)
+    tcfg = TrainConfig(batch_size=batch_size, precision=precision)
+    model = build_model(mcfg, seed=0).train()
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    train_step(model, opt, collate(scenes[:batch_size]), tcfg)  # warm-up
+    t = time.perf_counter()
+    for _ in range(repeats):
+        for i in range(0, len(scenes), batch_size):  # collation timed too: it is part of training
+            train_step(model, opt, collate(scenes[i: i + batch_size]), tcfg)
+    return repeats * len(scenes) / (time.perf_counter() - t)
 
 
 def run(args: argparse.Namespace) -> int:
     import torch
 
     from attnimp_sumo.common import config as cfgmod
-    from attnimp_sumo.common.config import ModelConfig, TrainConfig
+    from attnimp_sumo.common.config import ModelConfig
+    from attnimp_sumo.common.scene import SCENE_FEATURES
     from attnimp_sumo.model.batch import collate
     from attnimp_sumo.model.network import build_model, num_parameters
-    from attnimp_sumo.model.train import prediction_loss
 
-    if args.scenes < 1 or args.batch_size < 1 or args.repeats < 1:
-        raise ValueError("bench model: --scenes, --batch-size and --repeats must be >= 1")
-    base = ModelConfig()
+    if args.scenes < 1 or args.batch_size < 1 or args.repeats < 1 or args.threads < 1:
+        raise ValueError("bench model: --scenes, --batch-size, --repeats and --threads must be >= 1")
+    base = ModelConfig(inputs=SCENE_FEATURES)
     if args.config:
         base = cfgmod.load_section(ModelConfig, cfgmod.read_config(args.config, ("model", "train")), "model")
     if args.dataset:
+        from attnimp_sumo.model.checkpoints import check_inputs
         from attnimp_sumo.scenes.shards import load_dataset
 
+        check_inputs(base, args.dataset)
         scenes = load_dataset(args.dataset, split=args.split)[: args.scenes]
         if not scenes:
             raise ValueError(f"{args.dataset}: no scenes in split {args.split!r}")
@@ -142,29 +177,24 @@ def run(args: argparse.Namespace) -> int:
         scenes = [synthetic_scene(i, num_agents=12) for i in range(args.scenes)]
         src = f"{len(scenes)} synthetic scenes (12 agents, 4 lanes)"
     h, f = scenes[0].history_len, scenes[0].future_len
-    tcfg = TrainConfig()
-    torch.set_num_threads(max(1, args.threads))
     agents = sum(s.num_agents for s in scenes)
     nodes = sum(s.num_nodes for s in scenes)
-    print(f"bench model: {src}; {agents / len(scenes):.1f} agents and {nodes / len(scenes):.0f} lane nodes per "
-          f"scene; batch {args.batch_size}; torch threads {torch.get_num_threads()}")
-    print(f"{'kind':<12}{'params':>10}{'train scenes/s':>16}{'infer ms/scene':>16}{'infer+attn ms/scene':>21}")
+    now = {"batch_size": args.batch_size, "precision": args.precision, "threads": args.threads,
+           "inputs": tuple(base.inputs)}
+    print(f"bench model: {src}; {agents / len(scenes):.1f} agents and {nodes / len(scenes):.0f} lane nodes per scene")
+    for name, st in (("before", BEFORE), ("now", now)):
+        print(f"  {name:<7} batch {st['batch_size']}, {st['precision']}, {st['threads']} thread(s), inputs "
+              f"{list(st['inputs']) or 'none'}")
+    print(f"{'kind':<12}{'params':>10}{'train before':>14}{'train now':>11}{'ratio':>7}"
+          f"{'infer ms/scene':>16}{'infer+attn ms':>15}")
     for kind in ("lanegcn", "transformer"):
+        rates = {}
+        for name, st in (("before", BEFORE), ("now", now)):
+            mcfg = dataclasses.replace(base, a2a_kind=kind, history_steps=h, future_steps=f, inputs=st["inputs"])
+            rates[name] = _train_rate(scenes, mcfg, st["batch_size"], st["precision"], st["threads"], args.repeats)
         mcfg = dataclasses.replace(base, a2a_kind=kind, history_steps=h, future_steps=f)
-        model = build_model(mcfg, seed=0)
-        opt = torch.optim.Adam(model.parameters(), lr=1e-3)
-        batches = [collate(scenes[i: i + args.batch_size]) for i in range(0, len(scenes), args.batch_size)]
-        model.train()
-        loss = prediction_loss(model(batches[0]), batches[0], tcfg)[0]  # warm-up
-        t = time.perf_counter()
-        for _ in range(args.repeats):
-            for b in batches:
-                opt.zero_grad()
-                loss = prediction_loss(model(b), b, tcfg)[0]
-                loss.backward()
-                opt.step()
-        train_rate = args.repeats * len(scenes) / (time.perf_counter() - t)
-        model.eval()
+        model = build_model(mcfg, seed=0).eval()
+        torch.set_num_threads(1)
         one = [collate([s]) for s in scenes]
         times = {}
         with torch.no_grad():
@@ -175,5 +205,7 @@ def run(args: argparse.Namespace) -> int:
                     for b in one:
                         model(b, return_attention=attn)
                 times[attn] = 1000 * (time.perf_counter() - t) / (args.repeats * len(one))
-        print(f"{kind:<12}{num_parameters(model):>10,}{train_rate:>16.1f}{times[False]:>16.2f}{times[True]:>21.2f}")
+        print(f"{kind:<12}{num_parameters(model):>10,}{rates['before']:>14.1f}{rates['now']:>11.1f}"
+              f"{rates['now'] / rates['before']:>6.2f}x{times[False]:>16.2f}{times[True]:>15.2f}")
+    print("train: scenes/s (collation included); inference: one scene per pass, 1 thread")
     return 0
