@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import warnings
 
@@ -545,11 +546,23 @@ def test_score_cli_writes_the_contract_table_without_nan(tmp_path, kind: str) ->
     assert pd.read_parquet(out2).pred_angular_delta.isna().all()
 
 
+def with_signals_and_lanes(scene: Scene, seed: int) -> Scene:
+    """The scene with random signal bits and every agent on its nearest node at each history step."""
+    rng = np.random.default_rng(seed)
+    d = np.linalg.norm(scene.hist_xy[:, :, None, :] - scene.node_ctr[None, None], axis=-1)  # (A, H, N)
+    node = d.argmin(-1).astype(np.int64)
+    sig = (rng.integers(0, 16, scene.hist_signals.shape) * scene.hist_valid).astype(np.int32)
+    tl = rng.integers(0, 6, scene.node_tl_state.shape).astype(np.int8)
+    return dataclasses.replace(scene, hist_node=node, hist_signals=sig, agent_lane=scene.node_lane[node[:, -1]],
+                               node_tl_state=tl).validate()
+
+
+@pytest.mark.parametrize("inputs", [(), ("tl_state", "signals", "lanes")])
 @pytest.mark.parametrize("kind", ["lanegcn", "transformer"])
-def test_shared_removal_is_exact_through_several_a2m_m2m_and_m2a_layers(kind: str) -> None:
-    cfg = dict(SMALL, m2m_blocks=2, a2m_layers=2, m2a_layers=2, a2a_layers=3)
+def test_shared_removal_is_exact_through_several_a2m_m2m_and_m2a_layers(kind: str, inputs) -> None:
+    cfg = dict(SMALL, m2m_blocks=2, a2m_layers=2, m2a_layers=2, a2a_layers=3, inputs=inputs)
     model = build_model(ModelConfig(a2a_kind=kind, **cfg), seed=1).eval()
-    scene = random_scene(7, 6)
+    scene = with_signals_and_lanes(random_scene(7, 6), 7)
     keep = np.stack([m for _, m in att.removal_copies(scene.num_agents)])
     got = imp.shared_removals(model, scene, keep)
     for c, m in enumerate(keep):

@@ -23,7 +23,7 @@ import torch
 
 from attnimp_sumo.common.scene import Scene
 from attnimp_sumo.model.batch import collate
-from attnimp_sumo.model.network import Predictor
+from attnimp_sumo.model.network import Predictor, actor_input
 
 
 @dataclasses.dataclass
@@ -176,7 +176,7 @@ def shared_removals(model: Predictor, scene: Scene, keep: np.ndarray, records: l
     removed = ~keep_t
     n_c, a, n = keep_t.shape[0], b.num_agents, b.num_nodes
     edges = model.edges(b)
-    actors = _Overlay.plain(model.actor_net(b.actor_input, b.agent_size, b.agent_type), n_c)  # (A, n)
+    actors = _Overlay.plain(model.actor_net(actor_input(b, cfg), b.agent_size, b.agent_type), n_c)  # (A, n)
     nodes = _Overlay.plain(model.map_net(b), n_c)  # (N, n)
 
     e = edges["a2m"]  # dst node <- src agent; the edge goes with its agent
