@@ -6,7 +6,7 @@ Public API::
     FAMILIES, list_families()                                          # the registry
     import_scenario(sumocfg, out_dir, name=None, begin=None, end=None) -> Path   # a user's .sumocfg
     builtin_scenario_cfg("bologna-pasubio") -> Path                    # shipped real-city scenario
-    suite(out_dir, preset="default"|"demo") -> Path                    # many scenarios + suite.toml
+    suite(out_dir, preset="default"|"demo"|"large") -> Path            # many scenarios + suite.toml
 """
 
 from __future__ import annotations

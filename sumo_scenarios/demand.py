@@ -55,8 +55,12 @@ VEHICLE_MIX: tuple[VehicleType, ...] = (
                 gui_shape="bus"),
 )
 
-# Insertion density [vehicles / h / km of road] of each level (randomTrips --insertion-density).
-DENSITIES: dict[str, float] = {"light": 50.0, "medium": 100.0, "heavy": 160.0}
+# Insertion density [vehicles / h / km of road] of each level (randomTrips --insertion-density), times the
+# family's scale (families.Family.scale). "dense" is the real-city level: tuned per family (its own scale
+# and, for some families, parameter defaults: families.Family.levels) so that scenes average at least 15
+# agents within 100 m of the ego (Bologna Pasubio: 27) with queues but no gridlock (measured numbers in
+# families.py).
+DENSITIES: dict[str, float] = {"light": 50.0, "medium": 100.0, "heavy": 160.0, "dense": 250.0}
 
 VTYPES_FILE = "vtypes.add.xml"
 ROUTES_FILE = "routes.rou.xml"

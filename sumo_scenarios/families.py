@@ -39,6 +39,19 @@ class Param:
 
 
 @dataclasses.dataclass(frozen=True)
+class LevelTuning:
+    """How a family departs from its defaults at one density level (``Family.levels``).
+
+    scale: factor on the level's insertion density instead of the family's ``density_scale`` (None: keep it).
+    params: parameter defaults at this level (e.g. more lanes, so that the level's demand flows); given
+        parameters still win, and the scenario name counts a parameter as changed only against these.
+    """
+
+    scale: float | None = None
+    params: dict[str, Any] = dataclasses.field(default_factory=dict)
+
+
+@dataclasses.dataclass(frozen=True)
 class Family:
     """A scenario family: network parameters, a builder, and its demand defaults.
 
@@ -46,6 +59,9 @@ class Family:
     fringe_factor / min_distance [m]: randomTrips defaults for this network shape.
     density_scale: factor on the density level's insertion density (a network's capacity per km of
         road differs: a corridor carries more than a net of small unsignalised crossings).
+    levels: per density level, a :class:`LevelTuning` (only ``dense`` has one: there each family is
+        tuned to about 15-20 agents within 100 m of an ego without gridlock; light, medium and heavy
+        use ``density_scale`` and the parameter defaults).
     """
 
     name: str
@@ -55,6 +71,20 @@ class Family:
     fringe_factor: float = 5.0
     min_distance: float = 300.0
     density_scale: float = 1.0
+    levels: dict[str, LevelTuning] = dataclasses.field(default_factory=dict)
+
+    def scale(self, density: str) -> float:
+        """The factor on density level ``density``'s insertion density for this family."""
+        tuned = self.levels.get(density)
+        return self.density_scale if tuned is None or tuned.scale is None else tuned.scale
+
+    def defaults(self, density: str = "medium") -> Params:
+        """The parameter defaults at density level ``density`` (the family's, updated by the level's)."""
+        out = {k: p.default for k, p in self.params.items()}
+        tuned = self.levels.get(density)
+        if tuned is not None:
+            out.update(tuned.params)
+        return out
 
 
 # Options every netgenerate / netconvert call gets: no warnings, no validation lookups, fixed precision.
@@ -288,6 +318,9 @@ FAMILIES: dict[str, Family] = {
             "speed": Param(13.89, "speed limit [m/s]", minimum=5, maximum=30),
         },
         _spider, fringe_factor=3.0, min_distance=250.0, density_scale=1.5,
+        # dense: 2 lanes each way and rings 80 m apart (a compact two-lane radial city; one lane gridlocks the
+        # rings before 15 agents within 100 m), 260 veh/h/km
+        levels={"dense": LevelTuning(scale=1.04, params={"lanes": 2, "ring_spacing": 80.0})},
     ),
     "rand": Family(
         "rand", "random irregular network (netgenerate --rand), mixed road and junction types",
@@ -303,6 +336,9 @@ FAMILIES: dict[str, Family] = {
             "stop_share": Param(0.2, "share of unsignalised crossings with a stop sign", minimum=0, maximum=1),
         },
         _rand, fringe_factor=2.0, min_distance=250.0, density_scale=0.7,
+        # dense: 200 veh/h/km, and fewer right-before-left crossings (their one-lane four-way waits lock up
+        # first at this demand)
+        levels={"dense": LevelTuning(scale=0.8, params={"right_before_left_share": 0.1})},
     ),
     "arterial": Family(
         "arterial", "main corridor with unsignalised side streets that must yield (priority/stop)",
@@ -316,19 +352,22 @@ FAMILIES: dict[str, Family] = {
             "stop_share": Param(0.3, "share of crossings with a stop sign (else yield)", minimum=0, maximum=1),
         },
         _arterial, fringe_factor=8.0, min_distance=200.0, density_scale=2.5,
+        levels={"dense": LevelTuning(scale=2.4)},  # dense: 600 veh/h/km (heavy is already 400)
     ),
 }
 
 
-def resolve_params(family: Family, given: dict[str, Any]) -> Params:
-    """Defaults updated by ``given``; unknown names, wrong types and out-of-range values are one line."""
+def resolve_params(family: Family, given: dict[str, Any], density: str = "medium") -> Params:
+    """The defaults at density level ``density`` (``Family.defaults``) updated by ``given``; unknown names,
+    wrong types and out-of-range values are one line."""
     unknown = sorted(set(given) - set(family.params))
     if unknown:
         raise ValueError(f"family {family.name!r}: unknown parameter(s) {unknown}; "
                          f"expected some of {sorted(family.params)}")
+    defaults = family.defaults(density)
     out: Params = {}
     for name, spec in family.params.items():
-        v = given.get(name, spec.default)
+        v = given.get(name, defaults[name])
         out[name] = _check_param(family.name, name, spec, v)
     return out
 

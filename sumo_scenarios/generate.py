@@ -26,11 +26,13 @@ def check_family_seed(family: Any, seed: Any) -> None:
 
 
 def scenario_name(family: str, seed: int, density: str, params: dict[str, Any]) -> str:
-    """``grid-s3``; ``-heavy`` for a non-medium density; ``-p<hash>`` when params differ from defaults."""
+    """``grid-s3``; ``-heavy`` for a non-medium density; ``-p<hash>`` when params differ from the defaults
+    at that density (``Family.defaults(density)``: the family's, updated by the level's tuning)."""
     name = f"{family}-s{seed}"
     if density != "medium":
         name += f"-{density}"
-    changed = {k: v for k, v in params.items() if FAMILIES[family].params[k].default != v}
+    defaults = FAMILIES[family].defaults(density)
+    changed = {k: v for k, v in params.items() if defaults[k] != v}
     if changed:
         digest = hashlib.sha256(repr(sorted(changed.items())).encode()).hexdigest()[:8]
         name += f"-p{digest}"
@@ -42,7 +44,8 @@ def generate(family: str, seed: int, out_dir: str | Path, density: str = "medium
              **params: Any) -> Path:
     """Generate scenario ``family`` with ``seed`` into the folder ``out_dir`` (created; must be empty).
 
-    density: "light" | "medium" | "heavy" (insertion density, demand.DENSITIES).
+    density: "light" | "medium" | "heavy" | "dense" (insertion density, demand.DENSITIES, times the family's
+        scale; "dense", the real-city level, also has per-family parameter defaults: families.FAMILIES[f].levels).
     end [s]: demand is inserted over [0, end) and ``scenario.sumocfg`` ends there.
     split: recorded in scenario.toml (the suite sets it).
     params: the family's parameters (``sumo_scenarios.list_families()``); others are refused.
@@ -56,9 +59,9 @@ def generate(family: str, seed: int, out_dir: str | Path, density: str = "medium
     if split not in SPLITS:
         raise ValueError(f"split: expected one of {list(SPLITS)}, got {split!r}")
     fam = FAMILIES[family]
-    p = resolve_params(fam, params)
+    p = resolve_params(fam, params, density)
     name = name or scenario_name(family, seed, density, p)
-    dens = demand.DENSITIES[density] * fam.density_scale
+    dens = demand.DENSITIES[density] * fam.scale(density)
     with StagingDir(out_dir) as tmp:
         work = tmp / "_work"
         work.mkdir()

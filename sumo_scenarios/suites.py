@@ -5,11 +5,22 @@ Presets:
   is in every split, and test scenarios are unseen seeds), at the default end.
 - ``demo``: one scenario per family (seed 1), short end; split by family: grid and rand train,
   spider val, arterial test (a small end-to-end run still has all three splits).
+- ``large``: the training suite. Every family x the densities medium, heavy and dense (:data:`LARGE_DENSITIES`),
+  end 600 s; per family and density 15 train, 2 val and 2 test seeds (228 scenarios: 180 train, about
+  38,900 train scenes at the default sampling of 216 per run). Every (family, density) has seeds of its
+  own, so a family's seeds never repeat across densities or splits: train seeds 101-145, val 201-206,
+  test 301-306 per family, in blocks of the densities' order (medium 101-115, heavy 116-130, dense
+  131-145; val medium 201-202, heavy 203-204, dense 205-206; test likewise 301-306). None of these is a
+  seed of ``default`` (1-6). Imported scenarios (Bologna Pasubio) are in no generated suite.
+
+An entry's ``density`` (None: the preset's) is its own; the folder of such an entry is named like the
+scenario (``grid-s131-dense``), the others ``<family>-s<seed>`` as before.
 
 ``suite.toml``::
 
-    [suite]      preset, density, end [s], sumo_version
-    [[scenario]] name, family, seed, split, dir (relative to the suite folder)
+    [suite]      preset, density (the preset's; "mixed" when entries carry their own), end [s], sumo_version
+    [[scenario]] name, family, seed, split, dir (relative to the suite folder); density when the entry has its own
+    [measure], [[measured]]  written later by ``attnimp scenarios measure`` (attnimp_sumo.sim.suite_runs)
 """
 
 from __future__ import annotations
@@ -22,18 +33,22 @@ from pathlib import Path
 import tomli_w
 
 from . import _sumo
+from .demand import DENSITIES
 from .families import FAMILIES
 from .folder import StagingDir, read_manifest
-from .generate import generate
+from .generate import generate, scenario_name
 
 SUITE_FILE = "suite.toml"
 
 
 @dataclasses.dataclass(frozen=True)
 class SuiteEntry:
+    """One scenario of a preset; ``density`` None means the preset's (or the ``--density`` override)."""
+
     family: str
     seed: int
     split: str
+    density: str | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,24 +71,59 @@ def _default_entries(families: Sequence[str], seeds: Sequence[int]) -> tuple[Sui
     return tuple(out)
 
 
+#: The densities of the ``large`` preset, in the order of their seed blocks.
+LARGE_DENSITIES = ("medium", "heavy", "dense")
+
+
+def _mixed_entries(families: Sequence[str], densities: Sequence[str], per_split: dict[str, int],
+                   first_seed: dict[str, int]) -> tuple[SuiteEntry, ...]:
+    """Per family, split and density, ``per_split[split]`` consecutive seeds; a split's seeds start at
+    ``first_seed[split]`` and run through the densities in order, so no (family, seed) pair repeats."""
+    out = []
+    for fam in families:
+        for split, n in per_split.items():
+            seed = first_seed[split]
+            for dens in densities:
+                for _ in range(n):
+                    out.append(SuiteEntry(fam, seed, split, dens))
+                    seed += 1
+    return tuple(out)
+
+
 PRESETS: dict[str, Preset] = {
     "default": Preset(_default_entries(tuple(FAMILIES), range(1, 7)), end=600.0),
     "demo": Preset((SuiteEntry("grid", 1, "train"), SuiteEntry("rand", 1, "train"),
                     SuiteEntry("spider", 1, "val"), SuiteEntry("arterial", 1, "test")), end=300.0),
+    "large": Preset(_mixed_entries(tuple(FAMILIES), LARGE_DENSITIES, {"train": 15, "val": 2, "test": 2},
+                                   {"train": 101, "val": 201, "test": 301}), end=600.0),
 }
+
+
+def _folder_name(e: SuiteEntry) -> str:
+    if e.density is None:
+        return f"{e.family}-s{e.seed}"
+    return scenario_name(e.family, e.seed, e.density, FAMILIES[e.family].defaults(e.density))
 
 
 def suite(out_dir: str | Path, preset: str = "default", *, end: float | None = None,
           density: str | None = None, progress: bool = False) -> Path:
     """Generate the scenarios of ``preset`` into ``out_dir/<name>/`` and write ``out_dir/suite.toml``.
 
-    end [s] / density override the preset's. The folder appears only when complete.
+    end [s] / density override the preset's (a density override is refused for a preset whose entries
+    carry their own densities, such as ``large``). The folder appears only when complete.
     """
     if preset not in PRESETS:
         raise ValueError(f"--preset: expected one of {sorted(PRESETS)}, got {preset!r}")
     pre = PRESETS[preset]
     end = float(pre.end if end is None else end)
+    own = sorted({e.density for e in pre.entries if e.density is not None})
+    if density is not None and own:
+        raise ValueError(f"--density: preset {preset!r} mixes its own densities ({', '.join(own)}); "
+                         f"it cannot be overridden")
     density = pre.density if density is None else density
+    for d in [density, *own]:
+        if d not in DENSITIES:
+            raise ValueError(f"--density: expected one of {list(DENSITIES)}, got {d!r}")
     rows = []
     with StagingDir(out_dir) as tmp:
         bar = None
@@ -82,17 +132,19 @@ def suite(out_dir: str | Path, preset: str = "default", *, end: float | None = N
 
             bar = tqdm(total=len(pre.entries), desc="scenarios", unit="scn", file=sys.stderr)
         for e in pre.entries:
-            folder_name = f"{e.family}-s{e.seed}"
-            d = generate(e.family, e.seed, tmp / folder_name, density, end=end, split=e.split)
+            folder_name = _folder_name(e)
+            d = generate(e.family, e.seed, tmp / folder_name, e.density or density, end=end, split=e.split)
             name = read_manifest(d)["scenario"]["name"]
-            rows.append({"name": name, "family": e.family, "seed": e.seed, "split": e.split,
-                         "dir": folder_name})
+            row = {"name": name, "family": e.family, "seed": e.seed, "split": e.split, "dir": folder_name}
+            if e.density is not None:
+                row["density"] = e.density
+            rows.append(row)
             if bar is not None:
                 bar.set_postfix_str(name)
                 bar.update(1)
         if bar is not None:
             bar.close()
-        head = {"suite": {"preset": preset, "density": density, "end": end,
+        head = {"suite": {"preset": preset, "density": "mixed" if own else density, "end": end,
                           "sumo_version": _sumo.sumo_version()}}
         text = tomli_w.dumps(head) + "".join(f"\n[[scenario]]\n{tomli_w.dumps(r)}" for r in rows)
         (tmp / SUITE_FILE).write_text(text, encoding="utf-8")

@@ -1,7 +1,8 @@
-"""``attnimp scenarios``: generate, suite, import, list.
+"""``attnimp scenarios``: generate, suite, measure, import, list.
 
-    attnimp scenarios generate --family grid --seed 3 --out DIR [--density heavy] [--param lanes=3 ...]
-    attnimp scenarios suite --out DIR [--preset default|demo]
+    attnimp scenarios generate --family grid --seed 3 --out DIR [--density light|medium|heavy|dense] [--param lanes=3 ...]
+    attnimp scenarios suite --out DIR [--preset default|demo|large]
+    attnimp scenarios measure SUITE_DIR --runs RUNS_DIR --dataset DATASET_DIR
     attnimp scenarios import PATH.sumocfg --out DIR [--name N] [--begin S] [--end S]
     attnimp scenarios list
 """
@@ -30,7 +31,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--family", default=None, help="grid | spider | rand | arterial (see `scenarios list`)")
     g.add_argument("--seed", default=None, help="integer seed of the network (where random) and demand")
     g.add_argument("--out", required=True, type=Path, help="scenario folder to create")
-    g.add_argument("--density", default=None, help="light | medium | heavy (default medium)")
+    g.add_argument("--density", default=None,
+                   help="light | medium | heavy | dense (default medium): insertion density 50 | 100 | 160 | 250 "
+                        "veh/h/km times the family's scale; dense is the real-city level, tuned per family "
+                        "(its own scale, and 2 lanes for spider) to >= 15 agents within 100 m of an ego "
+                        "without gridlock (`scenarios list` shows the factors)"),
     g.add_argument("--end", default=None, type=float, help="demand and simulation end [s] (default 900)")
     g.add_argument("--split", default=None, help="train | val | test recorded in scenario.toml (default train)")
     g.add_argument("--param", action="append", default=[], metavar="K=V",
@@ -40,16 +45,37 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "command-line options win")
     g.set_defaults(func=_generate)
 
-    s = ssub.add_parser("suite", help="the default suite (families x seeds, train/val/test) or the demo suite",
+    s = ssub.add_parser("suite", help="a suite of generated scenarios with train/val/test splits (presets "
+                                      "default, demo, large)",
                         description="Generate a suite: the default preset is every family x seeds 1-6 "
                                     "(per family 1-4 train, 5 val, 6 test); demo is one scenario per "
-                                    "family with a short end. Writes suite.toml.")
+                                    "family with a short end; large is the training suite: every family x "
+                                    "the densities medium, heavy and dense, per family and density 15 train, "
+                                    "2 val and 2 test seeds, end 600 s (228 scenarios, ~38,900 train scenes; "
+                                    "per family train seeds 101-145, val 201-206, test 301-306, in blocks of "
+                                    "medium, heavy, dense). Writes suite.toml.")
     s.add_argument("--out", required=True, type=Path, help="suite folder to create")
-    s.add_argument("--preset", default="default", help="default | demo")
+    s.add_argument("--preset", default="default", help="default | demo | large")
     s.add_argument("--end", default=None, type=float, help="override the preset's end [s]")
-    s.add_argument("--density", default=None, help="override the preset's density")
+    s.add_argument("--density", default=None,
+                   help="override the preset's density (not for a preset that mixes densities, like large)")
     s.add_argument("--config", type=Path, default=None, help="TOML with a [suite] table (preset, end, density)")
     s.set_defaults(func=_suite)
+
+    m = ssub.add_parser("measure", help="write the measured density of a suite's scenes into its suite.toml",
+                        description="Per family x density of the suite: scenarios, runs found in --runs, scenes "
+                                    "in --dataset (its index.parquet), mean and median agents per scene (the ego "
+                                    "and every vehicle within the dataset's scene radius), mean lane nodes, and "
+                                    "the runs' run.toml [traffic] statistics averaged (vehicles, teleport share, "
+                                    "mean speed [m/s], stop share, vehicles present per step, lane changes per "
+                                    "vehicle). Written into SUITE_DIR/suite.toml as [[measured]] rows (after a "
+                                    "[measure] table naming the inputs), replacing earlier ones; printed as a "
+                                    "table.")
+    m.add_argument("suite_dir", type=Path, metavar="SUITE_DIR", help="suite folder (suite.toml)")
+    m.add_argument("--runs", required=True, type=Path,
+                   help="folder of the suite's run folders (`attnimp simulate SUITE_DIR --out RUNS_DIR`)")
+    m.add_argument("--dataset", required=True, type=Path, help="dataset folder built from those runs (index.parquet)")
+    m.set_defaults(func=_measure)
 
     i = ssub.add_parser("import", help="import an existing SUMO scenario (.sumocfg)",
                         description="Copy the net, route and additional files a .sumocfg names into --out "
@@ -120,6 +146,28 @@ def _suite(a: argparse.Namespace) -> int:
     return 0
 
 
+_MEASURE_COLUMNS = (("family", "family", "s"), ("density", "density", "s"), ("scenarios", "scen", "d"),
+                    ("runs", "runs", "d"), ("scenes", "scenes", "d"), ("agents_mean", "agents", ".1f"),
+                    ("agents_median", "median", ".0f"), ("lane_nodes_mean", "nodes", ".0f"),
+                    ("teleport_share", "teleport", ".2%"), ("mean_speed", "v [m/s]", ".2f"),
+                    ("stop_share", "stopped", ".1%"), ("mean_present", "present", ".0f"),
+                    ("lane_changes_per_vehicle", "lc/veh", ".2f"))
+
+
+def _measure(a: argparse.Namespace) -> int:
+    from attnimp_sumo.sim.suite_runs import measure_suite
+
+    rows = measure_suite(a.suite_dir, a.runs, a.dataset)
+    cells = [[h for _, h, _ in _MEASURE_COLUMNS]]
+    for r in rows:
+        cells.append([format(r[k], f) if k in r else "n/a" for k, _, f in _MEASURE_COLUMNS])
+    widths = [max(len(c[i]) for c in cells) for i in range(len(_MEASURE_COLUMNS))]
+    for c in cells:
+        print("  ".join(v.rjust(w) if i > 1 else v.ljust(w) for i, (v, w) in enumerate(zip(c, widths, strict=True))))
+    print(f"{len(rows)} rows written to {a.suite_dir / 'suite.toml'} ([[measured]])")
+    return 0
+
+
 def _import(a: argparse.Namespace) -> int:
     import sumo_scenarios
 
@@ -141,6 +189,10 @@ def _list(a: argparse.Namespace) -> int:
             print(f"    {k} = {p.default!r}: {p.help}{extra}")
     print("densities [veh/h/km of road, times the family's scale]: "
           + ", ".join(f"{k} {v:g}" for k, v in DENSITIES.items()))
+    for name, fam in sumo_scenarios.FAMILIES.items():
+        tuned = "; ".join(f"{lvl}: x{fam.scale(lvl):g}" + "".join(f", {k} = {v!r}" for k, v in t.params.items())
+                          for lvl, t in fam.levels.items())
+        print(f"    {name}: x{fam.density_scale:g}" + (f" ({tuned})" if tuned else ""))
     print("vehicle mix: " + ", ".join(f"{vt.id} ({vt.vclass}) {vt.share:.0%}" for vt in VEHICLE_MIX))
     print("suite presets: " + ", ".join(
         f"{k} ({len(p.entries)} scenarios, end {p.end:g} s)" for k, p in sumo_scenarios.PRESETS.items()))

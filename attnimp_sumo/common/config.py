@@ -608,7 +608,8 @@ class ScenarioEntry:
 class StudyConfig:
     """What one study runs.
 
-    suite_preset: the generated scenarios (``attnimp scenarios suite --preset``): "demo" or "default";
+    suite_preset: the generated scenarios (``attnimp scenarios suite --preset``): "demo", "default" or "large"
+        (the training suite of the shipped checkpoints; its test split is the held-out generated data);
         "" = no generated suite (a study of ``scenario`` entries only).
     splits: which splits of the suite are simulated and studied (the held-out ones by default); the
         ``scenario`` entries are always simulated, their own ``split`` goes into their scenes.

@@ -71,6 +71,7 @@ from attnimp_sumo.common.sampling import candidate_steps, pick_egos, step_time, 
 from attnimp_sumo.common.scene import make_scene_id
 from attnimp_sumo.common.schemas import SCENE_COLUMNS
 from attnimp_sumo.sim.session import SumoSession, read_sumocfg
+from attnimp_sumo.sim.traffic_stats import traffic_stats
 
 #: SUMO FCD attributes the recorder asks for (besides the time and the vehicle id SUMO always writes).
 FCD_ATTRIBUTES = "x,y,angle,speed,acceleration,lane,pos,signals"
@@ -296,7 +297,7 @@ def simulate(scenario_dir: str | Path, seed: int, out: str | Path, *, end: float
     into a temporary folder beside ``out`` and renames it onto ``out`` when everything is written, so
     ``out`` is either complete or absent. ``end`` [s] defaults to the scenario's ``[scenario] end``.
     Refuses an ``out`` that exists and holds other data.
-    Returns run.toml's content.
+    Returns run.toml's content (its ``traffic`` table: :func:`attnimp_sumo.sim.traffic_stats.traffic_stats`).
     """
     import shutil
 
@@ -337,6 +338,8 @@ def simulate(scenario_dir: str | Path, seed: int, out: str | Path, *, end: float
                "begin": begin, "last_step": res.end, "step_length": sim.step_length, "method": rec.method,
                "rows": res.rows, "tls_rows": res.tls_rows, "vehicles": res.vehicles, "teleports": res.teleports, "scenes": len(scenes),
                "sim_seconds": round(res.sim_seconds, 3), "convert_seconds": round(res.convert_seconds, 3)}
+        run["traffic"] = traffic_stats(tmp / "vehicles.parquet", step_length=sim.step_length, n_vehicles=res.vehicles,
+                                       teleports=res.teleports, steps=res.steps)  # run.toml's [traffic] table
         write_config(tmp / "run.toml", run)  # top-level keys (contract: scenario_dir, scenario, seed, end)
         for f in tmp.iterdir():
             f.chmod(0o644)  # atomic_write_bytes' temporary files are private (0600)
