@@ -26,7 +26,6 @@ TINY = Path(__file__).resolve().parents[1] / "sumo_scenarios" / "tiny"
 CROSS, STRAIGHT = TINY / "cross", TINY / "straight"
 END = 95.0
 SAMPLING = SamplingConfig(warmup=60.0, spacing=10.0, egos_per_t0=2)
-SHIPPED = Path(__file__).resolve().parents[1] / "attnimp_sumo" / "checkpoints" / "test_subset.npz"
 
 
 @pytest.fixture(scope="module")
@@ -150,14 +149,18 @@ def test_an_old_run_folder_without_tls_parquet_is_refused_in_one_line(cross, tmp
     assert "recorded by an older version (no tls.parquet)" in r.stderr and len(r.stderr.strip().splitlines()) == 1
 
 
-def test_shards_without_the_fields_load_with_zeros_and_new_ones_round_trip(cross):
-    old = load_shard(SHIPPED)
+def test_shards_without_the_fields_load_with_zeros_and_new_ones_round_trip(cross, tmp_path):
+    new = load_dataset(cross / "data")
+    assert any(s.node_tl_state.any() for s in new)
+    first = sorted((cross / "data").glob("shard-*.npz"))[0]
+    arrays = dict(np.load(first))
+    del arrays["node_tl_state"], arrays["node_tl_since"]  # a shard written before the fields existed
+    np.savez(tmp_path / "old.npz", **arrays)
+    old = load_shard(tmp_path / "old.npz")
     assert old and all(s.node_tl_state.shape == (s.num_nodes, s.history_len) and not s.node_tl_state.any()
                        and not s.node_tl_since.any() for s in old)
     for s in old[:3]:
         s.validate()
-    new = load_dataset(cross / "data")
-    assert any(s.node_tl_state.any() for s in new)
 
 
 def test_validate_refuses_bad_traffic_light_arrays(cross):
