@@ -183,6 +183,7 @@ def format_table(result: dict[str, Any]) -> str:
                 vals = "".join(f"{row[m]:>9.3f}" for m in METRICS)
                 lines.append(f"{group:<6}{key:>8}  {name:<10}{vals}{row['count']:>9d}")
     if "model" in preds and "cv" in preds:
-        ratio = preds["model"]["ego"]["8s"]["minFDE"] / max(preds["cv"]["ego"]["8s"]["minFDE"], 1e-9)
-        lines.append(f"ego minFDE6@8s / constant velocity = {ratio:.3f} (target <= 0.5)")
+        m, cv = preds["model"]["ego"]["8s"], preds["cv"]["ego"]["8s"]
+        lines.append(f"ego @8s as a share of constant velocity: minFDE6 {m['minFDE'] / max(cv['minFDE'], 1e-9):.3f}, "
+                     f"ADE1 {m['ADE1'] / max(cv['ADE1'], 1e-9):.3f}")
     return "\n".join(lines)
