@@ -41,6 +41,7 @@ from typing import Any
 import tomli_w
 
 from attnimp_sumo.common.config import (
+    CounterfactualConfig,
     HorizonConfig,
     SamplingConfig,
     ScenarioEntry,
@@ -71,6 +72,7 @@ class Study:
     horizon: HorizonConfig = HorizonConfig()
     sampling: SamplingConfig = SamplingConfig()
     scene: SceneConfig = SceneConfig()
+    counterfactual: CounterfactualConfig = CounterfactualConfig()
 
     def sections(self, *names: str) -> dict[str, object]:
         """The named sections (all by default), ready for ``write_config``."""
@@ -81,7 +83,7 @@ class Study:
 STAGE_SECTIONS: dict[str, tuple[str, ...]] = {
     "simulate": ("sim", "horizon", "sampling"),
     "dataset": ("horizon", "scene"),
-    "counterfactual": ("sim", "horizon", "scene", "sampling"),
+    "counterfactual": ("sim", "horizon", "scene", "sampling", "counterfactual"),
 }
 
 
@@ -101,7 +103,7 @@ PRESETS: dict[str, Study] = {
 
 
 def load_study(path: str | Path) -> Study:
-    """A study TOML: [study] (with its [[study.scenario]] entries) [sim] [horizon] [sampling] [scene]; a
+    """A study TOML: [study] (with its [[study.scenario]] entries) [sim] [horizon] [sampling] [scene] [counterfactual]; a
     preset name is also accepted. Entry paths are relative to the TOML's folder (resolved here), and every
     entry is checked (:func:`check_scenarios`): a bad one is one ValueError line."""
     if str(path) in PRESETS:
@@ -605,6 +607,9 @@ def study_record(study: Study) -> dict[str, Any]:
 
 
 def _without_empty_entries(data: dict[str, Any]) -> dict[str, Any]:
+    # A default [counterfactual] is not written either: folders made before the section existed still resume.
+    if data.get("counterfactual") in (None, to_dict(CounterfactualConfig())):
+        data = {k: v for k, v in data.items() if k != "counterfactual"}
     sec = data.get("study")
     if isinstance(sec, dict) and sec.get("scenario") == []:
         data = {**data, "study": {k: v for k, v in sec.items() if k != "scenario"}}

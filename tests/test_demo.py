@@ -106,8 +106,11 @@ def test_side_by_side_stages_finish_the_good_one_and_name_the_failed_one(tmp_pat
     assert "no-such-scenario" in log and log.strip().splitlines()[-1] in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("name", ["experiment", "experiment-pilot", "experiment-deterministic"])
+@pytest.mark.parametrize("name", ["experiment", "experiment-noisy", "experiment-pilot", "experiment-deterministic"])
 def test_shipped_study_configs_load_and_hold_only_held_out_scenes(name: str) -> None:
     study = load_study(Path(__file__).parents[1] / "attnimp_sumo" / "configs" / f"{name}.toml")
     assert study.study.splits == ("test",) and study.study.checkpoints == ("lanegcn", "transformer")
-    assert study.sim.deterministic_drivers == (name == "experiment-deterministic")
+    # The paper-scale study's headline truth has no driver noise; its second truth keeps SUMO's default.
+    assert study.sim.deterministic_drivers == (name in ("experiment", "experiment-deterministic"))
+    if name.startswith("experiment-noisy") or name == "experiment":
+        assert study.counterfactual.prune and study.counterfactual.prune_validate > 0

@@ -8,7 +8,7 @@ import time
 from pathlib import Path
 
 DESCRIPTION = """\
-Run a study described by a TOML file ([study] [sim] [horizon] [sampling] [scene]; see
+Run a study described by a TOML file ([study] [sim] [horizon] [sampling] [scene] [counterfactual]; see
 attnimp_sumo/configs/experiment.toml for the paper-scale one): scenarios, simulation, scenes, scores of
 every checkpoint, every leave-one-out branch of every scene, and the report. Stages write atomically and
 the counterfactual stage resumes per task, so rerunning the same command continues a killed study.
