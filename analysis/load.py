@@ -89,6 +89,9 @@ def read_scores(paths: list[str | Path], cf_scenes: set[str], cf_desc: str) -> p
         p = Path(p)
         df = _read_parquet(p, "scores file (the output of `attnimp score`)")
         _check_columns(df, p, SCORE_REQUIRED)
+        for c in schemas.PRED_MODE_COLUMNS:  # scores written before the mode-matched deltas: unknown, not 0
+            if c not in df:
+                df[c] = np.nan
         ids = set(df["scene_id"].astype(str))
         if not ids:
             raise ValueError(f"{p}: holds no rows")

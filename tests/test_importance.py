@@ -533,6 +533,9 @@ def test_score_cli_writes_the_contract_table_without_nan(tmp_path, kind: str) ->
     ra = df[df.row_kind == "remove_all"].set_index("scene_id")
     empty = ra.loc["synthetic/s0/t1/ego"]
     assert empty.pred_traj_delta == pytest.approx(0.0, abs=1e-6) and empty.gamma_l1 == pytest.approx(0.0)
+    assert empty.pred_traj_delta_matched == pytest.approx(0.0, abs=1e-5)
+    assert empty.pred_traj_delta_weighted == pytest.approx(0.0, abs=1e-5)
+    assert df.pred_traj_delta_matched.notna().all() and (df.pred_traj_delta_matched >= 0).all()
     assert empty.score_distance is None or pd.isna(empty.score_distance)
     assert len(empty.pred_after_x) == F
     np.testing.assert_allclose(ra.loc[scenes[0].scene_id, "gamma_l2"], 1 - ra.loc[scenes[0].scene_id, "self_share_l2"])
@@ -582,8 +585,13 @@ def test_shared_removal_that_disagrees_with_the_model_falls_back_to_the_masked_b
     model = small_model("lanegcn")
     scene = random_scene(9, 4)
     expected = imp.run_removals(model, [scene], method="masked")[0]
-    real = imp.shared_removals
-    monkeypatch.setattr(imp, "shared_removals", lambda *a, **k: real(*a, **k) + 1.0)  # a broken fast path
+    real = imp.shared_removal_modes
+
+    def broken(*a, **k):  # a broken fast path
+        modes, probs = real(*a, **k)
+        return modes + 1.0, probs
+
+    monkeypatch.setattr(imp, "shared_removal_modes", broken)
     with pytest.warns(RuntimeWarning, match="masked batch"):
         got = imp.run_removals(model, [scene], method="shared")[0]
     np.testing.assert_allclose(got.pred_after, expected.pred_after, atol=1e-5)
@@ -629,3 +637,41 @@ def test_saliency_of_a_scene_does_not_depend_on_the_other_scenes_of_its_batch() 
     alone = saliency(model, [a])[0]
     with_others = saliency(model, [b, a, c])[1]
     np.testing.assert_allclose(alone, with_others, rtol=1e-5, atol=1e-7)
+
+
+def test_mode_deltas_do_not_jump_when_the_top_mode_flips() -> None:
+    # Two hypotheses 10 m apart; a removal that changes nothing but their order flips the top mode.
+    f = 5
+    straight = np.stack([np.linspace(1, 5, f), np.zeros(f)], -1)
+    turn = straight + np.array([0.0, 10.0])
+    modes = np.stack([straight, turn])
+    before_p, after_p = np.array([0.51, 0.49]), np.array([[0.49, 0.51]])
+    matched, weighted = imp.mode_deltas(modes, before_p, modes[None], after_p)
+    top_b, top_a = modes[before_p.argmax()], modes[after_p[0].argmax()]
+    top = att.removal_deltas(top_b, top_a[None], straight, np.ones(f, bool))[0]
+    assert top[0] == pytest.approx(10.0)  # the paper's top-mode delta sees 10 m
+    assert matched[0] == 0.0  # each mode against itself: nothing moved
+    assert weighted[0] == pytest.approx(0.2)  # the expected trajectory moved by 0.02 * 10 m
+    # a real change of mode 0 by 1 m shows in both, weighted by its probability in the matched one
+    moved = modes.copy()
+    moved[0, :, 1] += 1.0
+    matched, weighted = imp.mode_deltas(modes, before_p, moved[None], before_p[None])
+    assert matched[0] == pytest.approx(0.51) and weighted[0] == pytest.approx(0.51)
+
+
+@pytest.mark.parametrize("kind", ["lanegcn", "transformer"])
+def test_every_mode_of_every_removal_matches_the_masked_batch(kind: str) -> None:
+    model = small_model(kind)
+    scene = random_scene(11, 5)
+    fast = imp.run_removals(model, [scene], method="shared")[0]
+    slow = imp.run_removals(model, [scene], method="masked")[0]
+    np.testing.assert_allclose(fast.modes_after, slow.modes_after, atol=1e-5)
+    np.testing.assert_allclose(fast.probs_after, slow.probs_after, atol=1e-5)
+    np.testing.assert_allclose(fast.traj_delta_matched, slow.traj_delta_matched, atol=1e-5)
+    np.testing.assert_allclose(fast.traj_delta_weighted, slow.traj_delta_weighted, atol=1e-5)
+    k = slow.probs_before.shape[0]
+    assert slow.modes_after.shape == (scene.num_agents, k, scene.fut_xy.shape[1], 2)
+    np.testing.assert_allclose(slow.probs_after.sum(axis=1), 1.0, rtol=1e-6)
+    # the top mode of the stored modes is the pred_after the top-mode delta uses
+    top = slow.modes_after[np.arange(scene.num_agents), slow.probs_after.argmax(axis=1)]
+    np.testing.assert_allclose(top, slow.pred_after)

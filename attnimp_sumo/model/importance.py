@@ -49,7 +49,7 @@ from attnimp_sumo.common.scene import Scene
 from attnimp_sumo.common.schemas import AGGREGATIONS
 from attnimp_sumo.model.batch import Batch, collate
 from attnimp_sumo.model.network import ModelOutput, Predictor
-from attnimp_sumo.model.shared_removal import shared_removals
+from attnimp_sumo.model.shared_removal import shared_removal_modes, shared_removals  # noqa: F401 (tests, bench)
 from attnimp_sumo.scoring.attention import (
     ALL_REMOVED,
     FACTUAL,
@@ -82,6 +82,10 @@ class ModelView:
     pred_before (F, 2) [m]: the ego's top-mode prediction, ego frame. pred_after (A, F, 2) [m]: the same after
     removing agent j (row j-1, j = 1..A-1) and after removing all others (last row). traj_delta, error_delta
     [m] and angular_delta [rad] (A,), rows as pred_after (NaN where undefined). saliency (A-1,) or None.
+    Every mode: modes_before (K, F, 2), probs_before (K,), modes_after (A, K, F, 2), probs_after (A, K), and
+    two deltas that a flip of the top mode cannot make jump (rows as pred_after, [m], :func:`mode_deltas`):
+    traj_delta_matched (mode k against mode k, weighted by the factual probabilities) and
+    traj_delta_weighted (between the probability-weighted mean trajectories).
     """
 
     gamma: np.ndarray
@@ -95,6 +99,12 @@ class ModelView:
     error_delta: np.ndarray
     angular_delta: np.ndarray
     saliency: np.ndarray | None = None
+    modes_before: np.ndarray | None = None
+    probs_before: np.ndarray | None = None
+    modes_after: np.ndarray | None = None
+    probs_after: np.ndarray | None = None
+    traj_delta_matched: np.ndarray | None = None
+    traj_delta_weighted: np.ndarray | None = None
 
 
 
@@ -104,6 +114,31 @@ def ego_top_mode(out: ModelOutput, batch: Batch) -> np.ndarray:
     ego = batch.ego_index
     best = out.mode_logits[ego].argmax(dim=1)
     return out.traj[ego, best].detach().cpu().numpy().astype(np.float64)
+
+
+def ego_modes(out: ModelOutput, batch: Batch) -> tuple[np.ndarray, np.ndarray]:
+    """Each copy's ego modes (C, K, F, 2) [m], scene frame, and their probabilities (C, K)."""
+    ego = batch.ego_index
+    probs = torch.softmax(out.mode_logits[ego].detach().float(), dim=1)
+    return out.traj[ego].detach().cpu().numpy().astype(np.float64), probs.cpu().numpy().astype(np.float64)
+
+
+def mode_deltas(modes_before: np.ndarray, probs_before: np.ndarray, modes_after: np.ndarray,
+                probs_after: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Model-side deltas over every mode, for R removals (docs/DESIGN.md, model-side deltas).
+
+    modes_before (K, F, 2), probs_before (K,), modes_after (R, K, F, 2), probs_after (R, K). Returns
+    (matched, weighted) [m], each (R,): matched = sum_k p_k * mean_t ||after_k(t) - before_k(t)|| with the
+    factual probabilities p (each head's mode against itself: the heads are fixed outputs, so mode k before
+    and after is the same hypothesis); weighted = mean_t ||sum_k q_k after_k(t) - sum_k p_k before_k(t)||
+    with each pass's own probabilities (the change of the expected trajectory).
+    """
+    per_mode = np.linalg.norm(modes_after - modes_before[None], axis=-1).mean(axis=-1)  # (R, K)
+    matched = per_mode @ probs_before
+    mean_b = np.einsum("k,kfd->fd", probs_before, modes_before)
+    mean_a = np.einsum("rk,rkfd->rfd", probs_after, modes_after)
+    weighted = np.linalg.norm(mean_a - mean_b[None], axis=-1).mean(axis=-1)
+    return matched, weighted
 
 
 def _layer_arrays(rec: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
@@ -129,7 +164,7 @@ def run_removals(model: Predictor, scenes: Sequence[Scene], max_copies: int = 25
     """
     if method not in REMOVAL_METHODS:
         raise ValueError(f"removal method: expected one of {REMOVAL_METHODS}, got {method!r}")
-    preds: dict[tuple[int, int], np.ndarray] = {}
+    preds: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}  # (modes (K, F, 2), probs (K,))
     attn: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray | None]] = {}
     was_training = model.training
     model.eval()
@@ -146,16 +181,23 @@ def run_removals(model: Predictor, scenes: Sequence[Scene], max_copies: int = 25
     for s, sc in enumerate(scenes):
         gamma, mats, soft = attn[s]
         hat, self_share = normalise_gamma(gamma)
-        before = preds[(s, FACTUAL)]
-        after = np.stack([preds[(s, j)] for j in range(1, sc.num_agents)] + [preds[(s, ALL_REMOVED)]])
+        modes_b, probs_b = preds[(s, FACTUAL)]
+        rows = [preds[(s, j)] for j in range(1, sc.num_agents)] + [preds[(s, ALL_REMOVED)]]
+        modes_a, probs_a = np.stack([m for m, _ in rows]), np.stack([p for _, p in rows])
+        before = modes_b[probs_b.argmax()]
+        after = modes_a[np.arange(len(modes_a)), probs_a.argmax(axis=1)]
         traj, err, ang = removal_deltas(before, after, sc.fut_xy[0].astype(np.float64), sc.fut_valid[0],
                                         min_angle_displacement)
-        views.append(ModelView(gamma, hat, self_share, mats, soft, before, after, traj, err, ang))
+        matched, weighted = mode_deltas(modes_b, probs_b, modes_a, probs_a)
+        views.append(ModelView(gamma, hat, self_share, mats, soft, before, after, traj, err, ang,
+                               modes_before=modes_b, probs_before=probs_b, modes_after=modes_a,
+                               probs_after=probs_a, traj_delta_matched=matched, traj_delta_weighted=weighted))
     return views
 
 
 def _masked_passes(model: Predictor, scenes: Sequence[Scene], max_copies: int,
-                   preds: dict[tuple[int, int], np.ndarray], attn: dict[int, Any], first: int = 0) -> None:
+                   preds: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]], attn: dict[int, Any],
+                   first: int = 0) -> None:
     """Fill preds[(scene index, removal)] and attn[scene index] (scene indices from ``first``) by masked copies."""
     copies = [(first + s, r, m) for s, sc in enumerate(scenes) for r, m in removal_copies(sc.num_agents)]
     for start in range(0, len(copies), max_copies):
@@ -163,11 +205,11 @@ def _masked_passes(model: Predictor, scenes: Sequence[Scene], max_copies: int,
         batch = collate([scenes[s - first] for s, _, _ in chunk])
         mask = torch.from_numpy(np.concatenate([m for _, _, m in chunk]))
         out = model(batch, agent_mask=mask, return_attention=True)
-        ego_pred = ego_top_mode(out, batch)
+        modes, probs = ego_modes(out, batch)
         off = batch.agent_offset.numpy()
         layers = [_layer_arrays(rec) for rec in out.attention or []]
         for c, (s, r, _) in enumerate(chunk):
-            preds[(s, r)] = ego_pred[c]
+            preds[(s, r)] = (modes[c], probs[c])
             if r == FACTUAL:
                 attn[s] = _factual_attention(layers, int(off[c]), int(off[c + 1]))
 
@@ -176,16 +218,18 @@ _VERIFIED: weakref.WeakSet[Any] = weakref.WeakSet()  # models whose shared-prefi
 _DISAGREES: weakref.WeakSet[Any] = weakref.WeakSet()
 
 
-def _shared_scene(model: Predictor, sc: Scene, s: int, max_copies: int, preds: dict[tuple[int, int], np.ndarray],
-                  attn: dict[int, Any]) -> None:
+def _shared_scene(model: Predictor, sc: Scene, s: int, max_copies: int,
+                  preds: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]], attn: dict[int, Any]) -> None:
     if model in _DISAGREES:
         _masked_passes(model, [sc], max_copies, preds, attn, s)
         return
     copies = removal_copies(sc.num_agents)  # the first is the factual copy
     keep = np.stack([m for _, m in copies])
     records: list[Any] = []
-    got = np.concatenate([shared_removals(model, sc, keep[i:i + max_copies], records if i == 0 else None)
-                          for i in range(0, len(keep), max_copies)])
+    parts = [shared_removal_modes(model, sc, keep[i:i + max_copies], records if i == 0 else None)
+             for i in range(0, len(keep), max_copies)]
+    modes, probs = np.concatenate([m for m, _ in parts]), np.concatenate([p for _, p in parts])
+    got = modes[np.arange(len(modes)), probs.argmax(axis=1)]
     fact = _factual_attention([_layer_arrays(rec) for rec in records], 0, sc.num_agents)
     if model not in _VERIFIED:  # once per model (on a scene with others in it): the model's own pass agrees?
         batch = collate([sc])
@@ -203,8 +247,8 @@ def _shared_scene(model: Predictor, sc: Scene, s: int, max_copies: int, preds: d
         if sc.num_agents >= 3:
             _VERIFIED.add(model)
     attn[s] = fact
-    for (r, _), p in zip(copies, got, strict=True):
-        preds[(s, r)] = p
+    for c, (r, _) in enumerate(copies):
+        preds[(s, r)] = (modes[c], probs[c])
 
 
 def _factual_attention(layers: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]], lo: int,

@@ -170,6 +170,14 @@ def shared_removals(model: Predictor, scene: Scene, keep: np.ndarray, records: l
 
     ``records``, if given, receives the factual pass's A2A attention, one record per layer (dst, src,
     vectors, weights as :class:`attnimp_sumo.model.network.AttentionRecord`)."""
+    modes, probs = shared_removal_modes(model, scene, keep, records)
+    return modes[np.arange(len(modes)), probs.argmax(axis=1)]
+
+
+def shared_removal_modes(model: Predictor, scene: Scene, keep: np.ndarray,
+                         records: list[Any] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """As :func:`shared_removals`, every mode: the ego's K predicted modes (C, K, F, 2) [m], scene frame, and
+    their probabilities (C, K) (softmax of the mode scores)."""
     cfg = model.cfg
     b = collate([scene])
     keep_t = torch.from_numpy(np.asarray(keep, dtype=bool))
@@ -231,8 +239,8 @@ def shared_removals(model: Predictor, scene: Scene, keep: np.ndarray, records: l
         speed = b.hist_speed[0, last] * valid.any()
         t = cfg.step_length * torch.arange(1, cfg.future_steps + 1, dtype=torch.float32)
         anchor = torch.stack([speed * t, torch.zeros(cfg.future_steps)], -1)[None].expand(n_c, -1, -1)
-    local, logits = model.pred_net(x_ego, anchor)  # (C, K, F, 2), (C, K)
-    best = local[idx, logits.argmax(dim=1)]  # (C, F, 2) in the ego's own frame
+    local, logits = model.pred_net(x_ego, anchor)  # (C, K, F, 2) in the ego's own frame, (C, K)
     cy, sy = torch.cos(b.agent_yaw[0]), torch.sin(b.agent_yaw[0])
-    xy = torch.stack([cy * best[..., 0] - sy * best[..., 1], sy * best[..., 0] + cy * best[..., 1]], -1)
-    return (xy + b.agent_pos[0]).numpy().astype(np.float64)
+    xy = torch.stack([cy * local[..., 0] - sy * local[..., 1], sy * local[..., 0] + cy * local[..., 1]], -1)
+    probs = torch.softmax(logits.float(), dim=1)
+    return (xy + b.agent_pos[0]).numpy().astype(np.float64), probs.numpy().astype(np.float64)

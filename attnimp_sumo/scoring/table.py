@@ -60,6 +60,9 @@ def scores_table(scenes: Sequence[Any], results: Sequence[tuple[Any, dict[str, n
             cols["pred_traj_delta"].append(_num(view.traj_delta[j]))
             cols["pred_error_delta"].append(_num(view.error_delta[j]))
             cols["pred_angular_delta"].append(_num(view.angular_delta[j]))
+            for c, v in (("pred_traj_delta_matched", view.traj_delta_matched),
+                         ("pred_traj_delta_weighted", view.traj_delta_weighted)):
+                cols[c].append(None if v is None else _num(v[j]))
             after = view.pred_after[j].astype(np.float32)
             cols["pred_after_x"].append(after[:, 0].tolist())
             cols["pred_after_y"].append(after[:, 1].tolist())
