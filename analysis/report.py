@@ -24,7 +24,7 @@ import jinja2
 import numpy as np
 import pandas as pd
 
-from analysis import animation, figures, stats
+from analysis import animation, figures, paper, stats
 from analysis import tables as T
 from analysis.load import Inputs, load_inputs
 from attnimp_sumo.common.config import ReportConfig, write_config
@@ -32,14 +32,8 @@ from attnimp_sumo.common.files import refuse_occupied, staging_dir
 
 REPORT_FILES = {"index.html", "report.md", "figures", "tables", "config.toml"}
 
-# The paper's numbers (Hazard et al. 2022, "Importance is in your attention", CVPRW, arXiv 2204.09121).
-# Keyed by Table 1 row (0..2 = k 1..3, 3 = remove all). Left empty: the stored copies reachable when
-# this was written (ar5iv.labs.arxiv.org/html/2204.09121, tomesphere.com/paper/2204.09121) held the
-# abstract and the introduction only, not the tables. Never fill a value that was not read in the paper.
-PAPER_TABLE1: dict[int, dict[str, str]] = {}
-PAPER_NOTE = ("The paper's own values (Hazard et al. 2022, Tables 1-3) are shown as \"n/a (not found)\": the "
-              "copies of the paper reachable when this report generator was written (ar5iv.labs.arxiv.org/html/"
-              "2204.09121) held only its abstract and introduction, and no number is filled in from memory.")
+PAPER_NOTE = (f"The paper columns: {paper.CITATION}, Tables 1-3 as printed ({paper.SETTING}); a different model "
+              f"on logged data, to be compared by eye. R²: {paper.R2_NOTE}.")
 
 
 
@@ -118,6 +112,13 @@ def _step_length(cf_dirs: tuple[str, ...]) -> float:
         except (OSError, tomllib.TOMLDecodeError):
             continue
     return 0.1
+
+
+def _blocks_text(cfg: ReportConfig) -> str:
+    if cfg.block_seconds <= 0:
+        return "every scene its own block"
+    return (f"a block is the scenes of one run whose t0 falls in one {cfg.block_seconds:g} s window: several egos "
+            f"per branch time, horizons that overlap and a shared signal cycle make them dependent")
 
 
 def _short(s: stats.Stat) -> str:
@@ -283,28 +284,29 @@ def _animations(a0: pd.DataFrame, inputs: Inputs, chosen: list[str], cf_by: dict
 
 def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | None = None) -> tuple[list[Section], dict]:
     """Compute every section; figures are written as PNG files into ``out_figs``."""
-    rng = stats.Resampler(cfg.seed)
+    rng = stats.Resampler(cfg.seed, cfg.block_seconds)
     floor, floor_text = noise_floor(inputs.placebo, cfg)
     ctx = T.Ctx(cfg.bootstrap, rng, cfg.attention, floor, cfg.relevant_attention)
     agents, ra = inputs.agents, inputs.remove_all
     kinds = sorted(set(agents["a2a_kind"]) | set(ra["a2a_kind"])) or ["(none)"]
     figs: dict[str, bytes] = {}
-    t1m, t1s, t2, t3, t7, t8, t9, tj = [], [], [], [], [], [], [], []
+    t1m, t1r, t1s, t2, t3, t7, t8, t9, tj = [], [], [], [], [], [], [], [], []
     metrics_by_kind: dict[str, dict[str, pd.DataFrame]] = {}
     for kind in kinds:
         a, r = agents[agents["a2a_kind"] == kind], ra[ra["a2a_kind"] == kind]
-        t1m += _with_kind(kind, T.table1_model(a, r, ctx, PAPER_TABLE1))
+        t1m += _with_kind(kind, T.table1_model(a, r, ctx))
+        t1r += _with_kind(kind, T.table1_ranks(a, ctx))
         s1 = T.table1_sim(a, r, ctx)
         t1s += _with_kind(kind, s1)
         t2 += _with_kind(kind, T.table2(a, ctx))
         t3 += _with_kind(kind, T.table3(a, ctx))
         sim_rows = a[np.isfinite(a["sim_traj_delta"].to_numpy(float))]
-        cols = [*T.scorer_columns(a), "pred_traj_delta"]
+        cols = [*T.scorer_columns(a), *(c for _, c in T.PRED_DELTAS if c in a and a[c].notna().any())]
         if cfg.attention not in cols and f"score_{cfg.attention}" not in cols:
             cols.append(cfg.attention)
         metrics = T.per_scene_metrics(sim_rows, cols, floor)
         metrics_by_kind[kind] = metrics
-        sv = T.scorers_vs_sim(a, ctx, metrics)
+        sv = T.scorers_vs_sim(a, ctx, metrics, cfg.seed)
         t7 += _with_kind(kind, sv)
         t8 += _with_kind(kind, T.model_vs_sim(a, r, ctx, metrics))
         t9 += _with_kind(kind, T.breakdown(a, ctx, metrics))
@@ -358,7 +360,8 @@ def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | No
         "The answer",
         f"Populations: every generated family and every imported scenario, by the scenario name: {', '.join(pop_names)}. "
         f"precision@1 and Spearman per scene as in section 7 (deltas at or below the noise floor, {floor:.3g} m, count as 0; "
-        f"a scene with no delta above it is not judged); intervals: 95% bootstrap over the population's scenes. The random "
+        f"a scene with no delta above it is not judged); intervals: 95% bootstrap over the population's blocks of scenes "
+        f"({_blocks_text(cfg)}). The random "
         f"scorer orders each scene's vehicles at random: its expected precision@1 is the mean over the judged scenes of "
         f"1 / (number of vehicles) (ties at the largest delta counted), its expected Spearman 0, and its interval the 2.5-97.5 "
         f"percentiles of the means of {cfg.bootstrap} random scorers (seed {cfg.seed}). The paper's protocol: Pearson over scenes "
@@ -368,7 +371,7 @@ def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | No
                  hl.rows),
          T.Table("headline_protocol", "The paper's protocol per population",
                  ["population", "A2A", "scenes", "Pearson vs pred traj delta (the paper's protocol)",
-                  "Pearson vs sim traj delta", "paper"], hl.protocol)],
+                  "Pearson vs sim traj delta", "paper (Table 1, k = 1)"], hl.protocol)],
         [("headline.png", "Left and middle: every scorer's precision@1 and per-scene Spearman against the simulated truth, "
                           "one marker per population (black diamond: all scenes) with its 95% interval; the last row is a "
                           "random scorer, the floor (dotted line: its all-scenes expectation). Right: the paper's protocol "
@@ -381,11 +384,18 @@ def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | No
         answer_section,
         Section("1. The paper's protocol (model-side removal)",
                 f"Normalised attention γ̂ ({att}) of the k-th most attended agent against the model's own reaction to deleting it: "
-                "the pred traj delta (mean L2 between the ego's top-mode predictions before and after, over the future) and the "
-                "pred error delta (ADE after − ADE before, against the factual simulated future). Remove all: the attention removed "
-                "(1 − self share) against the deltas of deleting every other agent. Pearson across scenes; R² of the least-squares line. "
-                + PAPER_NOTE,
-                [T.Table("table1_model", "Table 1, model-side", list(t1m[0].keys()), t1m)],
+                "the pred traj delta (the paper's: mean L2 between the ego's top-mode predictions before and after, over the future) and the "
+                "pred error delta (ADE after − ADE before, against the factual simulated future). A removal that flips which mode scores "
+                "highest makes the top-mode delta jump by the distance between two hypotheses, metres where nothing reacted, so two "
+                "deltas that cannot jump are beside it: mode-matched (each of the K modes against the same mode after the removal, "
+                "weighted by the factual mode probabilities) and expected trajectory (between the probability-weighted mean "
+                "trajectories before and after). 'All' is read both ways: the paper's (remove every other agent at once, against the "
+                "attention removed, 1 − self share) and every single removal pooled (each agent's attention against its own deletion). "
+                "Pearson across scenes; r² = the R² of the least-squares line. The second table reads Table 1 as ranks: per scene, the "
+                "Spearman over its agents of the attention with each delta (3+ agents), the mean over scenes, and the pooled Spearman "
+                "over every single removal. " + PAPER_NOTE,
+                [T.Table("table1_model", "Table 1, model-side", list(t1m[0].keys()), t1m),
+                 T.Table("table1_ranks", "Table 1 as ranks", list(t1r[0].keys()), t1r)],
                 lead="What the paper measured: how well the attention an agent gets predicts how much the model's own "
                      "prediction changes when that agent is deleted.", part="paper"),
         Section("2. The same removals against the simulation",
@@ -426,10 +436,13 @@ def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | No
         Section("7. Every scorer against the simulated ground truth",
                 f"Per scene: Spearman and Kendall between the score and the sim traj delta of each agent's deletion, NDCG@3 with the sim "
                 f"delta as gain, precision@1 (is the top-scored agent the one whose deletion moved the ego most); means over scenes. "
-                f"Deltas at or below the noise floor count as 0, and a scene with no delta above it is left out of these four. AUROC: "
-                f"pooled over agents, for 'the deletion moved the ego by more than the floor' (its interval from "
-                f"{auroc_n} resamples: the cost grows with resamples x rows). {floor_text}. nearest_ahead is derived here from x and "
-                f"distance (the nearest vehicle ahead first); the others come from the scores file.",
+                f"Deltas at or below the noise floor count as 0, and a scene with no delta above it is left out of these four. AUROC, "
+                f"for 'the deletion moved the ego by more than the floor': per scene (over the scene's agents, in scenes with agents "
+                f"on both sides of the floor; mean over scenes) and pooled over every agent (its interval from {auroc_n} resamples: "
+                f"the cost grows with resamples x rows). The random row: {T.RANDOM_DRAWS} scorers with uniform random scores, scored "
+                f"the same way; its value is their mean (the expectation) and its interval where 95% of them land. Intervals of the "
+                f"other rows: 95% bootstrap over blocks of scenes ({_blocks_text(cfg)}). {floor_text}. nearest_ahead is derived here "
+                f"from x and distance (the nearest vehicle ahead first); the others come from the scores file.",
                 [T.Table("sim_sparsity", "How sparse the simulated ground truth is", ["quantity", "value", "count"],
                          T.sparsity(inputs.cf, floor)),
                  T.Table("scorers_vs_sim", "Scorers against the simulation", list(t7[0].keys()) if t7 else ["A2A", "scorer"], t7)],
@@ -438,7 +451,10 @@ def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | No
                 lead="Every scorer against the simulated truth over all scenes, with every ranking metric, and how sparse "
                      "that truth is."),
         Section("8. Model-side against sim-side",
-                "Pearson across deletions, and the per-scene rank metrics of the model-side delta used as a scorer.",
+                "For each model-side delta (top mode, the paper's; mode-matched; expected trajectory; section 1): the Pearson of "
+                "log10 deltas and the pooled Spearman across every deletion, then the per-scene rank metrics of that delta used as a "
+                "scorer. The raw Pearson of thousands of heavy-tailed deletions, driven by a few metre-sized ones, is kept last for "
+                "reference only.",
                 [T.Table("model_vs_sim", "Model-side vs sim-side", list(t8[0].keys()), t8)],
                 [(f, k + "Model-side against sim-side traj delta of every deletion (log-log).") for f, k in fk("model_vs_sim")],
                 lead="How well the model's own reaction to a deletion predicts the simulated one."),

@@ -1,8 +1,13 @@
 """Statistics with scene-level bootstrap intervals.
 
 Every number of the report is a :class:`Stat`: a value, a 95% bootstrap interval and the number of
-scenes it rests on, or ``n/a`` with the reason. Bootstraps resample *scenes* (not rows): the agents of
-one scene share an ego, a moment and a model input, so they are not independent draws.
+scenes it rests on, or ``n/a`` with the reason. Bootstraps resample *blocks of scenes* (not rows, not
+single scenes): the agents of one scene share an ego, a moment and a model input, and the scenes of one
+run a few seconds apart share traffic (several egos per branch time, horizons that overlap, the same
+signal cycle), so none of them are independent draws. A :class:`Resampler` made with ``block_seconds``
+groups the scenes of one run (scenario and seed, from the scene id) into windows of that many seconds of
+t0 and resamples whole windows; without it (or for keys that are not scene ids) every scene is its own
+block.
 
 The resampling is vectorised: one ``(B, S)`` matrix of multinomial scene counts is drawn per call and
 the statistic is computed from per-scene sufficient statistics (sums for Pearson, per-row weights for
@@ -13,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 
 import numpy as np
 import pandas as pd
@@ -50,13 +56,27 @@ class Stat:
         return f"{v} (n={self.n})"
 
 
-class Resampler:
-    """A seeded source of scene resamples: one (B, S) count matrix per scene count S, drawn once and
-    reused by every statistic over S scenes (each statistic's own bootstrap is unchanged; the draws
-    are simply not repeated)."""
+_SCENE_ID = re.compile(r"^(?P<run>.+/s-?\d+)/t(?P<t>\d+)/[^/]+$")
 
-    def __init__(self, seed: int) -> None:
+
+def block_key(scene_id: str, block_seconds: float) -> str:
+    """The bootstrap block of a scene: ``<scenario>/s<seed>/b<k>`` with k = floor(t0 / block_seconds)
+    (t0 from the id's ``t<deciseconds>`` part); a key that is no scene id is its own block."""
+    m = _SCENE_ID.match(str(scene_id))
+    if m is None or block_seconds <= 0:
+        return f"scene:{scene_id}"
+    return f"{m['run']}/b{int(int(m['t']) / 10.0 // block_seconds)}"
+
+
+class Resampler:
+    """A seeded source of resamples: one (B, S) count matrix per unit count S, drawn once and reused by
+    every statistic over S units (each statistic's own bootstrap is unchanged; the draws are simply not
+    repeated). With ``block_seconds`` > 0 the units are blocks of scenes (:func:`block_key`): a scene's
+    weight in a resample is the count of its block."""
+
+    def __init__(self, seed: int, block_seconds: float = 0.0) -> None:
         self.rng = np.random.default_rng(seed)
+        self.block_seconds = float(block_seconds)
         self._cache: dict[tuple[int, int], np.ndarray] = {}
 
     def counts(self, n_scenes: int, n_boot: int) -> np.ndarray:
@@ -64,6 +84,30 @@ class Resampler:
         if key not in self._cache:
             self._cache[key] = scene_counts(n_scenes, n_boot, self.rng)
         return self._cache[key]
+
+    def blocks(self, scene_ids: np.ndarray) -> np.ndarray:
+        """(S,) block codes of these scene ids (0..K-1)."""
+        keys = [block_key(s, self.block_seconds) for s in np.asarray(scene_ids, dtype=object).astype(str)]
+        return pd.factorize(pd.Index(keys), sort=True)[0].astype(np.int64)
+
+
+def scene_weights(scene_ids: np.ndarray | None, n_scenes: int, n_boot: int,
+                  rng: np.random.Generator | Resampler) -> np.ndarray:
+    """(B, S) float64: each scene's weight in each resample, for the S scenes ``scene_ids`` (sorted unique
+    keys, or None when the values carry no key): its block's count under a blocked :class:`Resampler`, else
+    its own count."""
+    if isinstance(rng, Resampler) and rng.block_seconds > 0 and scene_ids is not None and n_scenes:
+        codes = rng.blocks(scene_ids)
+        return scene_counts(int(codes.max()) + 1, n_boot, rng)[:, codes]
+    return scene_counts(n_scenes, n_boot, rng)
+
+
+def n_blocks(scene_ids: np.ndarray, rng: np.random.Generator | Resampler) -> int:
+    """How many bootstrap blocks these scenes fall in (the scene count when not blocked)."""
+    ids = np.unique(np.asarray(scene_ids, dtype=object).astype(str))
+    if isinstance(rng, Resampler) and rng.block_seconds > 0 and ids.size:
+        return int(rng.blocks(ids).max()) + 1
+    return int(ids.size)
 
 
 def scene_counts(n_scenes: int, n_boot: int, rng: np.random.Generator | Resampler) -> np.ndarray:
@@ -105,7 +149,7 @@ def pearson(x: np.ndarray, y: np.ndarray, scene: np.ndarray, n_boot: int, rng: n
     y = np.asarray(y, dtype=np.float64)
     keep = np.isfinite(x) & np.isfinite(y)
     x, y, scene = x[keep], y[keep], np.asarray(scene)[keep]
-    codes, _ = _codes(scene)
+    codes, uniq = _codes(scene)
     s = int(codes.max()) + 1 if codes.size else 0
     if s < MIN_SCENES:
         return Stat.na(f"{s} scene(s); at least {MIN_SCENES} needed", s)
@@ -115,7 +159,7 @@ def pearson(x: np.ndarray, y: np.ndarray, scene: np.ndarray, n_boot: int, rng: n
         return Stat.na("the delta is constant", s)
     r = float(np.clip(np.corrcoef(x, y)[0, 1], -1.0, 1.0))
     per = np.stack([np.bincount(codes, w, minlength=s) for w in (np.ones_like(x), x, y, x * x, y * y, x * y)])
-    c = scene_counts(s, n_boot, rng)
+    c = scene_weights(uniq, s, n_boot, rng)
     if c.shape[0]:
         boot = _pearson_from_sums(*(c @ per.T).T)
         if squared:
@@ -134,20 +178,26 @@ def _codes(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return codes.astype(np.int64), uniq
 
 
-def mean_over_scenes(values: np.ndarray, n_boot: int, rng: np.random.Generator | Resampler, what: str = "value") -> Stat:
-    """Mean of one value per scene (NaN = undefined for that scene, left out), bootstrapped by scene."""
+def mean_over_scenes(values: np.ndarray, n_boot: int, rng: np.random.Generator | Resampler, what: str = "value",
+                     scenes: np.ndarray | None = None) -> Stat:
+    """Mean of one value per scene (NaN = undefined for that scene, left out), bootstrapped by scene, or
+    by block when ``scenes`` (the scene id of each value, one value per scene) is given to a blocked
+    :class:`Resampler`."""
     v = np.asarray(values, dtype=np.float64)
-    v = v[np.isfinite(v)]
+    fin = np.isfinite(v)
+    ids = None if scenes is None else np.asarray(scenes, dtype=object)[fin]
+    v = v[fin]
     s = v.size
     if s == 0:
         return Stat.na(f"no scene where the {what} is defined")
     m = float(v.mean())
     if s < 2:
         return Stat(m, None, None, s, "1 scene")
-    c = scene_counts(s, n_boot, rng)
+    c = scene_weights(ids, s, n_boot, rng)
     if not c.shape[0]:
         return Stat(m, None, None, s, "no bootstrap")
-    lo, hi, why = _interval((c @ v) / s)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        lo, hi, why = _interval((c @ v) / c.sum(axis=1))
     return Stat(m, lo, hi, s, why)
 
 
@@ -168,7 +218,7 @@ def auroc(score: np.ndarray, label: np.ndarray, scene: np.ndarray, n_boot: int,
     label = np.asarray(label, dtype=bool)
     keep = np.isfinite(score)
     score, label, scene = score[keep], label[keep], np.asarray(scene)[keep]
-    codes, _ = _codes(scene)
+    codes, uniq = _codes(scene)
     s = int(codes.max()) + 1 if codes.size else 0
     if s == 0:
         return Stat.na("no scored agents")
@@ -191,7 +241,7 @@ def auroc(score: np.ndarray, label: np.ndarray, scene: np.ndarray, n_boot: int,
             return (pos * (below + 0.5 * neg)).sum(1) / (pos.sum(1, dtype=np.float64) * neg.sum(1, dtype=np.float64))
 
     value = float(auc(np.ones((1, sc.size), np.float32))[0])
-    c = scene_counts(s, auroc_resamples(n_boot, sc.size), rng).astype(np.float32)
+    c = scene_weights(uniq, s, auroc_resamples(n_boot, sc.size), rng).astype(np.float32)
     if s < 2 or not c.shape[0]:
         return Stat(value, None, None, s, "1 scene" if s < 2 else "no bootstrap")
     chunk = max(1, 300_000 // sc.size)  # (chunk, N) weight blocks of ~1 MB
@@ -306,7 +356,9 @@ def _group_avg_rank(codes: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 def scene_rank_metrics(g: SceneGroups, score: np.ndarray, gain: np.ndarray, k: int = 3) -> dict[str, np.ndarray]:
     """Per scene (S,): spearman, kendall (tau-b), ndcg (at k), p_at_1, exactly as :func:`spearman`,
-    :func:`kendall`, :func:`ndcg_at_k`, :func:`precision_at_1` of each scene's rows, NaN where those are.
+    :func:`kendall`, :func:`ndcg_at_k`, :func:`precision_at_1` of each scene's rows, NaN where those are;
+    auroc: the scene's own AUROC of the score for "gain > 0" (ties one half), NaN unless the scene has
+    agents on both sides.
 
     A scene with any non-finite score or gain is NaN throughout.
     """
@@ -360,11 +412,17 @@ def scene_rank_metrics(g: SceneGroups, score: np.ndarray, gain: np.ndarray, k: i
         at_top = sc == smax[c]
         best = gn == gmax[c]
         p1 = per((at_top & best).astype(float)) / per(at_top.astype(float))
+        # per-scene AUROC (Mann-Whitney): rank sum of the positives among the scene's average ranks
+        posi = (gn > 0).astype(float)
+        npos = per(posi)
+        nneg = n - npos
+        auc = (per(ra * posi) - npos * (npos + 1) / 2) / (npos * nneg)
     nothing = bad | (gmax <= 0)
     return {"spearman": np.where(undefined, np.nan, np.clip(rho, -1, 1)),
             "kendall": np.where(undefined, np.nan, np.clip(tau, -1, 1)),
             "ndcg3": np.where(nothing, np.nan, ndcg),
-            "p_at_1": np.where(nothing, np.nan, p1)}
+            "p_at_1": np.where(nothing, np.nan, p1),
+            "auroc": np.where(bad | (npos == 0) | (nneg == 0), np.nan, auc)}
 
 
 # ------------------------------------------------------------------------------- the random scorer
@@ -424,6 +482,17 @@ def random_scorer(codes: np.ndarray, gain: np.ndarray, n_draws: int, rng: np.ran
         p1s.append(np.where(gmax > 0, hit, np.nan))
     out["p_at_1"], out["spearman"] = np.concatenate(p1s), np.concatenate(rhos)
     return out
+
+
+def pooled_auroc(score: np.ndarray, label: np.ndarray) -> float:
+    """AUROC of ``score`` for the binary ``label`` over all rows (ties one half), no interval."""
+    score = np.asarray(score, dtype=np.float64)
+    label = np.asarray(label, dtype=bool)
+    npos, nneg = int(label.sum()), int((~label).sum())
+    if npos == 0 or nneg == 0:
+        return math.nan
+    r = _avg_rank(score)
+    return float((r[label].sum() - npos * (npos + 1) / 2) / (npos * nneg))
 
 
 def random_floor(expected: np.ndarray, draws: np.ndarray, what: str = "value") -> Stat:

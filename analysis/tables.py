@@ -14,12 +14,18 @@ from collections.abc import Callable
 import numpy as np
 import pandas as pd
 
+from analysis import paper
 from analysis import stats as st
 from analysis.load import FAMILIES, family_of
 from analysis.stats import Stat
 
 QUANTILES = (0, 30, 50, 80, 90, 100)
-PAPER_NA = "n/a (not found)"
+PAPER_NA = "n/a (no such number in the paper)"
+#: The model-side deltas of a removal: the paper's (top mode before vs top mode after) and two that a flip
+#: of the top mode cannot make jump (every mode against itself; the expected trajectory), as in the scores file.
+PRED_DELTAS = (("top mode", "pred_traj_delta"), ("mode-matched", "pred_traj_delta_matched"),
+               ("expected trajectory", "pred_traj_delta_weighted"))
+RANDOM_DRAWS = 200  # random scorers behind every ranking table's random row
 
 
 @dataclasses.dataclass
@@ -109,31 +115,70 @@ def _pair(df: pd.DataFrame, x: str, y: str, ctx: Ctx, squared: bool = False) -> 
 
 
 def _removal_rows(agents: pd.DataFrame, remove_all: pd.DataFrame, ctx: Ctx):
+    """(label, rows, the paper's Table 1 row or None): k = 1..3, "All" read both ways."""
     for k in (1, 2, 3):
-        yield f"k = {k} (remove the {['', 'most', '2nd most', '3rd most'][k]} attended agent)", kth(agents, ctx.attention, k), ctx.attention
-    yield "remove all agents (attention removed = 1 - self share)", remove_all, ctx.attention
+        yield (f"k = {k} (remove the {['', 'most', '2nd most', '3rd most'][k]} attended agent)",
+               kth(agents, ctx.attention, k), k - 1)
+    yield "All: remove every other agent (attention removed = 1 - self share)", remove_all, 3
+    yield "All: every single removal pooled (each agent's attention vs its own deletion)", agents, None
 
 
-def table1_model(agents: pd.DataFrame, remove_all: pd.DataFrame, ctx: Ctx, paper: dict | None = None) -> list[dict]:
-    paper = paper or {}
+def table1_model(agents: pd.DataFrame, remove_all: pd.DataFrame, ctx: Ctx) -> list[dict]:
+    """The paper's Table 1 on the model side: Pearson of the attention with the pred traj delta (the paper's
+    top-mode delta, and the mode-matched and expected-trajectory deltas) and the pred error delta; r² (the R² of
+    the least-squares line); the paper's values as printed beside them."""
     rows = []
-    for i, (label, df, x) in enumerate(_removal_rows(agents, remove_all, ctx)):
-        p = paper.get(i, {})
-        rows.append({
-            "removal": label, "scenes": int(df["scene_id"].nunique()),
-            "Pearson vs pred traj delta": _pair(df, x, "pred_traj_delta", ctx),
-            "R² vs pred traj delta": _pair(df, x, "pred_traj_delta", ctx, True),
-            "paper Pearson (traj)": p.get("traj_r", PAPER_NA), "paper R² (traj)": p.get("traj_r2", PAPER_NA),
-            "Pearson vs pred error delta": _pair(df, x, "pred_error_delta", ctx),
-            "R² vs pred error delta": _pair(df, x, "pred_error_delta", ctx, True),
-            "paper Pearson (error)": p.get("err_r", PAPER_NA), "paper R² (error)": p.get("err_r2", PAPER_NA),
-        })
+    x = ctx.attention
+    for label, df, prow in _removal_rows(agents, remove_all, ctx):
+        p = {k: paper.table1_cell(prow, k) for k in paper.TABLE1[prow]} if prow is not None else {}
+        row = {"removal": label, "scenes": int(df["scene_id"].nunique()),
+               "Pearson vs pred traj delta (top mode)": _pair(df, x, "pred_traj_delta", ctx),
+               "r² (top mode)": _pair(df, x, "pred_traj_delta", ctx, True),
+               "paper Pearson (traj)": p.get("traj_r", PAPER_NA), "paper R² (traj, as printed)": p.get("traj_r2", PAPER_NA)}
+        for name, col in PRED_DELTAS[1:]:
+            have = col in df and np.isfinite(df[col].to_numpy(float)).any()
+            row[f"Pearson vs pred traj delta ({name})"] = (_pair(df, x, col, ctx) if have else Stat.na(
+                f"no {col} in the scores files: rescore with attnimp score"))
+        row.update({"Pearson vs pred error delta": _pair(df, x, "pred_error_delta", ctx),
+                    "r² (error)": _pair(df, x, "pred_error_delta", ctx, True),
+                    "paper Pearson (error)": p.get("err_r", PAPER_NA),
+                    "paper R² (error, as printed)": p.get("err_r2", PAPER_NA)})
+        rows.append(row)
+    return rows
+
+
+def table1_ranks(agents: pd.DataFrame, ctx: Ctx) -> list[dict]:
+    """Table 1 read as ranks, per scene: the Spearman, over a scene's agents, of the attention with each delta of
+    deleting them (3+ agents and a delta that is not constant), the mean over scenes; and the pooled Spearman
+    over every single removal."""
+    rows = []
+    targets = [*PRED_DELTAS, ("simulated", "sim_traj_delta")]
+    for name, col in targets:
+        if col not in agents or not np.isfinite(agents[col].to_numpy(float)).any():
+            rows.append({"delta": name, "scenes": 0, "per-scene Spearman (mean)": Stat.na(f"no {col} in the inputs"),
+                         "pooled Spearman (every single removal)": Stat.na(f"no {col} in the inputs")})
+            continue
+        d = agents[np.isfinite(agents[col].to_numpy(float)) & np.isfinite(agents[ctx.attention].to_numpy(float))]
+        codes, uniq = pd.factorize(d["scene_id"], sort=False)
+        delta = d[col].to_numpy(float)
+        if col == "sim_traj_delta":  # at or below the noise floor is no effect, as everywhere in the report
+            delta = np.where(delta > ctx.floor, delta, 0.0)
+        m = st.scene_rank_metrics(st.SceneGroups.of(codes), d[ctx.attention].to_numpy(float), delta)
+        per = pd.Series(m["spearman"], index=pd.Index(np.asarray(uniq), name="scene_id"))
+        ranks = (st._avg_rank(d[ctx.attention].to_numpy(float)), st._avg_rank(delta))
+        rows.append({"delta": f"{name} ({col})", "scenes": int(np.isfinite(per.to_numpy()).sum()),
+                     "per-scene Spearman (mean)": st.mean_over_scenes(per.to_numpy(float), ctx.n_boot, ctx.rng,
+                                                                      "Spearman (needs 3+ agents)",
+                                                                      per.index.to_numpy()),
+                     "pooled Spearman (every single removal)": st.pearson(*ranks, d["scene_id"].to_numpy(), ctx.n_boot,
+                                                                          ctx.rng)})
     return rows
 
 
 def table1_sim(agents: pd.DataFrame, remove_all: pd.DataFrame, ctx: Ctx) -> list[dict]:
     rows = []
-    for label, df, x in _removal_rows(agents, remove_all, ctx):
+    x = ctx.attention
+    for label, df, _ in _removal_rows(agents, remove_all, ctx):
         sim = df[np.isfinite(df["sim_traj_delta"].to_numpy(float))] if "sim_traj_delta" in df else df.iloc[:0]
         rows.append({
             "removal": label, "scenes": int(sim["scene_id"].nunique()),
@@ -142,9 +187,9 @@ def table1_sim(agents: pd.DataFrame, remove_all: pd.DataFrame, ctx: Ctx) -> list
             "Pearson vs counterfactual error delta": _pair(sim, x, "cf_error_delta", ctx),
             "R² vs counterfactual error delta": _pair(sim, x, "cf_error_delta", ctx, True),
             "mean counterfactual ADE [m]": st.mean_over_scenes(sim["cf_ade"].to_numpy(float), ctx.n_boot, ctx.rng,
-                                                               "counterfactual ADE"),
+                                                               "counterfactual ADE", sim["scene_id"].to_numpy()),
             "mean factual ADE [m]": st.mean_over_scenes(sim["cf_ade_before"].to_numpy(float), ctx.n_boot, ctx.rng,
-                                                        "factual ADE"),
+                                                        "factual ADE", sim["scene_id"].to_numpy()),
         })
     return rows
 
@@ -166,12 +211,14 @@ def table2(agents: pd.DataFrame, ctx: Ctx) -> list[dict]:
     for name, series in quantities:
         v = pd.to_numeric(series, errors="coerce").to_numpy(float)
         v = v[np.isfinite(v)]
-        row: dict = {"quantity": name, "scenes": int(v.size)}
+        row: dict = {"quantity": name, "source": "ours", "scenes": int(v.size)}
         qs = np.percentile(v, QUANTILES) if v.size else [None] * len(QUANTILES)
         for q, val in zip(QUANTILES, qs, strict=True):
             row[f"q{q}"] = None if val is None else float(val)
-        row["paper"] = PAPER_NA
         rows.append(row)
+        theirs = paper.table2_cells(name)
+        if theirs is not None:
+            rows.append({"quantity": name, "source": "paper (nuPlan, logged)", "scenes": "2,000 samples", **theirs})
     return rows
 
 
@@ -186,7 +233,7 @@ def table3(agents: pd.DataFrame, ctx: Ctx) -> list[dict]:
             "R² vs pred traj delta": _pair(top, agg, "pred_traj_delta", ctx, True),
             "Pearson vs sim traj delta": _pair(sim, agg, "sim_traj_delta", ctx),
             "R² vs sim traj delta": _pair(sim, agg, "sim_traj_delta", ctx, True),
-            "paper": PAPER_NA,
+            "paper Pearson (R²) vs pred traj delta": paper.table3_cell(agg.split("_")[1]),
         })
     return rows
 
@@ -215,7 +262,8 @@ def per_scene_metrics(agents: pd.DataFrame, scorers: list[str], floor: float) ->
 def _mean(m: pd.DataFrame, col: str, ctx: Ctx, what: str, scenes: set | None = None) -> Stat:
     if scenes is not None:
         m = m[m.index.isin(scenes)]
-    return st.mean_over_scenes(m[col].to_numpy(float) if len(m) else np.zeros(0), ctx.n_boot, ctx.rng, what)
+    return st.mean_over_scenes(m[col].to_numpy(float) if len(m) else np.zeros(0), ctx.n_boot, ctx.rng, what,
+                               m.index.to_numpy() if len(m) else None)
 
 
 def joint_removals(agents: pd.DataFrame, cf: pd.DataFrame, ctx: Ctx) -> list[dict]:
@@ -237,7 +285,7 @@ def joint_removals(agents: pd.DataFrame, cf: pd.DataFrame, ctx: Ctx) -> list[dic
                      "Pearson, summed attention vs sim traj delta": _pair(g, "attention", "delta", ctx),
                      "R²": _pair(g, "attention", "delta", ctx, True),
                      "mean sim traj delta [m]": st.mean_over_scenes(g["delta"].to_numpy(float), ctx.n_boot, ctx.rng,
-                                                                    "sim traj delta")})
+                                                                    "sim traj delta", g["scene_id"].to_numpy())})
     return rows
 
 
@@ -268,41 +316,127 @@ def scorer_columns(agents: pd.DataFrame) -> list[str]:
     return [c for c in agents.columns if c.startswith("score_") and agents[c].notna().any()]
 
 
-def scorers_vs_sim(agents: pd.DataFrame, ctx: Ctx, metrics: dict[str, pd.DataFrame]) -> list[dict]:
+RANKING_METRICS = (("Spearman", "spearman", "Spearman (needs 3+ agents and a delta above the floor)"),
+                   ("Kendall", "kendall", "Kendall (needs 3+ agents and a delta above the floor)"),
+                   ("NDCG@3", "ndcg3", "NDCG (needs a delta above the floor)"),
+                   ("precision@1", "p_at_1", "precision@1 (needs a delta above the floor)"),
+                   ("per-scene AUROC", "auroc", "per-scene AUROC (needs agents on both sides of the floor)"))
+
+
+def scorers_vs_sim(agents: pd.DataFrame, ctx: Ctx, metrics: dict[str, pd.DataFrame],
+                   seed: int = 0) -> list[dict]:
+    """Every scorer's per-scene ranking metrics and pooled AUROC against the sim truth, and the random
+    scorer's row (:func:`random_row`) last."""
     rows = []
     sim = agents[np.isfinite(agents["sim_traj_delta"].to_numpy(float))]
     for col in scorer_columns(agents):
         m = metrics[col]
         fin = sim[np.isfinite(sim[col].to_numpy(float))]
-        rows.append({
-            "scorer": col.removeprefix("score_"),
-            "Spearman": _mean(m, "spearman", ctx, "Spearman (needs 3+ agents and a delta above the floor)"),
-            "Kendall": _mean(m, "kendall", ctx, "Kendall (needs 3+ agents and a delta above the floor)"),
-            "NDCG@3": _mean(m, "ndcg3", ctx, "NDCG (needs a delta above the floor)"),
-            "precision@1": _mean(m, "p_at_1", ctx, "precision@1 (needs a delta above the floor)"),
-            "AUROC (delta > floor)": st.auroc(fin[col].to_numpy(float), fin["sim_traj_delta"].to_numpy(float) > ctx.floor,
-                                              fin["scene_id"].to_numpy(), ctx.n_boot, ctx.rng),
-        })
+        row: dict = {"scorer": col.removeprefix("score_")}
+        for label, key, what in RANKING_METRICS:
+            row[label] = _mean(m, key, ctx, what)
+        row["pooled AUROC (delta > floor)"] = st.auroc(fin[col].to_numpy(float),
+                                                      fin["sim_traj_delta"].to_numpy(float) > ctx.floor,
+                                                      fin["scene_id"].to_numpy(), ctx.n_boot, ctx.rng)
+        rows.append(row)
+    if len(sim):
+        rows.append({"scorer": RANDOM, **random_row(sim, ctx.floor, seed)})
     return rows
 
 
+def random_row(sim: pd.DataFrame, floor: float, seed: int, scenes: set | None = None,
+               n_draws: int = RANDOM_DRAWS) -> dict[str, Stat]:
+    """The random scorer on every ranking metric: ``n_draws`` scorers with uniform random scores (seeded),
+    each scored exactly as a real scorer; the value is their mean (the expectation, up to Monte Carlo
+    error) and the interval the 2.5-97.5 percentiles of their results (where a scorer that knows nothing
+    lands 95% of the time), over the scenes of ``sim`` (agent rows with a sim delta), or of ``scenes``."""
+    if scenes is not None:
+        sim = sim[sim["scene_id"].isin(scenes)]
+    if "agent_id" in sim:  # one row per (scene, agent), whatever the A2A kinds
+        sim = sim.drop_duplicates(["scene_id", "agent_id"])
+    if sim.empty:
+        return {label: Stat.na(NO_SCENES) for label, _, _ in RANKING_METRICS} | {
+            "pooled AUROC (delta > floor)": Stat.na(NO_SCENES)}
+    d = sim["sim_traj_delta"].to_numpy(float)
+    gain = np.where(d > floor, d, 0.0)
+    codes, _ = pd.factorize(sim["scene_id"], sort=False)
+    groups = st.SceneGroups.of(codes)
+    rng = np.random.default_rng([seed, 20220420])
+    draws: dict[str, list[float]] = {key: [] for _, key, _ in RANKING_METRICS}
+    pooled, counts = [], {}
+    for _ in range(n_draws):
+        u = rng.random(d.size)
+        m = st.scene_rank_metrics(groups, u, gain)
+        for _, key, _ in RANKING_METRICS:
+            v = m[key][np.isfinite(m[key])]
+            counts[key] = v.size
+            draws[key].append(float(v.mean()) if v.size else math.nan)
+        pooled.append(st.pooled_auroc(u, gain > 0))
+    out = {}
+    for label, key, what in RANKING_METRICS:
+        out[label] = _draw_stat(np.asarray(draws[key]), counts.get(key, 0), what)
+    out["pooled AUROC (delta > floor)"] = _draw_stat(np.asarray(pooled), int(groups.sizes.size),
+                                                     "pooled AUROC (needs agents on both sides of the floor)")
+    return out
+
+
+def _draw_stat(v: np.ndarray, n: int, what: str) -> Stat:
+    v = v[np.isfinite(v)]
+    if n == 0 or v.size == 0:
+        return Stat.na(f"no scene where the {what} is defined")
+    lo, hi = np.percentile(v, [2.5, 97.5])
+    return Stat(float(v.mean()), float(lo), float(hi), n)
+
+
 def model_vs_sim(agents: pd.DataFrame, remove_all: pd.DataFrame, ctx: Ctx, metrics: dict[str, pd.DataFrame]) -> list[dict]:
+    """How the model's own reaction to each deletion tracks the simulated one, for each model-side delta
+    (:data:`PRED_DELTAS`): log10 and rank correlations first (the deltas are heavy-tailed: a pooled raw
+    Pearson over thousands of deletions is driven by a few metre-sized ones and is kept last, for
+    reference), then the per-scene ranking of the model-side delta used as a scorer."""
     sim = agents[np.isfinite(agents["sim_traj_delta"].to_numpy(float))]
     ra = remove_all[np.isfinite(remove_all["sim_traj_delta"].to_numpy(float))] if "sim_traj_delta" in remove_all else remove_all
-    m = metrics["pred_traj_delta"]
-    logp = np.log10(np.maximum(sim["pred_traj_delta"].to_numpy(float), 1e-4))
-    logs = np.log10(np.maximum(sim["sim_traj_delta"].to_numpy(float), 1e-4))
     sid = sim["scene_id"].to_numpy()
-    return [
-        {"comparison": "Pearson, pred traj delta vs sim traj delta (every leave-one-out)", "value": _pair(sim, "pred_traj_delta", "sim_traj_delta", ctx)},
-        {"comparison": "Pearson of log10 deltas (clipped at 0.1 mm)", "value": st.pearson(logp, logs, sid, ctx.n_boot, ctx.rng)},
-        {"comparison": "Pearson, pred angular delta vs sim angular delta", "value": _pair(sim, "pred_angular_delta", "sim_angular_delta", ctx)},
-        {"comparison": "Pearson, remove-all pred traj delta vs sim traj delta", "value": _pair(ra, "pred_traj_delta", "sim_traj_delta", ctx)},
-        {"comparison": "Spearman per scene (model-side delta ranks the agents)", "value": _mean(m, "spearman", ctx, "Spearman")},
-        {"comparison": "precision@1: the model's largest removal effect is the sim's", "value": _mean(m, "p_at_1", ctx, "precision@1")},
-        {"comparison": "AUROC of the pred traj delta for sim delta > floor",
-         "value": st.auroc(sim["pred_traj_delta"].to_numpy(float), sim["sim_traj_delta"].to_numpy(float) > ctx.floor, sid, ctx.n_boot, ctx.rng)},
+    sim_d = sim["sim_traj_delta"].to_numpy(float)
+    logs = np.log10(np.maximum(sim_d, 1e-4))
+    rows: list[dict] = []
+    for name, col in PRED_DELTAS:
+        p = sim[col].to_numpy(float) if col in sim else np.full(len(sim), np.nan)
+        if not np.isfinite(p).any():
+            rows.append({"model-side delta": name, "comparison": "every comparison",
+                         "value": Stat.na(f"the scores files have no {col} (written by attnimp score since the "
+                                          "mode-matched deltas)")})
+            continue
+        ok = np.isfinite(p)
+        logp = np.log10(np.maximum(p, 1e-4))
+        rp, rs = st._avg_rank(p[ok]), st._avg_rank(sim_d[ok])
+        m = metrics.get(col)
+        rows += [
+            {"model-side delta": name, "comparison": "Pearson of log10 deltas (clipped at 0.1 mm), every leave-one-out",
+             "value": st.pearson(logp, logs, sid, ctx.n_boot, ctx.rng)},
+            {"model-side delta": name, "comparison": "pooled Spearman, every leave-one-out",
+             "value": st.pearson(rp, rs, sid[ok], ctx.n_boot, ctx.rng)},
+            {"model-side delta": name, "comparison": "Spearman per scene (the model-side delta ranks the agents)",
+             "value": _mean(m, "spearman", ctx, "Spearman") if m is not None else Stat.na("not computed")},
+            {"model-side delta": name, "comparison": "precision@1: the model's largest removal effect is the sim's",
+             "value": _mean(m, "p_at_1", ctx, "precision@1") if m is not None else Stat.na("not computed")},
+            {"model-side delta": name, "comparison": "pooled AUROC for sim delta > floor",
+             "value": st.auroc(p, sim_d > ctx.floor, sid, ctx.n_boot, ctx.rng)},
+            {"model-side delta": name, "comparison": "per-scene AUROC for sim delta > floor",
+             "value": _mean(m, "auroc", ctx, "per-scene AUROC") if m is not None else Stat.na("not computed")},
+            {"model-side delta": name, "comparison": "Pearson of log10 deltas, remove-all",
+             "value": st.pearson(np.log10(np.maximum(ra[col].to_numpy(float), 1e-4)) if col in ra else np.zeros(0),
+                                 np.log10(np.maximum(ra["sim_traj_delta"].to_numpy(float), 1e-4)) if col in ra else np.zeros(0),
+                                 ra["scene_id"].to_numpy() if col in ra else np.zeros(0), ctx.n_boot, ctx.rng)},
+        ]
+    rows += [
+        {"model-side delta": "top mode", "comparison": "raw Pearson, every leave-one-out (heavy-tailed: for reference)",
+         "value": _pair(sim, "pred_traj_delta", "sim_traj_delta", ctx)},
+        {"model-side delta": "top mode", "comparison": "raw Pearson, remove-all (for reference)",
+         "value": _pair(ra, "pred_traj_delta", "sim_traj_delta", ctx)},
+        {"model-side delta": "top mode", "comparison": "Pearson, pred angular delta vs sim angular delta",
+         "value": _pair(sim, "pred_angular_delta", "sim_angular_delta", ctx)},
     ]
+    return rows
 
 
 def breakdown(agents: pd.DataFrame, ctx: Ctx, metrics: dict[str, pd.DataFrame]) -> list[dict]:
@@ -313,6 +447,12 @@ def breakdown(agents: pd.DataFrame, ctx: Ctx, metrics: dict[str, pd.DataFrame]) 
     for sc in sorted(set(agents.loc[agents["family"] == "imported", "scenario"])):
         groups.append((f"imported {sc}", lambda d, sc=sc: d["scenario"] == sc))
     att = f"score_{ctx.attention}" if f"score_{ctx.attention}" in agents else ctx.attention
+    sim = agents[np.isfinite(agents["sim_traj_delta"].to_numpy(float))]
+    sim = sim.drop_duplicates(["scene_id", "agent_id"]) if "agent_id" in sim else sim
+    codes, uniq = pd.factorize(sim["scene_id"], sort=False)
+    d_sim = sim["sim_traj_delta"].to_numpy(float)
+    p1_random = pd.Series(st.random_scorer(codes, np.where(d_sim > ctx.floor, d_sim, 0.0), 0,
+                                           np.random.default_rng(0))["p_at_1_expected"], index=np.asarray(uniq))
     rows = []
     for name, sel in groups:
         d = agents[sel(agents)]
@@ -328,6 +468,9 @@ def breakdown(agents: pd.DataFrame, ctx: Ctx, metrics: dict[str, pd.DataFrame]) 
                     row["Spearman attention"] = _mean(metrics[col], "spearman", ctx, "Spearman", scenes)
             else:
                 row[f"precision@1 {label}"] = Stat.na(f"no {col} column")
+        pr = p1_random[p1_random.index.isin(scenes)]
+        row["precision@1 random (expected)"] = st.mean_over_scenes(pr.to_numpy(float), 0, ctx.rng,
+                                                                   "precision@1 (needs a delta above the floor)")
         rows.append(row)
     return rows
 
@@ -470,5 +613,5 @@ def headline(agents: pd.DataFrame, metrics: dict[str, dict[str, pd.DataFrame]], 
                 "Pearson vs pred traj delta (the paper's protocol)":
                     _pair(top, ctx.attention, "pred_traj_delta", ctx) if scenes else empty,
                 "Pearson vs sim traj delta": _pair(sim_top, ctx.attention, "sim_traj_delta", ctx) if scenes else empty,
-                "paper": PAPER_NA})
+                "paper (Table 1, k = 1)": paper.table1_cell(0, "traj_r")})
     return Headline([(p, len(s)) for p, s in pops], judged, rows, [*order, RANDOM], protocol)

@@ -146,7 +146,10 @@ def test_aggregations_and_the_reports_table2_on_hand_computed_values() -> None:
     agents = pd.DataFrame({"scene_id": "s", "gamma_l1": hat[0], "gamma_l2": hat[1],
                            "attention_last": att.aggregate(hat, "last"), "pred_angular_delta": 0.0})
     ctx = tables.Ctx(n_boot=10, rng=np.random.default_rng(0), attention="attention_last", floor=0.0, relevant=0.1)
-    q = {r["quantity"].split(" ")[0] + r["quantity"].split(" ")[1]: r["q50"] for r in tables.table2(agents, ctx)}
+    rows = tables.table2(agents, ctx)
+    q = {r["quantity"].split(" ")[0] + r["quantity"].split(" ")[1]: r["q50"] for r in rows if r["source"] == "ours"}
+    paper = {r["quantity"].split(" ")[0]: r["q50"] for r in rows if r["source"] != "ours"}
+    assert paper == {"highest": ".165", "relevant": "2", "max": ".371", "traj": ".002"}  # the paper's medians
     assert q["highestattention"] == pytest.approx(0.3)
     assert q["relevantagents"] == 3
     assert q["maxattention"] == pytest.approx(0.4)

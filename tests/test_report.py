@@ -78,7 +78,8 @@ def test_pearson_half_between_top_attention_and_sim_delta_comes_back_within_its_
     assert k1.lo <= truth.rho_sim <= k1.hi, k1.fmt()
     assert k1.hi - k1.lo < 0.35  # an interval that could miss
     model = T.table1_model(inputs.agents, inputs.remove_all, ctx)[0]
-    assert model["Pearson vs pred traj delta"].lo <= truth.rho_pred <= model["Pearson vs pred traj delta"].hi
+    top = model["Pearson vs pred traj delta (top mode)"]
+    assert top.lo <= truth.rho_pred <= top.hi
     assert model["Pearson vs pred error delta"].lo <= truth.rho_err <= model["Pearson vs pred error delta"].hi
     # R^2 is the square of the same correlation
     assert math.isclose(rows[0]["R² vs sim traj delta"].value, k1.value**2, rel_tol=1e-9)
@@ -144,7 +145,9 @@ def test_page_says_nothing_is_nan_and_every_correlation_has_its_scene_count(smal
     text = re.sub(r"data:image/png;base64,[A-Za-z0-9+/=]+", "", page)
     assert not re.search(r"\bnan\b", text, re.IGNORECASE)
     assert "Pearson" in text and "(n=40)" in text
-    assert "n/a (not found)" in text  # the paper's numbers that could not be read are marked, not invented
+    # the paper's own numbers beside ours, cited, with the R² definitions said
+    assert ".477" in text and ".524 (.275)" in text and "2204.09121" in text and "as printed" in text
+    assert "not found" not in text
 
 
 def test_family_is_read_from_the_scenario_name():
@@ -404,6 +407,52 @@ def test_scene_bootstrap_interval_covers_the_true_correlation_about_95_percent_o
         s = st.pearson(z1, z2, np.arange(80), 400, res)
         hits += s.lo <= 0.5 <= s.hi
     assert 0.88 <= hits / trials <= 0.99, hits
+
+
+def test_block_key_groups_scenes_of_one_run_by_t0_window():
+    assert st.block_key("grid-s6/s1/t0000600/car15", 60.0) == "grid-s6/s1/b1"
+    assert st.block_key("grid-s6/s1/t0001195/car2", 60.0) == "grid-s6/s1/b1"  # 119.5 s
+    assert st.block_key("grid-s6/s1/t0001200/car2", 60.0) == "grid-s6/s1/b2"
+    assert st.block_key("grid-s6/s2/t0000600/car15", 60.0) == "grid-s6/s2/b1"  # another seed, another run
+    assert st.block_key("my/city/s1/t0000600/veh.1", 60.0) == "my/city/s1/b1"
+    assert st.block_key("not-a-scene-id", 60.0) == "scene:not-a-scene-id"
+    assert st.block_key("grid-s6/s1/t0000600/car15", 0.0).startswith("scene:")
+
+
+def _clustered(n_blocks: int, per_block: int, seed: int):
+    """Scene ids in n_blocks windows of per_block scenes each; every scene of a block has the same value."""
+    rng = np.random.default_rng(seed)
+    ids = np.array([f"grid-s1/s1/t{600 * b + 10 * i:07d}/e{i}" for b in range(n_blocks) for i in range(per_block)])
+    block_value = rng.normal(size=n_blocks)
+    return ids, np.repeat(block_value, per_block)
+
+
+def test_blocked_bootstrap_widens_intervals_of_dependent_scenes_and_keeps_the_scene_count():
+    ids, v = _clustered(40, 10, 0)
+    scene_level = st.mean_over_scenes(v, 2000, st.Resampler(0), "v", ids)
+    blocked = st.mean_over_scenes(v, 2000, st.Resampler(0, 60.0), "v", ids)
+    assert scene_level.value == blocked.value and scene_level.n == blocked.n == 400
+    width = (blocked.hi - blocked.lo) / (scene_level.hi - scene_level.lo)
+    assert 2.3 < width < 4.5, width  # sqrt(10) = 3.2: ten copies of each block are one draw, not ten
+    # the same for a correlation and a pooled AUROC
+    y = v + 0.5 * np.random.default_rng(1).normal(size=v.size)
+    r_s, r_b = (st.pearson(v, y, ids, 1000, st.Resampler(0, b)) for b in (0.0, 60.0))
+    assert r_b.n == r_s.n == 400 and (r_b.hi - r_b.lo) > 1.5 * (r_s.hi - r_s.lo)  # y has per-scene noise too
+    a_s, a_b = (st.auroc(y, v > 0, ids, 1000, st.Resampler(0, b)) for b in (0.0, 60.0))
+    assert a_s.value == a_b.value and (a_b.hi - a_b.lo) > 1.5 * (a_s.hi - a_s.lo)
+    assert st.n_blocks(ids, st.Resampler(0, 60.0)) == 40 and st.n_blocks(ids, st.Resampler(0)) == 400
+
+
+def test_blocked_bootstrap_covers_the_true_mean_about_95_percent_of_the_time_where_scene_level_does_not():
+    hits = {0.0: 0, 60.0: 0}
+    trials = 150
+    for t in range(trials):
+        ids, v = _clustered(30, 8, 100 + t)
+        for b in hits:
+            s = st.mean_over_scenes(v, 400, st.Resampler(t, b), "v", ids)
+            hits[b] += s.lo <= 0.0 <= s.hi
+    assert hits[60.0] / trials >= 0.86, hits
+    assert hits[0.0] / trials <= 0.75, hits  # scene-level intervals of clustered scenes are far too narrow
 
 
 def test_sparsity_table_counts_deletions_above_thresholds_and_control2_exactness():

@@ -99,20 +99,29 @@ def test_kth_follows_the_rank_column_where_the_scores_tie() -> None:
 
 
 def test_table1_model_rows_k1_k2_k3_and_remove_all_on_hand_computed_values() -> None:
-    rows = T.table1_model(hand_agents(), hand_remove_all(), _ctx())
-    assert len(rows) == 4
-    assert [r["removal"].split(" (")[0] for r in rows] == ["k = 1", "k = 2", "k = 3", "remove all agents"]
+    agents = hand_agents()
+    rows = T.table1_model(agents, hand_remove_all(), _ctx())
+    assert len(rows) == 5
+    assert [r["removal"].split(" (")[0] for r in rows] == ["k = 1", "k = 2", "k = 3", "All: remove every other agent",
+                                                           "All: every single removal pooled"]
     expected = [AGENT_PATTERNS[1], AGENT_PATTERNS[2], AGENT_PATTERNS[3], REMOVE_ALL_PATTERNS]
-    for row, pat in zip(rows, expected, strict=True):
+    for row, pat in zip(rows, expected, strict=False):
         assert row["scenes"] == 4, row["removal"]
-        _check(row["Pearson vs pred traj delta"], R_OF[pat["pred_traj_delta"]])
-        _check(row["R² vs pred traj delta"], R_OF[pat["pred_traj_delta"]] ** 2)
+        _check(row["Pearson vs pred traj delta (top mode)"], R_OF[pat["pred_traj_delta"]])
+        _check(row["r² (top mode)"], R_OF[pat["pred_traj_delta"]] ** 2)
         _check(row["Pearson vs pred error delta"], R_OF[pat["pred_error_delta"]])
-        _check(row["R² vs pred error delta"], R_OF[pat["pred_error_delta"]] ** 2)
+        _check(row["r² (error)"], R_OF[pat["pred_error_delta"]] ** 2)
     # spelled out: k = 2 is anti-correlated with the model's trajectory change, k = 3 by 1/sqrt(5)
-    assert rows[1]["Pearson vs pred traj delta"].value == pytest.approx(-0.894427191, abs=1e-9)
-    assert rows[2]["Pearson vs pred traj delta"].value == pytest.approx(0.447213595, abs=1e-9)
-    assert rows[3]["Pearson vs pred traj delta"].value == pytest.approx(0.774596669, abs=1e-9)
+    assert rows[1]["Pearson vs pred traj delta (top mode)"].value == pytest.approx(-0.894427191, abs=1e-9)
+    assert rows[2]["Pearson vs pred traj delta (top mode)"].value == pytest.approx(0.447213595, abs=1e-9)
+    assert rows[3]["Pearson vs pred traj delta (top mode)"].value == pytest.approx(0.774596669, abs=1e-9)
+    # every single removal pooled: the plain Pearson over every agent row
+    pooled = np.corrcoef(agents["attention_last"], agents["pred_traj_delta"])[0, 1]
+    assert rows[4]["Pearson vs pred traj delta (top mode)"].value == pytest.approx(pooled, abs=1e-9)
+    # the paper's Table 1 as printed beside ours; the pooled row has no paper counterpart
+    assert rows[0]["paper Pearson (traj)"] == ".477" and rows[0]["paper R² (traj, as printed)"] == ".128"
+    assert rows[3]["paper Pearson (error)"] == ".040" and rows[2]["paper R² (error, as printed)"] == ".0008"
+    assert rows[4]["paper Pearson (traj)"] == T.PAPER_NA
 
 
 def test_table1_sim_rows_k1_k2_k3_and_remove_all_on_hand_computed_values() -> None:
@@ -122,8 +131,8 @@ def test_table1_sim_rows_k1_k2_k3_and_remove_all_on_hand_computed_values() -> No
                                                    cf_ade=99.0, cf_ade_before=99.0)
     ra = hand_remove_all()
     ra_extra = ra.iloc[:1].assign(scene_id="s4", sim_traj_delta=np.nan, cf_error_delta=99.0, cf_ade=99.0)
-    rows = T.table1_sim(pd.concat([agents, extra]), pd.concat([ra, ra_extra]), _ctx())
-    assert [r["removal"].split(" (")[0] for r in rows] == ["k = 1", "k = 2", "k = 3", "remove all agents"]
+    rows = T.table1_sim(pd.concat([agents, extra]), pd.concat([ra, ra_extra]), _ctx())[:4]
+    assert [r["removal"].split(" (")[0] for r in rows] == ["k = 1", "k = 2", "k = 3", "All: remove every other agent"]
     expected = [AGENT_PATTERNS[1], AGENT_PATTERNS[2], AGENT_PATTERNS[3], REMOVE_ALL_PATTERNS]
     for row, pat in zip(rows, expected, strict=True):
         assert row["scenes"] == 4, row["removal"]
@@ -178,8 +187,8 @@ def test_scorers_vs_sim_row_of_nearest_ahead_on_hand_made_scenes() -> None:
     })
     ctx = _ctx()
     metrics = T.per_scene_metrics(agents, ["score_nearest_ahead"], ctx.floor)
-    (row,) = T.scorers_vs_sim(agents, ctx, metrics)
-    assert row["scorer"] == "nearest_ahead"
+    row, rnd = T.scorers_vs_sim(agents, ctx, metrics)
+    assert row["scorer"] == "nearest_ahead" and rnd["scorer"] == T.RANDOM
     # precision@1: A the top-scored moved the ego most (1), B the top-scored moved it not at all (0), C the
     # nearest ahead (12 m) moved it most (1), D undefined (every delta at or below the floor): 2/3 over 3
     _check(row["precision@1"], 2 / 3, n=3)
@@ -191,4 +200,14 @@ def test_scorers_vs_sim_row_of_nearest_ahead_on_hand_made_scenes() -> None:
     # AUROC, pooled over the four scenes: positives (delta > floor) A0 -10, A1 -20, B1 -1e6-3, B2 -1e6-40,
     # C0 -15, C1 -12; negatives A2 -1e6-5 (below 5 positives), B0 -30 (below 4), C2 -1e6-1 (4), D0 -5 (0),
     # D1 -9 (0), D2 -1e6-2 (4): 17 of 6 * 6 pairs
-    _check(row["AUROC (delta > floor)"], 17 / 36, n=4)
+    _check(row["pooled AUROC (delta > floor)"], 17 / 36, n=4)
+    # per-scene AUROC: A both positives above the negative (1), B the negative above both (0), C 1; D has no
+    # positive: (1 + 0 + 1) / 3
+    _check(row["per-scene AUROC"], 2 / 3, n=3)
+    # the random scorer: three agents and one largest delta per judged scene, so precision@1 1/3 in expectation,
+    # Spearman and Kendall 0, per-scene AUROC 1/2; its interval is where random scorers land
+    for key, expected in (("precision@1", 1 / 3), ("Spearman", 0.0), ("Kendall", 0.0), ("per-scene AUROC", 0.5),
+                          ("pooled AUROC (delta > floor)", 0.5)):
+        assert rnd[key].value == pytest.approx(expected, abs=0.08), key
+        assert rnd[key].lo <= expected <= rnd[key].hi, key
+    assert rnd["precision@1"].n == 3

@@ -725,8 +725,11 @@ class EvaluateConfig:
 class ReportConfig:
     """Settings of ``attnimp report`` (section ``[report]`` of a config file).
 
-    bootstrap: resamples of scenes for every 95% interval (0 = no intervals).
+    bootstrap: resamples for every 95% interval (0 = no intervals).
     seed: seed of the bootstrap.
+    block_seconds [s]: the bootstrap resamples blocks of scenes: the scenes of one run (scenario and seed)
+        whose t0 falls in the same window of this many seconds (several egos per branch time, horizons
+        that overlap and a shared signal cycle make them dependent); 0 = every scene its own block.
     attention: the layer aggregation used outside Table 3 ("attention_last" | "attention_max" |
         "attention_mean").
     relevant_attention: normalised attention at or above which an agent counts as relevant (Table 2).
@@ -738,6 +741,7 @@ class ReportConfig:
 
     bootstrap: int = 1000
     seed: int = 0
+    block_seconds: float = 60.0
     attention: str = "attention_last"
     relevant_attention: float = 0.1
     placebo_quantile: float = 99.0
@@ -749,6 +753,8 @@ class ReportConfig:
     def __post_init__(self) -> None:
         if self.bootstrap < 0:
             raise ValueError(f"report.bootstrap: expected >= 0 resamples, got {self.bootstrap}")
+        if not self.block_seconds >= 0:
+            raise ValueError(f"report.block_seconds: expected >= 0 s, got {self.block_seconds}")
         if self.attention not in ("attention_last", "attention_max", "attention_mean"):
             raise ValueError(f"report.attention: expected attention_last|attention_max|attention_mean, got {self.attention!r}")
         if not (0 < self.placebo_quantile <= 100):
