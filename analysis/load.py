@@ -92,6 +92,9 @@ def read_scores(paths: list[str | Path], cf_scenes: set[str], cf_desc: str) -> p
         for c in schemas.PRED_MODE_COLUMNS:  # scores written before the mode-matched deltas: unknown, not 0
             if c not in df:
                 df[c] = np.nan
+        for c in schemas.MECHANISM_COLUMNS:  # scores written before the relation / ego-state labels
+            if c not in df:
+                df[c] = "unknown"
         ids = set(df["scene_id"].astype(str))
         if not ids:
             raise ValueError(f"{p}: holds no rows")

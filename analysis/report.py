@@ -24,7 +24,8 @@ import jinja2
 import numpy as np
 import pandas as pd
 
-from analysis import animation, figures, paper, stats
+from analysis import animation, figures, paper, stats, truths
+from analysis import mechanisms as mech
 from analysis import tables as T
 from analysis.load import Inputs, load_inputs
 from attnimp_sumo.common.config import ReportConfig, write_config
@@ -66,7 +67,8 @@ class Section:
     layout: str = "figs"  # "figs" (one under the other) | "gallery" (side by side)
 
 
-PARTS = {"paper": "The paper's tables and figures, reproduced and set against the simulation",
+PARTS = {"truths": "Two ground truths",
+         "paper": "The paper's tables and figures, reproduced and set against the simulation",
          "details": "Details"}
 
 
@@ -118,7 +120,7 @@ def _blocks_text(cfg: ReportConfig) -> str:
     if cfg.block_seconds <= 0:
         return "every scene its own block"
     return (f"a block is the scenes of one run whose t0 falls in one {cfg.block_seconds:g} s window: several egos "
-            f"per branch time, horizons that overlap and a shared signal cycle make them dependent")
+            f"per branch time and horizons that overlap make them dependent")
 
 
 def _short(s: stats.Stat) -> str:
@@ -282,8 +284,10 @@ def _animations(a0: pd.DataFrame, inputs: Inputs, chosen: list[str], cf_by: dict
     return out, text
 
 
-def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | None = None) -> tuple[list[Section], dict]:
-    """Compute every section; figures are written as PNG files into ``out_figs``."""
+def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | None = None,
+            second_truth: tuple[pd.DataFrame, pd.DataFrame, str] | None = None) -> tuple[list[Section], dict]:
+    """Compute every section; figures are written as PNG files into ``out_figs``. ``second_truth``: another
+    report's headline, sparsity and truth label (:func:`analysis.truths.read_second_truth`)."""
     rng = stats.Resampler(cfg.seed, cfg.block_seconds)
     floor, floor_text = noise_floor(inputs.placebo, cfg)
     ctx = T.Ctx(cfg.bootstrap, rng, cfg.attention, floor, cfg.relevant_attention)
@@ -323,6 +327,17 @@ def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | No
     hl = T.headline(agents, metrics_by_kind, ctx, cfg.bootstrap, cfg.seed)
     figs["headline.png"] = figures.headline(hl)
     answer = headline_sentences(hl, cfg.attention, floor)
+
+    # why a vehicle matters: relation classes and the ego's state (older scores files: labels from the dataset)
+    mech_agents, extra_notes = agents, []
+    if dataset and (agents.get("relation", pd.Series(dtype=str)).astype(str) == "unknown").any():
+        try:
+            mech_agents = mech.labels_from_dataset(agents, dataset)
+        except (OSError, ValueError) as e:
+            extra_notes.append(f"Relation classes not recomputed from {dataset}: {e}")
+    mm = mech.mechanism_tables(mech_agents, [*T.scorer_columns(agents), "pred_traj_delta"], floor, cfg.bootstrap, rng,
+                               metrics_by_kind)
+    figs["mechanisms.png"] = mech.mechanism_figure(mm)
 
     # gallery (first A2A kind): the scenes with the largest and the smallest largest-sim-delta
     a0 = agents[agents["a2a_kind"] == kinds[0]]
@@ -376,7 +391,10 @@ def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | No
                           "one marker per population (black diamond: all scenes) with its 95% interval; the last row is a "
                           "random scorer, the floor (dotted line: its all-scenes expectation). Right: the paper's protocol "
                           "(hollow: the most attended vehicle's attention against the model's own pred traj delta) beside "
-                          "the same attention against the simulated delta (filled).")],
+                          "the same attention against the simulated delta (filled)."),
+         ("mechanisms.png", "Why a vehicle matters (section 10): left, the share of all the simulated effect mass by the "
+                            "deleted vehicle's relation to the ego and the ego's state at t0; right, each scorer's "
+                            "precision@1 by the relation of the vehicle that mattered most.")],
         lead="How often each scorer puts first the vehicle whose deletion changes the ego's simulated future most, and how "
              "well it orders all of them, per population, against a random scorer and beside the paper's protocol.",
         part="answer", answer=answer)
@@ -464,7 +482,18 @@ def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | No
                 [T.Table("breakdown", "Breakdown", sorted({k for r in t9 for k in r}, key=list(t9[0].keys()).index)
                          if t9 else ["A2A", "group"], t9)],
                 lead="The main numbers per scenario family and per imported scenario."),
-        Section("10. Gallery",
+        Section("10. Why a vehicle matters",
+                "Each deletion is classed by its vehicle's relation to the ego (leader, queued ahead, junction foe, adjacent, "
+                "follower, other; attnimp_sumo/scoring/mechanisms.py, from the lane-relation rule's levels) and each scene by "
+                "the ego's state at t0 (stopped at a light, queued, turning, free; the first that applies). Effect mass: the sim "
+                "traj delta of the deletions above the noise floor. precision@1 per class: over the judged scenes whose largest "
+                "effect is of that class (the lane-relation rule puts its own leader first by construction). Intervals: "
+                f"bootstrap over blocks of scenes ({_blocks_text(cfg)}).",
+                mech.mechanism_report_tables(mm),
+                [("mechanisms.png", "Left: share of all the effect mass by relation class and ego state (deletions in "
+                  "brackets). Right: every scorer's precision@1 by the relation class of the scene's largest effect.")],
+                lead="Which kinds of vehicle carry the simulated effects, and where each scorer finds or misses them."),
+        Section("11. Gallery",
                 "Agents coloured by normalised attention; the ego (red triangle, heading up); the ego's factual simulated future (black), "
                 "its simulated future without the agent whose deletion moved it most (red dashed, that agent circled), the model's "
                 "prediction before (blue) and after that deletion (blue dotted). " + lanes_text
@@ -472,7 +501,25 @@ def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | No
                 lead="Single scenes, the largest and the smallest simulated effects, drawn and animated: watch the "
                      "counterfactual.", layout="gallery"),
     ]
-    meta = {"floor": floor, "floor_text": floor_text, "kinds": kinds, "answer": answer,
+    label = truths.truth_label(inputs.cf_dirs)
+    if second_truth is not None:
+        sparsity_rows = T.sparsity(inputs.cf, floor)
+        rows2, spars2, said = truths.compare(hl.rows, sparsity_rows, label, second_truth)
+        sections.insert(1, Section(
+            "Two truths",
+            f"This report's truth: {label}. The second: {second_truth[2]}, read from another report of the same scenarios "
+            "simulated that way (so its scenes are not these scenes: what is compared is the result). With driver noise "
+            "a deletion re-deals the noise draws of every vehicle on the deleted vehicle's lane, so part of every "
+            "simulated delta is noise; without it every delta is caused by car following, lane changes or right of way. "
+            "Each truth's numbers use its own noise floor and its own judged scenes.",
+            [T.Table("two_truths", "Every scorer under both truths", list(rows2[0].keys()) if rows2 else ["population"],
+                     rows2),
+             T.Table("two_truths_sparsity", "How sparse each truth is, and how often the placebo moved the ego",
+                     list(spars2[0].keys()) if spars2 else ["quantity"], spars2)],
+            lead="Whether the answer depends on driver noise in the simulated ground truth: " + " ".join(said),
+            part="truths"))
+    meta = {"floor": floor, "floor_text": floor_text, "kinds": kinds, "answer": answer, "truth": label,
+            "extra_notes": extra_notes,
             "scenes": int(agents["scene_id"].nunique()), "agents": len(agents)}
     return sections, meta
 
@@ -482,30 +529,37 @@ def _prepare_out(out: Path) -> None:
 
 
 def build_report(scores: list[str | Path], counterfactuals: list[str | Path], out: str | Path,
-                 cfg: ReportConfig | None = None, dataset: str | None = None) -> Path:
+                 cfg: ReportConfig | None = None, dataset: str | None = None,
+                 second_truth: str | Path | None = None) -> Path:
     """Write the report into ``out`` (built in a temporary sibling folder, then renamed); returns
-    the path of index.html."""
+    the path of index.html. ``second_truth``: another report folder whose headline is set beside this
+    one's (:mod:`analysis.truths`)."""
     cfg = cfg or ReportConfig()
     out = Path(out)
+    other = truths.read_second_truth(second_truth) if second_truth else None  # refused before any work
+    if other is not None and Path(second_truth).resolve() == out.resolve():
+        raise ValueError(f"{out}: the second truth must be another report folder than --out")
     _prepare_out(out)
     inputs = load_inputs(list(scores), list(counterfactuals))
     tmp = staging_dir(out.parent, out.name)
     try:
         (tmp / "figures").mkdir()
         (tmp / "tables").mkdir()
-        sections, meta = compute(inputs, cfg, tmp / "figures", dataset)
+        sections, meta = compute(inputs, cfg, tmp / "figures", dataset, other)
         for s in sections:
             for t in s.tables:
                 t.to_frame().to_csv(tmp / "tables" / f"{t.name}.csv", index=False)
         info = {"generated": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC"),
                 "scores": list(inputs.scores_paths), "counterfactuals": list(inputs.cf_dirs),
-                "notes": list(inputs.notes), "bootstrap": cfg.bootstrap, "seed": cfg.seed, **meta}
+                "bootstrap": cfg.bootstrap, "seed": cfg.seed, **meta}
+        info["notes"] = list(inputs.notes) + info.pop("extra_notes")
         (tmp / "index.html").write_text(render_html(sections, info, tmp / "figures"), encoding="utf-8")
         (tmp / "report.md").write_text(render_markdown(sections, info), encoding="utf-8")
         write_config(tmp / "config.toml", {"report": cfg, "inputs": {
             "scores": [str(Path(p).resolve()) for p in scores],
             "counterfactuals": [str(Path(d).resolve()) for d in counterfactuals],
-            **({"dataset": str(Path(dataset).resolve())} if dataset else {})}})
+            **({"dataset": str(Path(dataset).resolve())} if dataset else {}),
+            **({"second_truth": str(Path(second_truth).resolve())} if second_truth else {})}})
         if out.exists():
             old = out.with_name(f".{out.name}.old-{os.getpid()}")
             os.replace(out, old)
@@ -551,8 +605,8 @@ def render_markdown(sections: list[Section], info: dict) -> str:
             lines += [x for f, cap in s.figures for x in (f"![{cap}](figures/{f})", "", f"*{cap}*", "")]
             lines += _md_section(dataclasses.replace(s, figures=[], lead=""), heading=False)
     lines += [f"Generated {info['generated']} from {', '.join(info['scores'])} and {', '.join(info['counterfactuals'])}: "
-              f"{info['scenes']} scenes, {info['agents']} scored agents. Intervals: 95% bootstrap over scenes "
-              f"({info['bootstrap']} resamples, seed {info['seed']}); n = scenes.", ""]
+              f"{info['scenes']} scenes, {info['agents']} scored agents; simulated truth: {info['truth']}. Intervals: "
+              f"95% bootstrap over blocks of scenes ({info['bootstrap']} resamples, seed {info['seed']}); n = scenes.", ""]
     lines += [f"> {n}" for n in info["notes"]] + ([""] if info["notes"] else [])
     part = "answer"
     for s in sections:

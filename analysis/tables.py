@@ -305,6 +305,11 @@ def sparsity(cf: pd.DataFrame, floor: float) -> list[dict]:
                  "value": float((per > floor).mean()) if len(per) else None, "count": f"{int((per > floor).sum())} of {len(per)}"})
     rows.append({"quantity": "largest sim traj delta of a deletion [m]", "value": float(d.max()) if d.size else None,
                  "count": str(d.size)})
+    pl = cf.loc[cf["branch"] == "placebo", "sim_traj_delta"].to_numpy(float)
+    pl = pl[np.isfinite(pl)]
+    rows.append({"quantity": "share of scenes whose placebo deletion (a vehicle too far to matter) moved the ego > 1 mm",
+                 "value": float((pl > 1e-3).mean()) if pl.size else None,
+                 "count": f"{int((pl > 1e-3).sum())} of {pl.size}" if pl.size else "no placebo branch"})
     c2 = cf.loc[cf["branch"] == "control2", "sim_traj_delta"].to_numpy(float)
     rows.append({"quantity": "control vs control2: largest sim traj delta [m] (exact branching: 0)",
                  "value": float(np.nanmax(c2)) if c2.size and np.isfinite(c2).any() else None,

@@ -128,7 +128,7 @@ def test_page_parses_and_every_embedded_figure_decodes_as_a_png(small_report):
 
 def test_report_folder_holds_markdown_figures_tables_and_config(small_report):
     md = (small_report / "report.md").read_text()
-    for heading in ("Table 1, model-side", "Table 1, sim-side", "Table 2", "Table 3", "Breakdown", "10. Gallery"):
+    for heading in ("Table 1, model-side", "Table 1, sim-side", "Table 2", "Table 3", "Breakdown", "10. Why a vehicle matters", "11. Gallery"):
         assert heading in md
     figs = sorted(p.name for p in (small_report / "figures").glob("*.png"))
     assert "cell_maps.png" in figs and "delta_distribution.png" in figs

@@ -16,7 +16,8 @@ def register(sub: argparse._SubParsersAction) -> None:
             "removed agent, and write REPORT_DIR/index.html (one self-contained page), report.md, figures/*.png and "
             "tables/*.csv: the paper's Table 1-3 model-side and against the simulation, every scorer against the "
             "simulated ground truth, breakdowns and a gallery. Every correlation has a 95% bootstrap interval over "
-            "scenes and its number of scenes."),
+            "blocks of scenes ([report] block_seconds) and its number of scenes. --second-truth adds a section setting "
+            "this report's headline beside another report's (e.g. deterministic drivers vs driver noise)."),
     )
     p.add_argument("--scores", action="append", required=True, metavar="SCORES_PARQUET",
                    help="a scores.parquet (repeat for several, e.g. one per A2A kind)")
@@ -27,6 +28,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=args_.non_negative_int, default=None, help="seed of the bootstrap (default 0)")
     p.add_argument("--dataset", default=None, metavar="DATASET_DIR",
                    help="optional: a dataset folder (`attnimp dataset build`) to draw lanes in the gallery")
+    p.add_argument("--second-truth", default=None, metavar="REPORT_DIR",
+                   help="optional: another report folder of the same scenarios simulated another way (e.g. with driver "
+                        "noise); its headline is set beside this one's")
     p.add_argument("--config", default=None, metavar="FILE", help="TOML with a [report] section (see analysis.report.ReportConfig)")
     p.set_defaults(func=run)
 
@@ -40,6 +44,6 @@ def run(args: argparse.Namespace) -> int:
     over = {k: v for k, v in (("bootstrap", args.bootstrap), ("seed", args.seed)) if v is not None}
     if over:
         cfg = config.from_dict(ReportConfig, {**config.to_dict(cfg), **over}, "report")
-    index = build_report(args.scores, args.counterfactuals, args.out, cfg, args.dataset)
+    index = build_report(args.scores, args.counterfactuals, args.out, cfg, args.dataset, args.second_truth)
     print(f"report: {index}")
     return 0

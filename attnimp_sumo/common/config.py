@@ -728,8 +728,8 @@ class ReportConfig:
     bootstrap: resamples for every 95% interval (0 = no intervals).
     seed: seed of the bootstrap.
     block_seconds [s]: the bootstrap resamples blocks of scenes: the scenes of one run (scenario and seed)
-        whose t0 falls in the same window of this many seconds (several egos per branch time, horizons
-        that overlap and a shared signal cycle make them dependent); 0 = every scene its own block.
+        whose t0 falls in the same window of this many seconds (several egos per branch time and horizons
+        that overlap make them dependent); 0 = every scene its own block.
     attention: the layer aggregation used outside Table 3 ("attention_last" | "attention_max" |
         "attention_mean").
     relevant_attention: normalised attention at or above which an agent counts as relevant (Table 2).
@@ -741,7 +741,7 @@ class ReportConfig:
 
     bootstrap: int = 1000
     seed: int = 0
-    block_seconds: float = 60.0
+    block_seconds: float = 30.0
     attention: str = "attention_last"
     relevant_attention: float = 0.1
     placebo_quantile: float = 99.0

@@ -124,6 +124,10 @@ PRED_TRACK_COLUMNS = ("pred_after_x", "pred_after_y", "pred_before_x", "pred_bef
 #: Model-side deltas over every mode (a top-mode flip cannot make them jump; ``model.importance.mode_deltas``).
 #: Written since the mode-matched report; older scores files lack them (the report then says so).
 PRED_MODE_COLUMNS = ("pred_traj_delta_matched", "pred_traj_delta_weighted")
+#: Why a vehicle matters (``scoring.mechanisms``): ``relation`` the agent's relation class to the ego ("" on the
+#: remove_all row), ``ego_state`` the ego's state at t0 (every row). Older scores files lack them (the report
+#: then reads "unknown").
+MECHANISM_COLUMNS = ("relation", "ego_state")
 
 
 def counterfactuals(record_agents: bool = False) -> pa.Schema:
@@ -143,7 +147,7 @@ def scores(names: Sequence[str], layers: int) -> pa.Schema:
     fields += [(f"attention_{h}", _f64) for h in AGGREGATIONS]
     fields += [(f"score_{n}", _f64) for n in names] + [(f"rank_{n}", _i32) for n in names]
     fields += [(c, _f64) for c in PRED_COLUMNS] + [(c, lst) for c in PRED_TRACK_COLUMNS]
-    fields += [(c, _f64) for c in PRED_MODE_COLUMNS]
+    fields += [(c, _f64) for c in PRED_MODE_COLUMNS] + [(c, _s) for c in MECHANISM_COLUMNS]
     return pa.schema(fields)
 
 
@@ -159,7 +163,8 @@ def score_layers(columns: Iterable[str]) -> int:
 
 #: The columns every scores.parquet has, whatever its scorers (two A2A layers: the shipped predictors).
 SCORES_REQUIRED: tuple[str, ...] = tuple(
-    c for c in scores([], 2).names if not c.startswith("self_share") and c not in PRED_MODE_COLUMNS)
+    c for c in scores([], 2).names
+    if not c.startswith("self_share") and c not in PRED_MODE_COLUMNS and c not in MECHANISM_COLUMNS)
 #: The counterfactuals columns the report needs.
 COUNTERFACTUALS_REQUIRED = ("scene_id", "scenario", "ego_id", "branch", "removed_ids", "sim_traj_delta",
                             "sim_angular_delta", "common_steps", "ego_x", "ego_y")

@@ -4,7 +4,8 @@ process (numpy and pyarrow: neither torch nor libsumo).
 
 A scored scene is ``(view, scores)``: ``view`` the model's view of it (``model.importance.ModelView``: gamma_hat,
 self_share, the ego's prediction before and after each removal and the deltas), ``scores`` the per-agent
-score arrays of every scorer. NaN becomes null.
+score arrays of every scorer. NaN becomes null. Each row also carries the agent's relation class and the
+ego's state at t0 (:mod:`attnimp_sumo.scoring.mechanisms`).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import pyarrow as pa
 
 from attnimp_sumo.common import schemas
 from attnimp_sumo.scoring.attention import aggregate, rank_scores
+from attnimp_sumo.scoring.mechanisms import scene_labels
 
 
 def _num(v: float) -> float | None:
@@ -38,6 +40,7 @@ def scores_table(scenes: Sequence[Any], results: Sequence[tuple[Any, dict[str, n
         removed = 1.0 - view.self_share[:, None]  # (L, 1): the attention removed by remove_all
         ranks = {n: rank_scores(scores[n], dist) for n in names}
         before = view.pred_before.astype(np.float32)
+        relation, state = scene_labels(sc)
         for j in range(a):  # j = 0..A-2 the agents 1..A-1, j = A-1 the remove_all row
             agent = j < a - 1
             cols["scene_id"].append(sc.scene_id)
@@ -68,4 +71,6 @@ def scores_table(scenes: Sequence[Any], results: Sequence[tuple[Any, dict[str, n
             cols["pred_after_y"].append(after[:, 1].tolist())
             cols["pred_before_x"].append(before[:, 0].tolist())
             cols["pred_before_y"].append(before[:, 1].tolist())
+            cols["relation"].append(relation[j] if agent else "")
+            cols["ego_state"].append(state)
     return pa.Table.from_pydict(cols, schema=schema)
