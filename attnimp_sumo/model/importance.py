@@ -64,6 +64,7 @@ from attnimp_sumo.scoring.baselines import (
     score_closest_approach,
     score_distance,
     score_lane_relation,
+    score_lane_relation_mapped,
     score_ttc,
 )
 
@@ -357,6 +358,7 @@ def scorers(a2a_kind: str, cfg: ImportanceConfig | None = None) -> dict[str, Cal
     out["ttc"] = lambda s, v=None: score_ttc(s, v, cfg.horizon, cfg.dt)
     out["closest_approach"] = lambda s, v=None: score_closest_approach(s, v, cfg.horizon)
     out["lane_relation"] = lambda s, v=None: score_lane_relation(s, v, cfg.lane_lookahead)
+    out["lane_relation_mapped"] = lambda s, v=None: score_lane_relation_mapped(s, v, cfg.lane_lookahead)
     if a2a_kind == "transformer":
         out["softmax"] = score_softmax
     out["rollout"] = score_rollout
