@@ -1,0 +1,602 @@
+"""Counterfactual branches as scenes (``attnimp dataset branches``): the simulator's own counterfactuals as
+training and evaluation data. Numpy and pyarrow only (neither torch nor libsumo).
+
+A branch scene is its factual scene (built by :func:`attnimp_sumo.scenes.build.build_scene`, read from the
+factual dataset) with the branch applied (:func:`branch_scene`):
+
+- the same history, map, ego frame and every per-scene field: the deletion happens at t0, before the first
+  future step, so nothing before it changes;
+- the deleted agent(s) absent from every agent field (:func:`attnimp_sumo.scoring.attention.drop_agents`,
+  the model-side removal's own slicing);
+- every remaining agent's future (``fut_xy``, ``fut_yaw``, ``fut_valid``, at the scene's future steps) is
+  what it drove in the branch, from the branch's recorded agent tracks (``[counterfactual] record_agents``;
+  the ego's from ``ego_x`` / ``ego_y`` / ``ego_yaw``). An agent that left the simulation in the branch is
+  invalid from then on (zeros).
+
+**Anchored to the factual scene.** The harness records in its own ego frame (the pose polled at t0 in double
+precision), the dataset in the recording's (SUMO's FCD output writes the angle as float32), so a control branch's
+tracks equal the factual future only to ~2e-5 m (measured: 117 of 519 agents bit-identical on
+``/work/data/sup``). A branch is therefore applied per agent from its first *divergence* from the table's
+control branch: up to the first step at which the agent's recorded state (valid flag, x, y) differs in any
+bit from the control's, the future is the factual scene's (fork is exact, so that is the same state); from
+that step on it is the branch's recording. The control's scene is the factual scene array for array, an
+agent the deletion never reached keeps its factual future exactly (teleport masks included), and every
+difference between a branch scene and its factual scene is a difference the simulation made.
+
+**Yaw.** The recorded agent tracks hold no yaw (``COUNTERFACTUAL_AGENT_FIELDS``: x, y, valid), so after its
+divergence an agent's ``fut_yaw`` is the direction of its motion (the central difference of its recorded
+centres, one-sided at a gap or the end; held while it moves less than ``YAW_MIN_STEP`` per step, starting
+from its last known yaw). Applied to the factual futures of the default suite's train split (2,137 agents,
+167,136 valid steps) this rule is within 0.030 rad of SUMO's yaw at the 95th percentile, 0.13 rad at the 99th
+(1.6 % of steps off by more than 0.1 rad: turns at junctions, lane changes). The ego's yaw is recorded
+(``ego_yaw``) and used as is. No consumer reads ``fut_yaw`` today (the model's losses and metrics use
+``fut_xy``). A table that also carries ``agent_yaw`` (list<list<float32>>, ego frame) is used instead.
+
+**Skipped, never silently** (``build_report.json`` counts them by reason, with the first 1,000 listed): a branch
+in which the ego left the simulation before the last future step (``ego_left_in_branch``: a scene needs the ego
+over its whole window; 21 of 8,438 branches of the default suite's train split, so the deletions that let the
+ego reach its destination sooner are under-represented), recorded agents that are not the factual scene's
+(``agents_differ``), a control that does not replay the factual scene's future within ``REPLAY_TOLERANCE``
+(``control_not_factual``: then the counterfactual run is not the recorded one, and an anchored branch would
+splice two runs; 5 of the 1,296 scenes there, all of ``spider-s2`` (t0 = 280, 480, 560, 580 s), off by up to
+2.5 m, the other 1,291 replay it to 5e-5 m), a second copy of a branch (``duplicate_branch``).
+
+**A branch whose factual scene is not in the dataset** is skipped, counted and listed by id (with the reason
+``dataset build`` gave, when its report has one) in ``OUT/missing_factual.txt`` and ``build_report.json``, and the
+CLI prints the count and the first ids. Not refused: a branch point the dataset builder skipped (an ego that
+teleports in the window, a window past the recording) legitimately has branches but no scene, and one such scene
+must not block the rest. Counterfactuals none of whose scenes is in the dataset are refused (the wrong dataset).
+
+A teleport of an agent after its divergence is not masked with ``record.teleport_margin`` (the branch records
+presence only).
+
+**Ids.** ``<factual scene id>#<branch>[:<removed id>]``: ``...#control``, ``...#loo:car3``,
+``...#placebo:car40``, ``...#remove_all``, ``...#set:top3_distance``. The scenario, seed, t0 and ego fields
+stay the factual scene's, so the split, the population and the bootstrap block (``analysis.stats.block_key``
+reads the t0 part) are those of the factual scene. The index carries the factual scene id, the branch and
+the removed ids (:data:`BRANCH_INDEX_COLUMNS`) so no consumer has to parse the id; a dataset without those
+columns is all factual.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import shutil
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from attnimp_sumo.common import schemas
+from attnimp_sumo.common.geometry import wrap_angle
+from attnimp_sumo.common.scene import Scene
+from attnimp_sumo.scenes.build import SceneError
+from attnimp_sumo.scoring.attention import drop_agents
+
+#: The branch kinds ``--branches`` takes (``set`` = every ``set:<name>`` branch; ``set:<name>`` one of them).
+BRANCH_KINDS = ("control", "control2", "placebo", "loo", "remove_all", "set")
+DEFAULT_BRANCHES = ("loo", "remove_all", "control")
+#: The counterfactuals columns a branch scene needs beyond the ego's (``[counterfactual] record_agents``).
+AGENT_TRACK_COLUMNS = tuple(schemas.COUNTERFACTUAL_AGENT_FIELDS.names)
+_NEEDED = ("scene_id", "branch", "removed_ids", "ego_x", "ego_y", "ego_yaw", *AGENT_TRACK_COLUMNS)
+#: The extra columns of a branch dataset's index.parquet (after ``schemas.INDEX_COLUMNS``).
+BRANCH_INDEX = pa.schema([("factual_scene_id", pa.string()), ("branch", pa.string()),
+                          ("removed_ids", pa.list_(pa.string()))])
+BRANCH_INDEX_COLUMNS = tuple(BRANCH_INDEX.names)
+SEPARATOR = "#"
+#: A control branch must replay the factual scene's future to this [m] (the two ego frames differ by float32
+#: round-off, at most 5e-5 m measured), else the scene's branches are skipped (``control_not_factual``).
+REPLAY_TOLERANCE = 1e-3
+#: Below this displacement per step [m] an agent's derived yaw is held (its heading is undefined at rest).
+YAW_MIN_STEP = 0.02
+MISSING_FILE = "missing_factual.txt"
+RERUN_HINT = ("re-run `attnimp counterfactual` into a new --out with `[counterfactual] record_agents = true` in "
+              "its --config")
+
+
+def branch_scene_id(factual_id: str, branch: str, removed_ids: Sequence[str] = ()) -> str:
+    """``<factual id>#<branch>``, with ``:<removed id>`` for the one-vehicle branches (loo, placebo)."""
+    tag = branch
+    if branch in ("loo", "placebo") and len(removed_ids) == 1:
+        tag += f":{removed_ids[0]}"
+    return f"{factual_id}{SEPARATOR}{tag}"
+
+
+def wanted(branch: str, kinds: Sequence[str]) -> bool:
+    """Whether ``branch`` (a table's branch name) is one of ``kinds`` (``BRANCH_KINDS`` or ``set:<name>``)."""
+    return branch in kinds or ("set" in kinds and branch.startswith("set:"))
+
+
+def parse_kinds(text: str | Sequence[str]) -> tuple[str, ...]:
+    """``"loo,remove_all,control"`` -> a tuple; an unknown kind is one ValueError naming the known ones."""
+    items = [k.strip() for k in (text.split(",") if isinstance(text, str) else text) if k.strip()]
+    bad = [k for k in items if k not in BRANCH_KINDS and not (k.startswith("set:") and len(k) > 4)]
+    if bad or not items:
+        raise ValueError(f"--branches: unknown branch kind(s) {bad or [text]}; expected a comma-separated list of "
+                         f"{', '.join(BRANCH_KINDS)} (or set:<name>)")
+    return tuple(dict.fromkeys(items))
+
+
+# ========================================================================================== one branch
+
+
+@dataclasses.dataclass(frozen=True)
+class BranchTracks:
+    """One branch of counterfactuals.parquet with the agents' tracks, as arrays (the harness's ego frame).
+
+    ego_xy (n, 2) float32 [m], ego_yaw (n,) float32 [rad]: the ego after each of the n steps it was present.
+    agent_ids: the scene's other agents (every branch of a scene records the same list, the deleted ones
+    invalid); agent_xy (M, n, 2) float32 [m], agent_valid (M, n) bool; agent_yaw (M, n) float32 or None.
+    """
+
+    scene_id: str
+    branch: str
+    removed_ids: tuple[str, ...]
+    ego_xy: np.ndarray
+    ego_yaw: np.ndarray
+    agent_ids: tuple[str, ...]
+    agent_xy: np.ndarray
+    agent_valid: np.ndarray
+    agent_yaw: np.ndarray | None = None
+
+    @property
+    def steps(self) -> int:
+        return int(self.ego_xy.shape[0])
+
+    @classmethod
+    def from_row(cls, row: Mapping[str, Any]) -> BranchTracks:
+        """From one row of counterfactuals.parquet (a mapping of its columns, e.g. ``df.iloc[i]``)."""
+        missing = [c for c in _NEEDED if c not in row]
+        if missing:
+            if set(missing) & set(AGENT_TRACK_COLUMNS):
+                raise ValueError(f"branch {row.get('scene_id', '?')} {row.get('branch', '?')}: made without the "
+                                 f"agents' tracks (no {', '.join(AGENT_TRACK_COLUMNS)}); {RERUN_HINT}")
+            raise ValueError(f"branch row: missing column(s) {missing}")
+        n = len(row["ego_x"])
+        ids = tuple(str(a) for a in row["agent_ids"])
+
+        def stack(key: str, dtype: Any) -> np.ndarray:
+            vals = [np.asarray(v, dtype=dtype) for v in row[key]]
+            if any(v.shape != (n,) for v in vals):
+                raise ValueError(f"branch {row['scene_id']} {row['branch']}: {key} is not {len(ids)} x {n} steps")
+            return np.stack(vals) if vals else np.zeros((0, n), dtype=dtype)
+
+        has_yaw = "agent_yaw" in row and row["agent_yaw"] is not None
+        return cls(str(row["scene_id"]), str(row["branch"]), tuple(str(x) for x in row["removed_ids"]),
+                   np.column_stack([np.asarray(row["ego_x"], np.float32), np.asarray(row["ego_y"], np.float32)]),
+                   np.asarray(row["ego_yaw"], np.float32), ids,
+                   np.stack([stack("agent_x", np.float32), stack("agent_y", np.float32)], axis=-1),
+                   stack("agent_valid", bool), stack("agent_yaw", np.float32) if has_yaw else None)
+
+
+def _as_tracks(x: BranchTracks | Mapping[str, Any]) -> BranchTracks:
+    return x if isinstance(x, BranchTracks) else BranchTracks.from_row(x)
+
+
+def _all_agents(t: BranchTracks, f: int) -> tuple[np.ndarray, np.ndarray]:
+    """(A, f, 2) float32 xy and (A, f) bool valid, the ego first (padded invalid past the recorded steps)."""
+    m, n = t.agent_valid.shape[0], t.steps
+    xy = np.zeros((m + 1, f, 2), np.float32)
+    valid = np.zeros((m + 1, f), bool)
+    k = min(n, f)
+    xy[0, :k] = t.ego_xy[:k]
+    valid[0, :k] = True
+    xy[1:, :k] = t.agent_xy[:, :k]
+    valid[1:, :k] = t.agent_valid[:, :k]
+    return np.where(valid[..., None], xy, np.float32(0.0)), valid
+
+
+def motion_yaw(p0: np.ndarray, v0: np.ndarray, xy: np.ndarray, valid: np.ndarray,
+               min_step: float = YAW_MIN_STEP) -> np.ndarray:
+    """(A, F) float64 direction of motion [rad] at each future step, NaN where undefined.
+
+    p0 (A, 2) / v0 (A,): the positions and validity at t0; xy (A, F, 2) / valid (A, F) the future. The
+    central difference of the neighbouring valid positions (one-sided when a neighbour is invalid); NaN
+    when the agent moved less than ``min_step`` [m] per step or has no valid neighbour.
+    """
+    p = np.concatenate([p0[:, None, :].astype(np.float64), xy.astype(np.float64)], axis=1)  # (A, F + 1, 2)
+    v = np.concatenate([v0[:, None], valid], axis=1)
+    nxt_p = np.concatenate([p[:, 1:], p[:, -1:]], axis=1)
+    nxt_v = np.concatenate([v[:, 1:], np.zeros_like(v[:, :1])], axis=1)
+    prv_p = np.concatenate([p[:, :1], p[:, :-1]], axis=1)
+    prv_v = np.concatenate([np.zeros_like(v[:, :1]), v[:, :-1]], axis=1)
+    a = np.where((nxt_v & v)[..., None], nxt_p, p)  # the later end of the difference
+    b = np.where((prv_v & v)[..., None], prv_p, p)  # the earlier end
+    span = (nxt_v & v).astype(np.float64) + (prv_v & v)
+    d = a - b
+    ok = v & (span > 0) & (np.hypot(d[..., 0], d[..., 1]) > min_step * np.maximum(span, 1.0))
+    out = np.where(ok, np.arctan2(d[..., 1], d[..., 0]), np.nan)
+    return out[:, 1:]
+
+
+def branch_scene(factual: Scene, branch: BranchTracks | Mapping[str, Any],
+                 control: BranchTracks | Mapping[str, Any] | None = None) -> Scene:
+    """The scene of one branch of ``factual``: the deleted agents absent, the others' futures as driven in the
+    branch (module docstring). ``branch`` and ``control`` are rows of counterfactuals.parquet recorded with
+    ``record_agents`` (the control may be omitted when ``branch`` is the control). Validated.
+
+    Raises :class:`SceneError` (a ValueError with a ``reason``) when the branch cannot be a scene: the ego left
+    the simulation before the last future step (``ego_left_in_branch``), the recorded agents are not the
+    factual scene's (``agents_differ``: the dataset and the counterfactuals were made with another [scene]), or
+    the control does not replay the factual future to ``REPLAY_TOLERANCE`` (``control_not_factual``).
+    """
+    b = _as_tracks(branch)
+    c = _as_tracks(control) if control is not None else b
+    if c.branch != "control":
+        raise ValueError(f"branch {b.scene_id} {b.branch}: branch_scene needs the scene's control branch")
+    sid = factual.scene_id
+    if b.scene_id != sid or c.scene_id != sid:
+        raise ValueError(f"branch of scene {b.scene_id} (control of {c.scene_id}) applied to scene {sid}")
+    new_id = branch_scene_id(sid, b.branch, b.removed_ids)
+    others = tuple(str(x) for x in factual.agent_ids[1:])
+    for t in (b, c):
+        if t.agent_ids != others:
+            raise SceneError("agents_differ", f"scene {new_id}: the {t.branch} branch recorded agents "
+                                              f"{list(t.agent_ids)[:6]}, the factual scene has {list(others)[:6]} "
+                                              f"(made with another [scene] radius or max_agents?)")
+    f = factual.future_len
+    if c.steps < f:
+        raise SceneError("ego_left_in_control", f"scene {new_id}: the ego left the control branch after {c.steps} "
+                                                f"of {f} steps (the counterfactuals do not replay the dataset's run)")
+    if b.steps < f:
+        raise SceneError("ego_left_in_branch", f"scene {new_id}: the ego left the simulation after {b.steps} of {f} "
+                                               f"steps in the branch (a scene needs the ego over the whole window)")
+    bxy, bval = _all_agents(b, f)
+    cxy, cval = _all_agents(c, f)
+    off = factual.fut_valid & (~cval | (np.abs(cxy - factual.fut_xy).max(-1) > REPLAY_TOLERANCE))
+    if off.any():  # the counterfactual run is not the recorded one: its branches are not this scene's
+        a, k = np.argwhere(off)[np.argmin(np.argwhere(off)[:, 1])]
+        gap = float(np.abs(cxy[a, k] - factual.fut_xy[a, k]).max()) if cval[a, k] else math.inf
+        raise SceneError("control_not_factual", f"scene {new_id}: the control branch does not replay the recorded "
+                                                f"run ({factual.agent_ids[a]} off by {gap:.3g} m at future step "
+                                                f"{k + 1}); its branches are not branches of the dataset's scene")
+    same = (bval == cval) & (~bval | (bxy == cxy).all(-1))
+    undiverged = np.logical_and.accumulate(same, axis=1)  # (A, F): before the agent's first divergence
+    fut_valid = np.where(undiverged, factual.fut_valid, bval)
+    fut_xy = np.where(undiverged[..., None], factual.fut_xy, bxy).astype(np.float32)
+    # yaw: the factual's before the divergence; after it the ego's recorded yaw, the others' recorded one
+    # (agent_yaw) or their direction of motion; held over steps where it is undefined
+    known = undiverged & factual.fut_valid
+    val = np.where(known, factual.fut_yaw, np.float32(0.0)).astype(np.float64)
+    rec = np.full(known.shape, np.nan)
+    rec[0] = wrap_angle(b.ego_yaw[:f].astype(np.float64))
+    if b.agent_yaw is not None:
+        rec[1:] = wrap_angle(b.agent_yaw[:, :f].astype(np.float64))
+    else:
+        rec[1:] = motion_yaw(factual.hist_xy[:, -1], factual.hist_valid[:, -1], fut_xy, fut_valid)[1:]
+    take = ~known & fut_valid & np.isfinite(rec)
+    val[take] = rec[take]
+    known = known | take
+    full = np.concatenate([factual.hist_yaw[:, -1:].astype(np.float64), val], axis=1)
+    idx = np.where(np.concatenate([np.ones_like(known[:, :1]), known], axis=1), np.arange(f + 1), 0)
+    held = np.take_along_axis(full, np.maximum.accumulate(idx, axis=1), axis=1)[:, 1:]
+    fut_yaw = np.where(known, val, held)
+    fut_yaw = np.where(fut_valid, fut_yaw, 0.0).astype(np.float32)
+    fut_yaw = np.where(undiverged & factual.fut_valid, factual.fut_yaw, fut_yaw)  # bit for bit
+    scene = dataclasses.replace(factual, scene_id=new_id, fut_xy=fut_xy, fut_yaw=fut_yaw, fut_valid=fut_valid)
+    removed = set(b.removed_ids)
+    keep = [0] + [i for i in range(1, factual.num_agents) if str(factual.agent_ids[i]) not in removed]
+    return drop_agents(scene, keep).validate()
+
+
+# ====================================================================================== the tables
+
+
+def check_cf_dir(path: str | Path) -> Path:
+    """A counterfactuals folder whose table holds the agents' tracks, or one ValueError saying how to re-run."""
+    p = Path(path)
+    f = p / "counterfactuals.parquet"
+    if not p.is_dir():
+        raise ValueError(f"{p}: counterfactuals folder not found")
+    if not f.is_file():
+        why = (" (its run is unfinished: rerun the same `attnimp counterfactual` command)"
+               if (p / "parts").is_dir() else "")
+        raise ValueError(f"{p}: no counterfactuals.parquet{why}; expected a folder written by `attnimp counterfactual`")
+    try:
+        names = pq.read_schema(f).names
+    except Exception as e:  # noqa: BLE001 - pyarrow raises several types for a file that is not Parquet
+        raise ValueError(f"{f}: not a readable Parquet file ({type(e).__name__})") from None
+    if not set(AGENT_TRACK_COLUMNS) <= set(names):
+        raise ValueError(f"{f}: made without the agents' tracks (no {', '.join(AGENT_TRACK_COLUMNS)}); {RERUN_HINT}")
+    schemas.require(names, _NEEDED, f)
+    return p
+
+
+def _offsets(arr: pa.Array) -> np.ndarray:
+    lengths = pc.fill_null(pc.list_value_length(arr), 0).to_numpy(zero_copy_only=False).astype(np.int64)
+    return np.concatenate([[0], np.cumsum(lengths)])
+
+
+class BranchTable:
+    """The rows of one counterfactuals.parquet (filtered to the wanted branches and the controls) as flat
+    numpy arrays with offsets; :meth:`tracks` gives one row as :class:`BranchTracks`."""
+
+    def __init__(self, path: Path, kinds: Sequence[str]) -> None:
+        self.path = path
+        names = pq.read_schema(path).names
+        cols = [*_NEEDED, *(["agent_yaw"] if "agent_yaw" in names else [])]
+        t = pq.read_table(path, columns=cols)
+        br = t.column("branch").to_pylist()
+        keep = np.array([x == "control" or wanted(x, kinds) for x in br], dtype=bool)
+        t = t.filter(pa.array(keep)).combine_chunks()
+        self.scene_id = [str(x) for x in t.column("scene_id").to_pylist()]
+        self.branch = [str(x) for x in t.column("branch").to_pylist()]
+        self.removed = [tuple(x or ()) for x in t.column("removed_ids").to_pylist()]
+        self.agent_ids = [tuple(x or ()) for x in t.column("agent_ids").to_pylist()]
+        ex = t.column("ego_x").combine_chunks()
+        self.ego_off = _offsets(ex)
+        self.ego = {k: t.column(k).combine_chunks().flatten().to_numpy(zero_copy_only=False).astype(np.float32)
+                    for k in ("ego_x", "ego_y", "ego_yaw")}
+        self.agent: dict[str, np.ndarray] = {}
+        offs = []
+        for k in ("agent_x", "agent_y", "agent_valid", *(["agent_yaw"] if "agent_yaw" in cols else [])):
+            outer = t.column(k).combine_chunks()
+            inner = outer.flatten()
+            offs.append((_offsets(outer), _offsets(inner)))
+            self.agent[k] = inner.flatten().to_numpy(zero_copy_only=False)
+        self.outer_off, self.inner_off = offs[0]
+        if any(not (np.array_equal(o, self.outer_off) and np.array_equal(q, self.inner_off)) for o, q in offs):
+            raise ValueError(f"{path}: agent_x, agent_y and agent_valid do not have the same shapes (a damaged table)")
+        self.num_rows = t.num_rows
+
+    def tracks(self, i: int) -> BranchTracks:
+        """Row ``i`` as arrays (every agent of a row has the row's n steps: one contiguous (m, n) block)."""
+        e0, e1 = int(self.ego_off[i]), int(self.ego_off[i + 1])
+        n = e1 - e0
+        a0, a1 = int(self.outer_off[i]), int(self.outer_off[i + 1])
+        m = a1 - a0
+        v0, v1 = int(self.inner_off[a0]), int(self.inner_off[a1])
+        if v1 - v0 != m * n or m != len(self.agent_ids[i]):
+            raise ValueError(f"{self.path}: row {i} ({self.scene_id[i]} {self.branch[i]}): the agents' tracks are "
+                             f"not {len(self.agent_ids[i])} agents x {n} steps (a damaged table)")
+
+        def get(k: str, dtype: Any) -> np.ndarray:
+            return self.agent[k][v0:v1].astype(dtype, copy=False).reshape(m, n)
+
+        return BranchTracks(self.scene_id[i], self.branch[i], self.removed[i],
+                            np.column_stack([self.ego["ego_x"][e0:e1], self.ego["ego_y"][e0:e1]]),
+                            self.ego["ego_yaw"][e0:e1], self.agent_ids[i],
+                            np.stack([get("agent_x", np.float32), get("agent_y", np.float32)], axis=-1),
+                            get("agent_valid", bool),
+                            get("agent_yaw", np.float32) if "agent_yaw" in self.agent else None)
+
+
+# ===================================================================================== the dataset
+
+
+def _dataset_config(dataset: Path) -> dict[str, Any]:
+    from attnimp_sumo.common.config import read_toml
+
+    p = dataset / "config.toml"
+    return read_toml(p) if p.is_file() else {}
+
+
+def check_same_config(dataset: Path, ds_cfg: Mapping[str, Any], cf_dir: Path) -> None:
+    """Refuse counterfactuals made with another time grid, horizon or agent rule than the dataset (their
+    branches would not be its scenes' branches), in one line naming the key."""
+    from attnimp_sumo.common.config import HorizonConfig, SceneConfig, SimConfig, read_toml, to_dict
+
+    p = cf_dir / "config.toml"
+    cf = read_toml(p) if p.is_file() else {}
+    defaults = {"horizon": to_dict(HorizonConfig()), "scene": to_dict(SceneConfig()), "sim": to_dict(SimConfig())}
+    for sec, key in (("horizon", "history_steps"), ("horizon", "future_steps"), ("scene", "radius"),
+                     ("scene", "max_agents"), ("sim", "step_length")):
+        a = ds_cfg.get(sec, {}).get(key, defaults[sec][key])
+        b = cf.get(sec, {}).get(key, defaults[sec][key])
+        if a != b:
+            raise ValueError(f"{p}: made with [{sec}] {key} = {b!r}, the dataset {dataset} with {a!r}; its branches "
+                             f"are not the dataset's scenes (build the dataset with the counterfactuals' config)")
+
+
+def _index_table(rows: list[dict[str, Any]]) -> pa.Table:
+    schema = pa.schema(list(schemas.DATASET_INDEX) + list(BRANCH_INDEX))
+    return pa.Table.from_pylist(rows, schema=schema)
+
+
+def build_branch_dataset(cf_dirs: Sequence[str | Path], dataset: str | Path, out: str | Path, *,
+                         branches: Sequence[str] = DEFAULT_BRANCHES, shard_size: int | None = None,
+                         progress: bool = True) -> dict[str, Any]:
+    """The branches of ``cf_dirs`` (``attnimp counterfactual`` with ``record_agents``) whose factual scene is
+    in ``dataset`` -> a dataset folder at ``out`` (shards, ``index.parquet`` with :data:`BRANCH_INDEX_COLUMNS`,
+    ``config.toml``, ``build_report.json``) that every dataset consumer reads like any other. A branch scene
+    inherits its factual scene's split.
+
+    Refused in one line: a folder without the agents' tracks (with how to re-run), counterfactuals of another
+    horizon / agent rule / time grid, and counterfactuals none of whose scenes is in the dataset. Branches whose
+    factual scene is missing from the dataset (e.g. skipped by ``dataset build``) are skipped, counted and
+    listed by id in ``OUT/missing_factual.txt`` and ``build_report.json``. Returns the build report.
+    """
+    from tqdm import tqdm
+
+    from attnimp_sumo.common.config import write_config
+    from attnimp_sumo.common.files import atomic_write_bytes, publish, refuse_occupied, stage_for
+    from attnimp_sumo.scenes.shards import load_shard, read_index, shard_bytes
+
+    kinds = parse_kinds(branches)
+    if not cf_dirs:
+        raise ValueError("dataset branches: give at least one CF_DIR")
+    dataset = Path(dataset)
+    index = read_index(dataset)
+    ds_cfg = _dataset_config(dataset)
+    ds_sec = ds_cfg.get("dataset", {})
+    if ds_sec.get("kind") == "branches":
+        raise ValueError(f"{dataset}: a branch dataset; --dataset takes the factual dataset it was built from "
+                         f"({ds_sec.get('factual_dataset', '?')})")
+    if shard_size is None:
+        shard_size = int(ds_sec.get("shard_size", 256))
+    if shard_size < 1:
+        raise ValueError(f"--shard-size: expected >= 1, got {shard_size}")
+    dirs = [check_cf_dir(d) for d in cf_dirs]
+    for d in dirs:
+        check_same_config(dataset, ds_cfg, d)
+    out = refuse_occupied(out)
+
+    t_start, c_start = time.perf_counter(), time.process_time()
+    tables = [BranchTable(d / "counterfactuals.parquet", kinds) for d in dirs]
+    read_s = time.perf_counter() - t_start
+    # per factual scene: (table, control row or -1, wanted rows), in table order
+    plan: dict[str, list[tuple[int, int, list[int]]]] = {}
+    for ti, t in enumerate(tables):
+        per: dict[str, tuple[int, list[int]]] = {}
+        for i in range(t.num_rows):
+            ctrl, rows = per.setdefault(t.scene_id[i], (-1, []))
+            if t.branch[i] == "control" and ctrl < 0:
+                per[t.scene_id[i]] = (i, rows)
+            if wanted(t.branch[i], kinds):
+                rows.append(i)
+        for sid, (ctrl, rows) in per.items():
+            if rows:
+                plan.setdefault(sid, []).append((ti, ctrl, rows))
+    known = set(index["scene_id"].astype(str))
+    missing = sorted(s for s in plan if s not in known)
+    n_missing_rows = sum(len(r) for s in missing for _, _, r in plan[s])
+    if plan and len(missing) == len(plan):
+        raise ValueError(f"{dataset}: holds none of the {len(plan)} scenes of the counterfactuals (e.g. "
+                         f"{', '.join(missing[:3])}); give the dataset built from the same run folders")
+    if not plan:
+        raise ValueError(f"{', '.join(map(str, dirs))}: no branch of kind {', '.join(kinds)} (change --branches)")
+    skipped_by_build = {}
+    rep_p = dataset / "build_report.json"
+    if missing and rep_p.is_file():
+        try:
+            listed = json.loads(rep_p.read_text()).get("skipped_scenes", [])
+            skipped_by_build = {s["scene_id"]: s["reason"] for s in listed}
+        except (ValueError, KeyError, TypeError):
+            skipped_by_build = {}
+
+    split_of = dict(zip(index["scene_id"].astype(str), index["split"].astype(str), strict=True))
+    shards = list(dict.fromkeys(index.loc[index["scene_id"].isin(set(plan)), "shard"]))
+    tmp = stage_for(out)
+    try:
+        index_rows: list[dict[str, Any]] = []
+        built: list[Scene] = []
+        meta: list[tuple[str, str, tuple[str, ...], str]] = []
+        skipped: dict[str, int] = {}
+        skipped_list: list[dict[str, str]] = []
+        kinds_built: dict[str, int] = {}
+        seen: set[str] = set()
+        shard_no = 0
+        apply_s = apply_cpu = 0.0
+        n_built = 0
+
+        def skip(reason: str, sid: str, msg: str) -> None:
+            skipped[reason] = skipped.get(reason, 0) + 1
+            if len(skipped_list) < 1000:
+                skipped_list.append({"scene_id": sid, "reason": reason, "message": msg})
+
+        def flush() -> None:
+            nonlocal shard_no
+            if not built:
+                return
+            name = f"shard-{shard_no:05d}.npz"
+            atomic_write_bytes(tmp / name, shard_bytes(built))
+            for s, (fid, br, rem, split) in zip(built, meta, strict=True):
+                index_rows.append(dict(scene_id=s.scene_id, scenario=s.scenario, split=split, shard=name,
+                                       num_agents=s.num_agents, num_nodes=s.num_nodes, seed=s.seed, t0=s.t0,
+                                       ego_id=s.ego_id, factual_scene_id=fid, branch=br, removed_ids=list(rem)))
+            shard_no += 1
+            built.clear()
+            meta.clear()
+
+        total = sum(len(r) for s, v in plan.items() if s in known for _, _, r in v)
+        bar = tqdm(total=total, desc="branches", unit="branch", disable=not progress, file=sys.stderr)
+        for shard in shards:
+            for fact in load_shard(dataset / shard):
+                if fact.scene_id not in plan:
+                    continue
+                for ti, ctrl, rows in plan[fact.scene_id]:
+                    t = tables[ti]
+                    control = t.tracks(ctrl) if ctrl >= 0 else None
+                    for i in rows:
+                        w0, c0 = time.perf_counter(), time.process_time()
+                        sid = branch_scene_id(fact.scene_id, t.branch[i], t.removed[i])
+                        try:
+                            if control is None:
+                                raise SceneError("no_control", f"scene {sid}: {t.path} has no control branch of "
+                                                               f"{fact.scene_id}")
+                            if sid in seen:
+                                raise SceneError("duplicate_branch",
+                                                 f"scene {sid}: already built from an earlier CF_DIR")
+                            scene = branch_scene(fact, t.tracks(i), control)
+                            seen.add(sid)
+                            built.append(scene)
+                            meta.append((fact.scene_id, t.branch[i], t.removed[i], split_of[fact.scene_id]))
+                            kind = "set" if t.branch[i].startswith("set:") else t.branch[i]
+                            kinds_built[kind] = kinds_built.get(kind, 0) + 1
+                            n_built += 1
+                        except SceneError as e:
+                            skip(e.reason, sid, str(e))
+                        apply_s += time.perf_counter() - w0
+                        apply_cpu += time.process_time() - c0
+                        if len(built) >= shard_size:
+                            flush()
+                        bar.update(1)
+        flush()
+        bar.close()
+        if n_built == 0:
+            why = ", ".join(f"{k}: {v}" for k, v in sorted(skipped.items())) or "none"
+            raise ValueError(f"no branch scene built from {total} branch(es) (skipped: {why}); see the first: "
+                             f"{skipped_list[0]['message'] if skipped_list else '-'}")
+        atomic_write_bytes(tmp / "index.parquet", _pq_bytes(_index_table(index_rows)))
+        total_s, total_cpu = time.perf_counter() - t_start, time.process_time() - c_start
+        if missing:
+            lines = [f"{s}\t{sum(len(r) for _, _, r in plan[s])}\t{skipped_by_build.get(s, '')}" for s in missing]
+            (tmp / MISSING_FILE).write_text("# factual scene id\tbranches\treason dataset build skipped it\n"
+                                            + "\n".join(lines) + "\n")
+        sections = {k: ds_cfg[k] for k in ("horizon", "scene") if k in ds_cfg}
+        sections["dataset"] = {"shard_size": shard_size, "features": list(ds_sec.get("features", ())),
+                               "kind": "branches", "factual_dataset": str(dataset.resolve()),
+                               "counterfactuals": [str(d.resolve()) for d in dirs], "branches": list(kinds)}
+        sections["sim"] = {"step_length": float(ds_cfg.get("sim", {}).get("step_length", 0.1))}
+        write_config(tmp / "config.toml", sections)
+        reasons: dict[str, int] = {}
+        for s in missing:
+            r = skipped_by_build.get(s, "not in the dataset")
+            reasons[r] = reasons.get(r, 0) + 1
+        report = {
+            "built": n_built, "branches": kinds_built,
+            "factual_scenes": len({m["factual_scene_id"] for m in index_rows}),
+            "skipped": skipped, "shards": shard_no,
+            "missing_factual": {"scenes": len(missing), "branches": n_missing_rows, "why": reasons,
+                                "first": missing[:20], "file": MISSING_FILE if missing else ""},
+            "counterfactuals": [{"path": str(d.resolve()), "rows_read": t.num_rows}
+                                for d, t in zip(dirs, tables, strict=True)],
+            # timings [s]: the whole build (reading the tables and the factual shards, applying, writing the
+            # shards) and the application of the branches alone (branch_scene and its row's arrays)
+            "seconds": round(total_s, 3), "cpu_seconds": round(total_cpu, 3), "read_seconds": round(read_s, 3),
+            "apply_seconds": round(apply_s, 3), "apply_cpu_seconds": round(apply_cpu, 3),
+            "seconds_per_1000_branches": round(1000 * total_s / n_built, 3),
+            "cpu_seconds_per_1000_branches": round(1000 * total_cpu / n_built, 3),
+            "apply_seconds_per_1000_branches": round(1000 * apply_s / n_built, 3),
+            "skipped_scenes": skipped_list,
+        }
+        (tmp / "build_report.json").write_text(json.dumps(report, indent=2))
+        refuse_occupied(out, own=(tmp.name,))
+        publish(tmp, out, last=("index.parquet",))
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return report
+
+
+def _pq_bytes(table: pa.Table) -> bytes:
+    sink = pa.BufferOutputStream()
+    pq.write_table(table, sink)
+    return sink.getvalue().to_pybytes()
+
+
+def is_branch_dataset(path: str | Path) -> bool:
+    """Whether the dataset at ``path`` was written by :func:`build_branch_dataset` (its config's [dataset] kind)."""
+    return _dataset_config(Path(path)).get("dataset", {}).get("kind") == "branches"
+
+
+__all__ = ["BRANCH_INDEX_COLUMNS", "BRANCH_KINDS", "BranchTable", "BranchTracks", "branch_scene", "branch_scene_id",
+           "build_branch_dataset", "check_cf_dir", "motion_yaw", "parse_kinds"]
