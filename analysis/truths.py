@@ -61,8 +61,11 @@ def _stat(row: pd.Series | dict, col: str) -> Stat:
         return Stat.na(str(row.get(f"{col} note") or "undefined"))
     lo, hi = row.get(f"{col} lo"), row.get(f"{col} hi")
     n = row.get(f"{col} n_scenes")
-    f = (lambda x: None if x is None or (isinstance(x, float) and math.isnan(x)) else float(x))
-    return Stat(float(v), f(lo), f(hi), int(n) if n is not None and not pd.isna(n) else 0)
+    return Stat(float(v), _num(lo), _num(hi), int(n) if n is not None and not pd.isna(n) else 0)
+
+
+def _num(x: object) -> float | None:
+    return None if x is None or (isinstance(x, float) and math.isnan(x)) else float(x)  # type: ignore[arg-type]
 
 
 def _frame(rows: list[dict]) -> pd.DataFrame:

@@ -471,3 +471,31 @@ def test_agents_removed_together_are_joined_by_their_set_branch(tmp_path):
     assert rows[0]["scenes"] == 30 and rows[0]["Pearson, summed attention vs sim traj delta"].ok
     no_sets = inputs.cf[~inputs.cf["branch"].str.startswith("set:")]
     assert T.joint_removals(inputs.agents, no_sets, _ctx(inputs, 100)) == []
+
+
+def test_second_truth_sets_both_headlines_side_by_side_and_names_each_truth(tmp_path, small_report):
+    sp, cd, _ = write_synthetic(tmp_path / "in", n_scenes=30, seed=8)
+    (cd / "config.toml").write_text("[sim]\ndeterministic_drivers = true\n")
+    out = tmp_path / "rep"
+    build_report([sp], [cd], out, FAST, second_truth=small_report)
+    md = (out / "report.md").read_text()
+    assert "# Two ground truths" in md and "This report's truth: deterministic drivers" in md
+    two = pd.read_csv(out / "tables" / "two_truths.csv")
+    mine = pd.read_csv(out / "tables" / "headline.csv")
+    theirs = pd.read_csv(small_report / "tables" / "headline.csv")
+    # every (population, scorer) of both headlines, each truth's number taken from its own report
+    assert set(zip(two.population, two.scorer, strict=True)) == (set(zip(mine.population, mine.scorer, strict=True))
+                                                                  | set(zip(theirs.population, theirs.scorer, strict=True)))
+    row = two[(two.population == "all scenes") & (two.scorer == "random")].iloc[0]
+    a = mine[(mine.population == "all scenes") & (mine.scorer == "random")].iloc[0]
+    b = theirs[(theirs.population == "all scenes") & (theirs.scorer == "random")].iloc[0]
+    assert row["precision@1 (deterministic drivers)"] == pytest.approx(a["precision@1"])
+    other = [c for c in two.columns if c.startswith("precision@1 (") and "deterministic" not in c and not c.endswith(
+        (" lo", " hi", " n_scenes", " note"))]
+    assert len(other) == 1 and row[other[0]] == pytest.approx(b["precision@1"])
+    sparsity = pd.read_csv(out / "tables" / "two_truths_sparsity.csv")
+    assert any("placebo" in q for q in sparsity.quantity)
+    # not a report folder: one line, before anything is written
+    with pytest.raises(ValueError, match="no report folder"):
+        build_report([sp], [cd], tmp_path / "rep2", FAST, second_truth=tmp_path / "in")
+    assert not (tmp_path / "rep2").exists()

@@ -20,7 +20,7 @@ from attnimp_sumo.cli.args import OneLineParser
 # Modules that provide subcommands, in the order --help lists them. A module that is not there yet
 # is skipped, so the command works while the project grows.
 SUBCOMMAND_MODULES = (
-    "scenarios", "simulate", "dataset", "train", "evaluate", "score", "counterfactual",
+    "scenarios", "simulate", "dataset", "train", "train_scorer", "evaluate", "score", "counterfactual",
     "report", "demo", "experiment", "cosim", "bench",
     "export_branch",
 )

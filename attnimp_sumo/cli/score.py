@@ -28,6 +28,10 @@ pred_error_delta [m] (ADE vs the factual future), pred_angular_delta [rad], pred
 top-mode prediction after the removal) and pred_before_x/_y (before). The remove_all row holds the deltas
 of removing every other agent and gamma_* = the attention removed (1 - self share). Undefined values are
 null, never NaN. The resolved config is written beside the table (scores.config.toml).
+
+With --supervised SUP.pt (a checkpoint of `attnimp train-scorer`) the scorer `supervised` is added
+(score_supervised: the predicted log10 of the simulated traj delta [m]; rank_supervised). It is refused
+for a CKPT other than the predictor it was trained with, and for a dataset without a feature it reads.
 """
 
 
@@ -45,6 +49,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--threads", type=args_.non_negative_int, default=1, metavar="N",
                    help="torch CPU threads (default 1: these small tensors gain little from more, and on 2 "
                         "shared cores a second thread made scoring 5x slower)")
+    p.add_argument("--supervised", metavar="SUP_PT", help="a supervised scorer of `attnimp train-scorer` "
+                   "(OUT/supervised.pt) trained with CKPT: adds score_supervised / rank_supervised")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=main)
 
@@ -76,12 +82,20 @@ def main(args: argparse.Namespace) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     model = load_checkpoint(args.checkpoint)
+    supervised = None
+    if args.supervised:
+        from attnimp_sumo.model.supervised import load_scorer
+
+        supervised = load_scorer(args.supervised)
+        supervised.check_predictor(model, args.checkpoint)
+        supervised.check_dataset(args.dataset)
     n = write_scores(model, args.dataset, out, cfg, args.split, args.batch_size, total=len(index),
-                     progress=not args.quiet)
+                     progress=not args.quiet, supervised=supervised)
     write_config(config_path(out), {
         "importance": cfg,
         "score": {"checkpoint": str(Path(args.checkpoint).resolve()), "dataset": str(Path(args.dataset).resolve()),
-                  "split": args.split or "", "batch_size": args.batch_size, "a2a_kind": model.cfg.a2a_kind},
+                  "split": args.split or "", "batch_size": args.batch_size, "a2a_kind": model.cfg.a2a_kind,
+                  "supervised": str(Path(args.supervised).resolve()) if args.supervised else ""},
         "model": model.cfg,
     })
     print(f"{out}: {n['scenes']} scenes, {n['agent_rows']} agent rows (+{n['scenes']} remove_all rows)",

@@ -42,8 +42,10 @@ def _scene_groups(dataset: str | Path, split: str | None, size: int) -> Iterator
 
 
 def write_scores(model: Any, dataset: str | Path, out: Path, cfg: Any, split: str | None, batch_size: int,
-                 total: int | None = None, progress: bool = True) -> dict[str, int]:
-    """Score the dataset into ``out`` (written to a temporary name, renamed when complete)."""
+                 total: int | None = None, progress: bool = True, supervised: Any = None) -> dict[str, int]:
+    """Score the dataset into ``out`` (written to a temporary name, renamed when complete). ``supervised``: a
+    ``model.supervised.SupervisedScorer`` trained with ``model``; it adds the ``supervised`` scorer (the last
+    score column)."""
     import pyarrow.parquet as pq
     from tqdm import tqdm
 
@@ -53,6 +55,9 @@ def write_scores(model: Any, dataset: str | Path, out: Path, cfg: Any, split: st
     check_inputs(model.cfg, dataset)
     kind = model.cfg.a2a_kind
     names = list(scorers(kind, cfg))
+    if supervised is not None:  # the supervised scorer (model/supervised.py): refused for another predictor
+        supervised.check_dataset(dataset)
+        names.append("supervised")
     schema = schemas.scores(names, model.cfg.a2a_layers)
     out.parent.mkdir(parents=True, exist_ok=True)
     clean_stale(out.parent, out.name)  # what a killed earlier run left
@@ -63,6 +68,10 @@ def write_scores(model: Any, dataset: str | Path, out: Path, cfg: Any, split: st
                                                            disable=not progress, file=sys.stderr) as bar:
             for group in _scene_groups(dataset, split, batch_size):
                 results = score_scenes(model, group, cfg)
+                if supervised is not None:
+                    extra = supervised.score(model, group, [view for view, _ in results])
+                    for (_, by_name), sc_sup in zip(results, extra, strict=True):
+                        by_name["supervised"] = sc_sup
                 table = scores_table(group, results, kind, names, model.cfg.a2a_layers)
                 writer.write_table(table)
                 counts["scenes"] += len(group)
