@@ -447,11 +447,12 @@ def later_stages(study: Study, work: Path, train: bool = False) -> list[Stage]:
     else:
         ckpts = [(Path(c).stem, checkpoint_path(c)) for c in s.checkpoints]
     scores = []
-    for name, ck in ckpts:
+    for i, (name, ck) in enumerate(ckpts):
         out = work / f"scores-{name}.parquet"
         scores.append(out)
+        extra = ["--supervised", str(checkpoint_path(s.supervised))] if s.supervised and i == 0 and not train else []
         stages.append(Stage(f"score {name}", out, ["score", "--checkpoint", str(ck), "--dataset", str(dataset),
-                                                    "--out", str(out), "--threads", "1"], group="score"))
+                                                    "--out", str(out), "--threads", "1", *extra], group="score"))
     cf = work / "counterfactuals"
     cf_argv = ["counterfactual", *map(str, run_dirs), "--out", str(cf), "--config", str(cfgs["counterfactual"])]
     if s.scenes_per_run:
@@ -612,5 +613,8 @@ def _without_empty_entries(data: dict[str, Any]) -> dict[str, Any]:
         data = {k: v for k, v in data.items() if k != "counterfactual"}
     sec = data.get("study")
     if isinstance(sec, dict) and sec.get("scenario") == []:
-        data = {**data, "study": {k: v for k, v in sec.items() if k != "scenario"}}
+        sec = {k: v for k, v in sec.items() if k != "scenario"}
+        data = {**data, "study": sec}
+    if isinstance(sec, dict) and sec.get("supervised") == "":  # folders made before the option existed resume
+        data = {**data, "study": {k: v for k, v in sec.items() if k != "supervised"}}
     return data

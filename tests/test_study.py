@@ -4,6 +4,7 @@ refused in one line before anything is written; the presets plan exactly the sta
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import shutil
 import tomllib
@@ -386,6 +387,20 @@ def test_the_smallest_preset_plans_the_stages_it_always_planned(tmp_path: Path) 
     trained = [st.name for st in later_stages(study, w, train=True)]
     assert trained[:3] == ["simulate arterial-s1", "simulate bologna-pasubio", "dataset"]
     assert trained[3:5] == ["train", "score trained"]
+
+
+def test_a_supervised_scorer_is_scored_with_the_first_checkpoint_only(tmp_path: Path) -> None:
+    w = tmp_path.resolve()
+    base = PRESETS["smallest"]
+    study = dataclasses.replace(base, study=dataclasses.replace(base.study, checkpoints=("lanegcn", "transformer"),
+                                                                supervised="supervised"))
+    _stub_scenarios(w, study)
+    argv = {st.name: st.argv for st in later_stages(study, w, train=False)}
+    sup = str(SHIPPED_CHECKPOINTS / "supervised.pt")
+    assert argv["score lanegcn"][-2:] == ["--supervised", sup]
+    assert "--supervised" not in argv["score transformer"]
+    # the record of a study without one is the record written before the option existed
+    assert "supervised" not in study_record(base)["study"] and study_record(study)["study"]["supervised"] == "supervised"
 
 
 @pytest.mark.parametrize("name", ["demo", "smallest", "experiment", "experiment-pilot", "experiment-deterministic"])

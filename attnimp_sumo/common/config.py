@@ -625,6 +625,9 @@ class StudyConfig:
     workers: counterfactual worker processes, and how many independent single-core stages run at once
         (0 = the number of cores).
     bootstrap: bootstrap resamples of the report.
+    supervised: a supervised importance scorer (``attnimp train-scorer``: a shipped name such as
+        "supervised", or a path; "" = none), added to the scores of the *first* checkpoint, the predictor it
+        was trained with (``attnimp score --supervised``; another predictor is refused).
     scenario: scenario entries (``[[study.scenario]]`` tables, :class:`ScenarioEntry`): a user's own
         ``.sumocfg`` or scenario folders, each imported into the study and simulated per seed. Entry
         names are unique (the Pasubio shorthand's ``bologna-pasubio`` included), and so are their run
@@ -642,6 +645,7 @@ class StudyConfig:
     train_config: str = "demo"
     workers: int = 0
     bootstrap: int = 1000
+    supervised: str = ""
     scenario: tuple[ScenarioEntry, ...] = ()
 
     def __post_init__(self) -> None:
