@@ -15,6 +15,7 @@ comparison needs no second pass over the raw tables.
 from __future__ import annotations
 
 import math
+import re
 import tomllib
 from pathlib import Path
 
@@ -92,13 +93,18 @@ def compare(headline_rows: list[dict], sparsity_rows: list[dict], label: str, ot
                      f"Spearman ({label})": _stat(a, "Spearman"),
                      f"Spearman ({their_label})": _stat(b, "Spearman")})
     spars = []
-    other_sp = dict(zip(their_sparsity["quantity"], zip(their_sparsity["value"], their_sparsity["count"], strict=True),
-                        strict=True))
+    other_sp = dict(zip(map(_quantity_key, their_sparsity["quantity"]),
+                        zip(their_sparsity["value"], their_sparsity["count"], strict=True), strict=True))
     for s in sparsity_rows:
-        v2, c2 = other_sp.get(s["quantity"], (None, ""))
+        v2, c2 = other_sp.get(_quantity_key(s["quantity"]), (None, ""))
         spars.append({"quantity": s["quantity"], label: s["value"], f"{label}: count": s["count"],
                       their_label: None if v2 is None or pd.isna(v2) else float(v2), f"{their_label}: count": c2})
     return rows, spars, _sentences(rows, label, their_label)
+
+
+def _quantity_key(q: str) -> str:
+    """A sparsity quantity without its numbers in brackets (each truth has its own noise floor)."""
+    return re.sub(r" \([0-9.e+-]+ m\)", "", str(q))
 
 
 def _best(rows: list[dict], pop: str, col: str) -> tuple[str, Stat] | None:
@@ -108,12 +114,14 @@ def _best(rows: list[dict], pop: str, col: str) -> tuple[str, Stat] | None:
 
 def _sentences(rows: list[dict], label: str, their_label: str) -> list[str]:
     out = []
+    ca, cb = f"precision@1 ({label})", f"precision@1 ({their_label})"
     for pop in dict.fromkeys(r["population"] for r in rows):
-        a = _best(rows, pop, f"precision@1 ({label})")
-        b = _best(rows, pop, f"precision@1 ({their_label})")
+        a = _best(rows, pop, ca)
+        b = _best(rows, pop, cb)
         if a is None or b is None:
             continue
-        same = "the same scorer" if a[0] == b[0] else "a different scorer"
-        out.append(f"{pop}: first by precision@1 under {label} is {a[0]} ({a[1].value:.2f}), under {their_label} "
-                   f"{b[0]} ({b[1].value:.2f}): {same}.")
+        there = next((r[cb] for r in rows if r["population"] == pop and r["scorer"] == a[0]), None)
+        tail = (f"; {a[0]} gets {there.value:.2f} there" if a[0] != b[0] and there is not None and there.ok else "")
+        out.append(f"{pop}: the best precision@1 is {a[0]}'s ({a[1].value:.2f}) under {label}, {b[0]}'s "
+                   f"({b[1].value:.2f}) under {their_label}{tail}.")
     return out
