@@ -26,14 +26,13 @@ are ratios of per-scene sums, quantiles weighted by the resampled scene counts);
 from __future__ import annotations
 
 import dataclasses
-import io
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
 from analysis import stats as st
-from analysis.figures import DPI, plt
+from analysis.figures import _empty, _png, plt
 from analysis.stats import Stat
 
 #: The class orders (as :mod:`attnimp_sumo.scoring.mechanisms`; kept here so that the report does not need it).
@@ -281,19 +280,6 @@ def mechanism_report_tables(m: Mechanisms):
                               "the ego state); recall@k: share of the class's deletions above the floor ranked in the "
                               "scorer's top k of their scene." + note, empty="no scorer"),
     ]
-
-
-def _png(fig) -> bytes:
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=DPI)
-    plt.close(fig)
-    return buf.getvalue()
-
-
-def _empty(ax, text: str) -> None:
-    ax.text(0.5, 0.5, text, ha="center", va="center", transform=ax.transAxes, fontsize=9, wrap=True)
-    ax.set_xticks([])
-    ax.set_yticks([])
 
 
 def mechanism_figure(m: Mechanisms) -> bytes:

@@ -369,6 +369,7 @@ def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | No
         return [(f"{stem}_{k}.png", f"[{k}] ") for k in kinds]
 
     att = cfg.attention
+    sparsity_rows = T.sparsity(inputs.cf, floor)
     auroc_n = stats.auroc_resamples(cfg.bootstrap, int(np.isfinite(a0["sim_traj_delta"].to_numpy(float)).sum()))
     pop_names = [f"{n} ({c} scenes)" if c else f"{n} (no scenes)" for n, c in hl.populations if n != T.ALL_SCENES]
     answer_section = Section(
@@ -462,7 +463,7 @@ def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | No
                 f"other rows: 95% bootstrap over blocks of scenes ({_blocks_text(cfg)}). {floor_text}. nearest_ahead is derived here "
                 f"from x and distance (the nearest vehicle ahead first); the others come from the scores file.",
                 [T.Table("sim_sparsity", "How sparse the simulated ground truth is", ["quantity", "value", "count"],
-                         T.sparsity(inputs.cf, floor)),
+                         sparsity_rows),
                  T.Table("scorers_vs_sim", "Scorers against the simulation", list(t7[0].keys()) if t7 else ["A2A", "scorer"], t7)],
                 [(f, k + "precision@1 of every scorer (attention in orange).") for f, k in fk("scorers_precision_at_1")]
                 + [(f, k + "Spearman per scene of every scorer.") for f, k in fk("scorers_spearman")],
@@ -503,7 +504,6 @@ def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | No
     ]
     label = truths.truth_label(inputs.cf_dirs)
     if second_truth is not None:
-        sparsity_rows = T.sparsity(inputs.cf, floor)
         rows2, spars2, said = truths.compare(hl.rows, sparsity_rows, label, second_truth)
         sections.insert(1, Section(
             "Two truths",

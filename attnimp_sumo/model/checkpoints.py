@@ -64,6 +64,16 @@ def save_checkpoint(path: str | Path, model: Predictor, train_cfg: TrainConfig |
     os.replace(tmp, p)
 
 
+def read_torch_file(p: Path, what: str) -> Any:
+    """The object saved in ``p`` (CPU), or one ValueError line: ``<p>: <what> not found`` or not readable."""
+    if not p.is_file():
+        raise ValueError(f"{p}: {what} not found")
+    try:
+        return torch.load(p, map_location="cpu", weights_only=False)
+    except Exception as e:  # noqa: BLE001 - any unreadable file is the same user error
+        raise ValueError(f"{p}: not a readable torch checkpoint ({type(e).__name__})") from None
+
+
 def read_checkpoint(path: str | Path, expected: ModelConfig | None = None) -> tuple[Predictor, dict[str, Any]]:
     """Load a checkpoint strictly: (model in eval mode, the raw checkpoint dict).
 
@@ -72,12 +82,7 @@ def read_checkpoint(path: str | Path, expected: ModelConfig | None = None) -> tu
     architecture exactly, and NaN or infinite weights.
     """
     p = Path(path)
-    if not p.is_file():
-        raise ValueError(f"{p}: checkpoint not found")
-    try:
-        ck = torch.load(p, map_location="cpu", weights_only=False)
-    except Exception as e:  # noqa: BLE001 - any unreadable file is the same user error
-        raise ValueError(f"{p}: not a readable torch checkpoint ({type(e).__name__})") from None
+    ck = read_torch_file(p, "checkpoint")
     if not isinstance(ck, dict) or ck.get("format") != FORMAT:
         raise ValueError(f"{p}: not an attnimp predictor checkpoint (format {ck.get('format') if isinstance(ck, dict) else None!r})")
     if ck.get("format_version") != FORMAT_VERSION:

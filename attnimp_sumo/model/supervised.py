@@ -430,14 +430,10 @@ def load_scorer(path: str | Path) -> SupervisedScorer:
     """A scorer checkpoint, read strictly: another format, version or feature version, weights that do not
     fit, or NaN weights are refused in one line."""
     from attnimp_sumo.common.config import from_dict
+    from attnimp_sumo.model.checkpoints import read_torch_file
 
     p = Path(path)
-    if not p.is_file():
-        raise ValueError(f"{p}: supervised scorer checkpoint not found")
-    try:
-        ck = torch.load(p, map_location="cpu", weights_only=False)
-    except Exception as e:  # noqa: BLE001 - any unreadable file is the same user error
-        raise ValueError(f"{p}: not a readable torch checkpoint ({type(e).__name__})") from None
+    ck = read_torch_file(p, "supervised scorer checkpoint")
     if not isinstance(ck, dict) or ck.get("format") != FORMAT:
         fmt = ck.get("format") if isinstance(ck, dict) else None
         raise ValueError(f"{p}: not a supervised scorer checkpoint (format {fmt!r}; `attnimp train-scorer` writes "
