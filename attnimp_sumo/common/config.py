@@ -206,7 +206,11 @@ class CounterfactualConfig:
         for machines without fork).
     control2: run a second control branch (its deltas against the first must be exactly 0).
     placebo: run a branch that deletes one vehicle farther than radius + T * network speed limit.
-    leave_one_out: one branch per agent of the scene.
+    leave_one_out: one branch per agent of the scene (or a sample of them: loo_nearest, loo_sample).
+    loo_nearest, loo_sample: which agents get a leave-one-out branch. 0 / 1.0 (the default) = every agent;
+        otherwise the ``loo_nearest`` nearest agents (0 = none by distance) and each other agent with
+        probability ``loo_sample``, drawn by a hash of (scene id, vehicle id) so the choice is the same in
+        every chunking and on a resume (docs/DESIGN.md, counterfactual training data: why this sampling).
     remove_all: one branch deleting every agent of the scene.
     record_agents: children also record the scene's agents (not only the ego).
     branch_timeout [s]: a branch child still running after this is killed (fork mode).
@@ -228,6 +232,8 @@ class CounterfactualConfig:
     control2: bool = True
     placebo: bool = True
     leave_one_out: bool = True
+    loo_nearest: int = 0
+    loo_sample: float = 1.0
     remove_all: bool = True
     record_agents: bool = False
     branch_timeout: float = 120.0
@@ -248,6 +254,14 @@ class CounterfactualConfig:
             raise ValueError("counterfactual.prune_reach must be > 0, prune_widen >= 0, prune_validate in [0, 1]")
         if self.prune and self.branching != "fork":
             raise ValueError("counterfactual.prune needs counterfactual.branching = 'fork'")
+        if self.loo_nearest < 0 or not 0.0 <= self.loo_sample <= 1.0:
+            raise ValueError(f"counterfactual.loo_nearest must be >= 0 and loo_sample in [0, 1], got "
+                             f"{self.loo_nearest} and {self.loo_sample}")
+
+    @property
+    def loo_sampled(self) -> bool:
+        """Whether only a sample of the agents gets a leave-one-out branch."""
+        return self.loo_sample < 1.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -409,6 +423,23 @@ class TrainConfig:
         killed run resumes from the last save, not the last epoch.
     precision: ``float32``, or ``bfloat16`` (the trunk under CPU autocast, the head in float32; about
         1.3x faster training on CPUs with AMX / AVX-512 bf16; evaluation is always float32).
+    init_checkpoint: start from the weights of this predictor checkpoint (a path, or the name of a shipped
+        one: ``lanegcn``, ``transformer``) instead of random ones: fine-tuning. Its [model] must be this one.
+
+    Counterfactual training (docs/DESIGN.md, training on the simulator's counterfactuals):
+    branch_datasets: branch datasets (``attnimp dataset branches``) whose ``train_split`` scenes are mixed in;
+        each branch's factual scene is read from the factual dataset its config names.
+    branch_groups, branches_per_group: every step draws ``branch_groups`` factual scenes of those datasets at
+        random, each with ``branches_per_group`` of its branch scenes (the leave-one-out and remove-all ones);
+        the other ``batch_size - branch_groups * (1 + branches_per_group)`` scenes of the step come from
+        ``dataset`` in epoch order, so an epoch is the main split once. ``branches_per_group = 0`` mixes in the
+        factual scenes only (the observational arm of the ablation at the same budget).
+    pair_weight: weight of the paired difference term (0 = branch scenes are plain samples): smooth-L1 between
+        the predicted and the simulated change of the ego's future, the expected trajectory of the branch
+        scene minus the factual's, per step [m].
+    pair_log_weight: weight of its scale term: |log10(pair_eps + predicted change) - log10(pair_eps + simulated
+        change)|, the changes as mean displacements [m] (the model side's matched delta, the sim's traj delta).
+    pair_eps [m]: the floor of that log (changes below it count as none).
     """
 
     dataset: str = ""
@@ -436,8 +467,32 @@ class TrainConfig:
     cls_loss: str = "max_margin"
     precision: str = "float32"
     checkpoint_every: float = 0.0
+    init_checkpoint: str = ""
+    branch_datasets: tuple[str, ...] = ()
+    branch_groups: int = 0
+    branches_per_group: int = 0
+    pair_weight: float = 0.0
+    pair_log_weight: float = 0.0
+    pair_eps: float = 1e-3
+
+    @property
+    def main_per_step(self) -> int:
+        """Scenes of ``dataset`` per step (the rest of the batch is drawn from the branch datasets)."""
+        return self.batch_size - self.branch_groups * (1 + self.branches_per_group)
 
     def __post_init__(self) -> None:
+        if min(self.branch_groups, self.branches_per_group) < 0 or min(self.pair_weight, self.pair_log_weight) < 0 \
+                or not self.pair_eps > 0:
+            raise ValueError("train: branch_groups, branches_per_group, pair_weight, pair_log_weight must be >= 0 "
+                             "and pair_eps > 0")
+        if self.branch_datasets and self.branch_groups == 0:
+            raise ValueError("train.branch_datasets: set branch_groups >= 1 (factual scenes drawn per step)")
+        if self.main_per_step < 1:
+            raise ValueError(f"train: branch_groups * (1 + branches_per_group) = "
+                             f"{self.branch_groups * (1 + self.branches_per_group)} leaves no scene of the dataset "
+                             f"in a batch of {self.batch_size}")
+        if (self.pair_weight or self.pair_log_weight) and not self.branches_per_group:
+            raise ValueError("train.pair_weight: the paired term needs branches_per_group >= 1")
         if self.cls_loss not in CLS_LOSSES:
             raise ValueError(f"train.cls_loss: expected one of {CLS_LOSSES}, got {self.cls_loss!r}")
         if self.precision not in PRECISIONS:

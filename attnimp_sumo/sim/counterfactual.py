@@ -7,7 +7,9 @@ scene's t0 it branches (docs/DESIGN.md, Simulation-side removal; Exactness of br
 - ``placebo``: one vehicle that cannot reach the ego's neighbourhood within the horizon at the network's
   top speed limit (distance > radius + T * v_max); when none exists the scene records that;
 - ``loo``: one branch per agent of the scene (agents chosen with :func:`types.select_agents` on the live
-  state, the same rule as the dataset builder, so the sets agree with the scores);
+  state, the same rule as the dataset builder, so the sets agree with the scores), or with
+  ``loo_sample < 1`` the ``loo_nearest`` nearest of them and a hashed sample of the rest
+  (:func:`loo_agents`: training data for the predictor);
 - ``remove_all``: every agent of the scene removed;
 - ``set:<name>``: extra removal sets (e.g. the top-k of a scorer).
 
@@ -36,6 +38,7 @@ sim_speed_mad = mean_k |v_C - v_B| [m/s], lane_seq_changed (the sequences of dis
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import math
 import tempfile
 import time
@@ -220,16 +223,33 @@ def live_scene(session: simmod.SumoSession, ego_id: str, scene_cfg: SceneConfig,
     return LiveScene(p0, float(st["yaw"][k]), agents, placebo, tuple(ids[j] for j in others), d)
 
 
+def sample_draw(scene_id: str, vehicle_id: str) -> float:
+    """A number in [0, 1) fixed by (scene id, vehicle id): the leave-one-out sample's coin."""
+    h = hashlib.sha256(f"{scene_id}\x1f{vehicle_id}".encode()).digest()
+    return int.from_bytes(h[:8], "big") / 2.0 ** 64
+
+
+def loo_agents(agent_ids: Sequence[str], cfg: CounterfactualConfig, scene_id: str = "") -> tuple[str, ...]:
+    """The agents (nearest first, as :func:`select_agents` orders them) that get a leave-one-out branch:
+    all of them, or with ``cfg.loo_sample < 1`` the ``cfg.loo_nearest`` nearest and each other one whose
+    :func:`sample_draw` is below ``cfg.loo_sample``."""
+    if not cfg.loo_sampled:
+        return tuple(agent_ids)
+    return tuple(a for i, a in enumerate(agent_ids)
+                 if i < cfg.loo_nearest or sample_draw(scene_id, a) < cfg.loo_sample)
+
+
 def scene_branches(live: LiveScene, cfg: CounterfactualConfig,
-                   extra_sets: Iterable[tuple[str, Sequence[str]]] = ()) -> list[Branch]:
-    """The branches of a scene in table order (control first)."""
+                   extra_sets: Iterable[tuple[str, Sequence[str]]] = (), scene_id: str = "") -> list[Branch]:
+    """The branches of a scene in table order (control first); ``scene_id`` seeds the leave-one-out
+    sample (``cfg.loo_sample``)."""
     out = [Branch("control")]
     if cfg.control2:
         out.append(Branch("control2"))
     if cfg.placebo and live.placebo_id:
         out.append(Branch("placebo", (live.placebo_id,)))
     if cfg.leave_one_out:
-        out += [Branch("loo", (a,)) for a in live.agent_ids]
+        out += [Branch("loo", (a,)) for a in loo_agents(live.agent_ids, cfg, scene_id)]
     if cfg.remove_all and live.agent_ids:
         out.append(Branch("remove_all", live.agent_ids))
     out += [Branch(f"set:{name}", tuple(ids)) for name, ids in extra_sets]
@@ -303,7 +323,7 @@ def _run_scene(session: simmod.SumoSession, spec: SceneSpec, live: LiveScene, st
                fault: Fault | None, state_file: Path | None,
                on_start: Callable[[SceneSpec, int], None] | None,
                on_branch: Callable[[], None] | None, reach: float = 0.0) -> SceneOutcome:
-    branches = scene_branches(live, cfg, extra_sets)
+    branches = scene_branches(live, cfg, extra_sets, spec.scene_id)
     if on_start:
         on_start(spec, len(branches))
     record = live.agent_ids if cfg.record_agents else ()
