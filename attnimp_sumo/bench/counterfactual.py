@@ -9,6 +9,8 @@ scene radius whose control branch keeps it for the whole horizon), measured in o
   paired per branch: each branch's horizon stepped in-process in a process that owns its memory (after
   an exact ``simulation.load``), so the branch / floor ratio is a median over pairs of identical work;
 - the fork alone (a child that exits at once);
+- a branch that records every agent's future (``[counterfactual] record_agents``, the training data) vs one
+  that records the ego's only, the same branches interleaved;
 - naive replay per removal: a fresh simulation from t = 0 to t0, delete, step the horizon (one run);
 - in-process ``simulation.loadState`` per removal (in a forked child, so the parent stays exact), and
   how many of its ego tracks differ from the forked ones (it is not exact with random drivers);
@@ -172,6 +174,22 @@ def _scene(session, cf, simmod, src, t0, scene_cfg, horizon_s, v_max, steps, cfg
     out["set_2_workers_s"] = time.perf_counter() - t
     out["two_workers_identical"] = all(a.identical(b) for a, b in zip(tracks1, tracks2, strict=True))
     out["branch_s_median"] = statistics.median(secs1)
+    # recording every agent's future ([counterfactual] record_agents) vs the ego's only: the same branches,
+    # interleaved (ego, all, ego, all) so that both see the same load; medians over every branch of both rounds
+    rec: dict[str, list[float]] = {"ego_wall": [], "ego_cpu": [], "all_wall": [], "all_cpu": []}
+    same = True
+    for _ in range(2):
+        for key, ids in (("ego", ()), ("all", live.agent_ids)):
+            c: list[float] = []
+            trs, ws = cf.run_forked(session, spec, branches, steps, cfg=cfg, agent_ids=ids, concurrency=1, cpu=c)
+            rec[f"{key}_wall"] += ws
+            rec[f"{key}_cpu"] += c
+            same = same and all(a.identical(b) for a, b in zip(trs, tracks1, strict=True))
+    for k, v in rec.items():
+        out[f"record_{k}_s_median"] = statistics.median(v)
+    out["record_all_over_ego_wall"] = out["record_all_wall_s_median"] / max(out["record_ego_wall_s_median"], 1e-9)
+    out["record_all_over_ego_cpu"] = out["record_all_cpu_s_median"] / max(out["record_ego_cpu_s_median"], 1e-9)
+    out["record_all_ego_identical"] = same
     out["branch_s_all"] = secs1
     out["loo_moved_ego_gt_1mm"] = sum(
         cf.deltas(tracks1[0], tr, np.array([0.0, 0.0]))["sim_traj_delta"] > 1e-3 for tr in tracks1[1:])
@@ -259,6 +277,11 @@ def _print(res: dict) -> None:
               f" paired: {s['branch_over_floor_wall_paired_median']:.2f}x wall, "
               f"{s['branch_over_floor_cpu_paired_median']:.2f}x cpu")
         print(f"    fork alone (median)         wall {_ms(s['fork_alone_s'])}")
+        print(f"    recording every agent       wall {_ms(s['record_all_wall_s_median'])}  cpu "
+              f"{_ms(s['record_all_cpu_s_median'])}   {s['record_all_over_ego_wall']:.2f}x wall, "
+              f"{s['record_all_over_ego_cpu']:.2f}x cpu of the ego only ({_ms(s['record_ego_wall_s_median']).strip()} "
+              f"wall, {_ms(s['record_ego_cpu_s_median']).strip()} cpu; interleaved; ego tracks identical: "
+              f"{s['record_all_ego_identical']})")
         print(f"    loadState per removal       wall {_ms(s['loadstate_s_median'])}  cpu "
               f"{_ms(s['loadstate_cpu_s_median'])}   {s['loadstate_cpu_s_median'] / flc:.2f}x cpu; INEXACT: "
               f"{s['loadstate_tracks_differing']} of {s['n_branches']} ego tracks differ from fork")

@@ -79,7 +79,7 @@ def step_horizon(session: simmod.SumoSession, ego_id: str, steps: int,
     """Step ``steps`` times from now, recording the ego (and ``agent_ids`` when given) after each step."""
     length = session.static_of(ego_id)[0]
     xs, ys, yaws, sps, lanes = [], [], [], [], []
-    rec: dict[str, list[np.ndarray]] = {a: [] for a in agent_ids}
+    rows: list[np.ndarray] = []  # (len(agent_ids), 4) per step: x, y, yaw, speed (NaN while absent)
     arrived = False
     for _ in range(steps):
         session.step()
@@ -93,11 +93,9 @@ def step_horizon(session: simmod.SumoSession, ego_id: str, steps: int,
         sps.append(sp)
         lanes.append(lane)
         if agent_ids:
-            st = session.poll(agent_ids)
-            for i, a in enumerate(agent_ids):
-                v = st["valid"][i]
-                rec[a].append(np.array([st["x"][i], st["y"][i], st["yaw"][i], st["speed"][i]] if v else [np.nan] * 4))
-    agents = {a: np.array(v).reshape(-1, 4) for a, v in rec.items()} if agent_ids else None
+            rows.append(session.poll_centres(agent_ids)[0])
+    agents = ({a: (np.stack([r[i] for r in rows]) if rows else np.zeros((0, 4))) for i, a in enumerate(agent_ids)}
+              if agent_ids else None)
     return BranchTrack(np.array(xs, dtype=np.float64), np.array(ys, dtype=np.float64), np.array(yaws, dtype=np.float64),
                  np.array(sps, dtype=np.float64), tuple(lanes), arrived, agents)
 

@@ -221,6 +221,27 @@ class SumoSession:
             valid[i] = True
         return {"x": x, "y": y, "yaw": yaw, "speed": speed, "lane_id": lane, "valid": valid}
 
+    def poll_centres(self, ids: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+        """(states (n, 4): centre x, y [m], yaw [rad], speed [m/s]; valid (n,) bool) of vehicles ``ids`` now,
+        the same numbers as :meth:`poll` (bit for bit) at a fraction of its cost: one id list, then libsumo's raw
+        getters through ``map`` for the vehicles present (a branch recording every agent's future calls this
+        after every step). A vehicle not in the simulation is invalid with NaN states."""
+        present = set(libsumo.vehicle.getIDList())
+        here = [v for v in ids if v in present]
+        out = np.full((len(ids), 4), np.nan)
+        valid = np.fromiter((v in present for v in ids), dtype=bool, count=len(ids))
+        if here:
+            pos = list(map(_GET_POS, here))
+            ang = list(map(_GET_ANGLE, here))
+            spd = list(map(_GET_SPEED, here))
+            rows = []
+            for vid, (fx, fy), a, sp in zip(here, pos, ang, spd, strict=True):
+                length = self.static_of(vid)[0]
+                h = float(sumo_angle_to_yaw(a))
+                rows.append((fx - 0.5 * length * math.cos(h), fy - 0.5 * length * math.sin(h), h, float(sp)))
+            out[valid] = np.array(rows)
+        return out, valid
+
     # ------------------------------------------------------------------ recorder (attnimp_sumo.sim.recorder)
     def events(self) -> StepEvents:
         """What happened in the last step: departures, arrivals, teleports starting and ending."""
@@ -339,6 +360,7 @@ def _raw(name: str):  # noqa: ANN202 - a SWIG builtin or the wrapper of the same
         return getattr(libsumo.vehicle, name)
 
 
+_GET_POS, _GET_ANGLE, _GET_SPEED = _raw("getPosition"), _raw("getAngle"), _raw("getSpeed")
 _RAW_GETTERS = (
     ("pos", _raw("getPosition")), ("angle", _raw("getAngle")), ("speed", _raw("getSpeed")),
     ("accel", _raw("getAcceleration")), ("lane_id", _raw("getLaneID")), ("lane_pos", _raw("getLanePosition")),
