@@ -45,6 +45,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "(lanegcn, transformer, demo)")
     p.add_argument("--out", required=True, metavar="DIR", help="new (or empty) output folder")
     p.add_argument("--dataset", default=None, metavar="DATASET_DIR", help="overrides [train] dataset")
+    p.add_argument("--branches", nargs="+", default=None, metavar="BRANCH_DATASET",
+                   help="overrides [train] branch_datasets: branch datasets (`attnimp dataset branches`) of the "
+                        "simulator's counterfactuals, mixed into every step ([train] branch_groups, "
+                        "branches_per_group, pair_weight)")
+    p.add_argument("--init", default=None, metavar="CHECKPOINT",
+                   help="overrides [train] init_checkpoint: start from these weights (a path or a shipped name)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt (same config)")
     p.add_argument("--threads", type=int, default=1,
                    help="torch CPU threads (1 is fastest for these small tensors on a shared CPU)")
@@ -60,7 +66,8 @@ def run(args: argparse.Namespace) -> int:
     from attnimp_sumo.common import config as cfgmod
     from attnimp_sumo.common.config import ModelConfig, TrainConfig
     from attnimp_sumo.model.checkpoints import check_inputs
-    from attnimp_sumo.model.train import fit
+    from attnimp_sumo.model.pairs import load_pool
+    from attnimp_sumo.model.train import fit, resolve_init
     from attnimp_sumo.scenes.shards import load_dataset, read_index
 
     cfg_path = resolve_config(args.config)
@@ -69,6 +76,11 @@ def run(args: argparse.Namespace) -> int:
     train_cfg = cfgmod.load_section(TrainConfig, data, "train")
     if args.dataset:
         train_cfg = dataclasses.replace(train_cfg, dataset=str(Path(args.dataset).resolve()))
+    if args.branches:
+        train_cfg = dataclasses.replace(train_cfg, branch_datasets=tuple(str(Path(b).resolve()) for b in args.branches))
+    if args.init:
+        train_cfg = dataclasses.replace(train_cfg, init_checkpoint=str(args.init))
+    train_cfg = TrainConfig(**{f.name: getattr(train_cfg, f.name) for f in dataclasses.fields(TrainConfig)})
     if not train_cfg.dataset:
         raise ValueError(f"{cfg_path}: [train] dataset is empty; give --dataset DATASET_DIR")
     out = Path(args.out)
@@ -89,6 +101,13 @@ def run(args: argparse.Namespace) -> int:
 
     index = read_index(train_cfg.dataset)
     check_inputs(model_cfg, train_cfg.dataset)
+    for b in train_cfg.branch_datasets:
+        check_inputs(model_cfg, b)
+    if train_cfg.init_checkpoint:
+        resolve_init(train_cfg.init_checkpoint)
+    if train_cfg.branch_groups and not train_cfg.branch_datasets:
+        raise ValueError(f"{cfg_path}: [train] branch_groups = {train_cfg.branch_groups} but no branch dataset; give "
+                         f"--branches BRANCH_DATASET... (made by `attnimp dataset branches`)")
     splits = set(index["split"])
     if train_cfg.train_split not in splits:
         raise ValueError(f"{train_cfg.dataset}: no scenes of split {train_cfg.train_split!r} (has {sorted(splits)})")
@@ -100,11 +119,12 @@ def run(args: argparse.Namespace) -> int:
     if (h, f) != (model_cfg.history_steps, model_cfg.future_steps):
         raise ValueError(f"{train_cfg.dataset}: scenes have {h} history / {f} future steps, [model] expects "
                          f"{model_cfg.history_steps} / {model_cfg.future_steps}")
+    pool = load_pool(train_cfg.branch_datasets, split=train_cfg.train_split) if train_cfg.branch_datasets else None
     out.mkdir(parents=True, exist_ok=True)
     cfgmod.write_config(out / "config.toml", {"model": model_cfg, "train": train_cfg})
     print(f"train: {len(train)} train / {len(val)} val scenes from {train_cfg.dataset}; a2a_kind "
           f"{model_cfg.a2a_kind}; {train_cfg.epochs} epochs -> {out}", file=sys.stderr)
-    summary = fit(model_cfg, train_cfg, train, val, out, resume=args.resume, progress=not args.quiet)
+    summary = fit(model_cfg, train_cfg, train, val, out, resume=args.resume, progress=not args.quiet, pool=pool)
     last = summary["history"][-1] if summary["history"] else {}
     print(f"train: done in {summary['elapsed_s']:.0f} s, {summary['epochs_done']} epochs; best validation "
           f"score {summary['best']:.3f}; last {', '.join(f'{k}={v:.3f}' for k, v in last.items() if isinstance(v, float))}"

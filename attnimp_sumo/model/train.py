@@ -35,6 +35,9 @@ from attnimp_sumo.common.scene import Scene
 from attnimp_sumo.model.batch import Batch, collate
 from attnimp_sumo.model.checkpoints import config_dict, read_checkpoint, save_checkpoint
 from attnimp_sumo.model.network import ModelOutput, Predictor, build_model
+from attnimp_sumo.model.pairs import BranchPool, pair_loss
+
+SHIPPED = Path(__file__).resolve().parent.parent / "checkpoints"
 
 # ------------------------------------------------------------------------------------------------- loss
 
@@ -135,11 +138,17 @@ def _scheduler(opt: torch.optim.Optimizer, cfg: TrainConfig, steps_per_epoch: in
     return torch.optim.lr_scheduler.LambdaLR(opt, factor)
 
 
-def train_step(model: Predictor, opt: torch.optim.Optimizer, batch: Batch, cfg: TrainConfig) -> dict[str, float]:
-    """Forward (under bfloat16 autocast when ``cfg.precision`` says so), loss, backward, clip, Adam step."""
+def train_step(model: Predictor, opt: torch.optim.Optimizer, batch: Batch, cfg: TrainConfig,
+               pairs: Sequence[tuple[int, int]] = ()) -> dict[str, float]:
+    """Forward (under bfloat16 autocast when ``cfg.precision`` says so), loss (plus the paired difference term
+    over ``pairs`` when ``cfg.pair_weight`` or ``cfg.pair_log_weight`` is set), backward, clip, Adam step."""
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.precision == "bfloat16"):
         out = model(batch)
     loss, stats = prediction_loss(out, batch, cfg)
+    if pairs and (cfg.pair_weight or cfg.pair_log_weight):
+        extra, pstats = pair_loss(out, batch, pairs, cfg)
+        loss = loss + extra
+        stats = {**stats, **pstats, "loss": float(loss.detach())}
     opt.zero_grad()
     loss.backward()
     if cfg.grad_clip > 0:
@@ -153,12 +162,26 @@ def epoch_order(n: int, seed: int, epoch: int) -> np.ndarray:
     return np.random.default_rng([seed, epoch]).permutation(n)
 
 
+def resolve_init(name: str) -> Path:
+    """``train.init_checkpoint``: a path, or the name of a shipped checkpoint (``lanegcn``, ``transformer``)."""
+    p = Path(name)
+    if p.is_file():
+        return p
+    shipped = SHIPPED / f"{name.removesuffix('.pt')}.pt"
+    if shipped.is_file() and "/" not in name:
+        return shipped
+    raise ValueError(f"train.init_checkpoint: {name} is neither a file nor a shipped checkpoint "
+                     f"({', '.join(sorted(q.stem for q in SHIPPED.glob('*.pt') if q.stem != 'supervised'))})")
+
+
 def fit(model_cfg: ModelConfig, train_cfg: TrainConfig, train_scenes: Sequence[Scene],
         val_scenes: Sequence[Scene], out_dir: str | Path, resume: bool = False,
-        progress: bool = True) -> dict[str, Any]:
+        progress: bool = True, pool: BranchPool | None = None) -> dict[str, Any]:
     """Train, validating after every epoch; writes ``last.pt`` and ``best.pt`` (lowest validation ego
     minFDE6, or training loss when there is no validation split) and ``metrics.json`` in ``out_dir``.
 
+    ``pool``: the groups of ``train_cfg.branch_datasets`` (:func:`attnimp_sumo.model.pairs.load_pool`); each
+    step adds ``branch_groups`` of them, drawn by (seed, epoch, step) so a resumed run draws the same.
     With ``resume``, continue from ``out_dir/last.pt`` (its model and train config must equal these).
     Returns the final summary (also in metrics.json).
     """
@@ -166,10 +189,16 @@ def fit(model_cfg: ModelConfig, train_cfg: TrainConfig, train_scenes: Sequence[S
     out.mkdir(parents=True, exist_ok=True)
     if not train_scenes:
         raise ValueError("train: the training split is empty")
+    if train_cfg.branch_datasets and pool is None:
+        raise ValueError("train: [train] branch_datasets is set; fit needs their pool (pairs.load_pool)")
     torch.manual_seed(train_cfg.seed)
     model = build_model(model_cfg, seed=train_cfg.seed)
+    if train_cfg.init_checkpoint and not resume:
+        init, _ = read_checkpoint(resolve_init(train_cfg.init_checkpoint), expected=model_cfg)
+        model.load_state_dict(init.state_dict())
     opt = torch.optim.Adam(model.parameters(), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
-    steps = math.ceil(len(train_scenes) / train_cfg.batch_size)
+    per_step = train_cfg.main_per_step
+    steps = math.ceil(len(train_scenes) / per_step)
     sched = _scheduler(opt, train_cfg, steps)
     start, best, history, elapsed0, partial = 0, math.inf, [], 0.0, None
     if resume:
@@ -192,23 +221,30 @@ def fit(model_cfg: ModelConfig, train_cfg: TrainConfig, train_scenes: Sequence[S
     for epoch in range(start, train_cfg.epochs if not stopped_early else start):
         model.train()
         order = epoch_order(len(train_scenes), train_cfg.seed, epoch)
-        sums, n, first = {"loss": 0.0, "cls": 0.0, "reg": 0.0}, 0, 0
+        sums, n, first = {"loss": 0.0, "cls": 0.0, "reg": 0.0, "pair_vec": 0.0, "pair_log": 0.0}, 0, 0
         if partial and epoch == start:  # a mid-epoch resume: the steps done are skipped, their sums kept
-            sums, n, first = dict(partial["sums"]), int(partial["n"]), int(partial["step"])
+            sums, n, first = {**sums, **partial["sums"]}, int(partial["n"]), int(partial["step"])
         saved_at = time.perf_counter()
         bar = tqdm(range(first, steps), desc=f"epoch {epoch + 1}/{train_cfg.epochs}", disable=not progress,
                    leave=False, unit="batch", initial=first, total=steps)
         for s in bar:
-            idx = order[s * train_cfg.batch_size: (s + 1) * train_cfg.batch_size]
-            batch = collate([train_scenes[i] for i in idx])
-            stats = train_step(model, opt, batch, train_cfg)
+            idx = order[s * per_step: (s + 1) * per_step]
+            scenes = [train_scenes[i] for i in idx]
+            pairs: list[tuple[int, int]] = []
+            if pool is not None:
+                extra, pairs = pool.draw(np.random.default_rng([train_cfg.seed, epoch, s, 1]),
+                                         train_cfg.branch_groups, train_cfg.branches_per_group)
+                pairs = [(a + len(scenes), b + len(scenes)) for a, b in pairs]
+                scenes += extra
+            batch = collate(scenes)
+            stats = train_step(model, opt, batch, train_cfg, pairs)
             sched.step()
             if not math.isfinite(stats["loss"]):
                 raise ValueError(f"train: the loss became {stats['loss']} at epoch {epoch + 1} step {s + 1}; "
                                  f"lower train.lr")
             for k in sums:
-                sums[k] += stats[k] * len(idx)
-            n += len(idx)
+                sums[k] += stats.get(k, 0.0) * len(scenes)
+            n += len(scenes)
             bar.set_postfix(loss=f"{sums['loss'] / n:.3f}")
             if train_cfg.checkpoint_every > 0 and time.perf_counter() - saved_at >= train_cfg.checkpoint_every \
                     and s + 1 < steps:
