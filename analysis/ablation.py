@@ -66,9 +66,9 @@ def factual_table(runs: list[tuple[str, str]]) -> str:
     for name, path in runs:
         m = _read(path, "metrics.json")
         e, cv = m["predictors"]["model"]["ego"]["8s"], m["predictors"].get("cv", {}).get("ego", {}).get("8s", {})
-        r = (lambda k: e[k] / cv[k] if cv.get(k) else math.nan)  # noqa: E731
+        r = {k: e[k] / cv[k] if cv.get(k) else math.nan for k in ("minFDE", "ADE1")}
         lines.append(f"| {name} | {m['scenes']} | {_f(e['minADE'])} | {_f(e['minFDE'])} | {_f(e['ADE1'])} | "
-                     f"{_f(r('minFDE'))} | {_f(r('ADE1'))} | {_f(e['miss'])} |")
+                     f"{_f(r['minFDE'])} | {_f(r['ADE1'])} | {_f(e['miss'])} |")
     return "\n".join(lines)
 
 

@@ -225,3 +225,14 @@ def test_evaluate_counterfactuals_scores_the_deletion_scene_against_the_simulate
                  split, "--counterfactuals", str(tmp_path), "--out", str(tmp_path / "ev2"), "--quiet"]) == 2
     err = capsys.readouterr().err.strip()
     assert "no counterfactuals.parquet" in err and len(err.splitlines()) == 1
+
+
+def test_rank_term_is_zero_for_the_simulated_order_and_positive_when_reversed():
+    from attnimp_sumo.model.pairs import _rank_term
+
+    ls = torch.tensor([-3.0, -1.0, 0.5, -2.0, -2.0])
+    group = [0, 0, 0, 5, 5]  # the second group's sim changes are equal: nothing to rank
+    assert float(_rank_term(ls.clone(), ls, group)) == pytest.approx(0.0, abs=1e-6)
+    rev = torch.tensor([0.5, -1.0, -3.0, 9.0, -9.0])
+    assert float(_rank_term(rev, ls, group)) > 1.0
+    assert float(_rank_term(rev, torch.zeros(5), group)) == 0.0

@@ -440,6 +440,8 @@ class TrainConfig:
     pair_log_weight: weight of its scale term: |log10(pair_eps + predicted change) - log10(pair_eps + simulated
         change)|, the changes as mean displacements [m] (the model side's matched delta, the sim's traj delta).
     pair_eps [m]: the floor of that log (changes below it count as none).
+    pair_rank_weight: weight of a ranking term (ListNet) over the branches of each factual scene in the batch,
+        by those log changes: the within-scene order the per-scene precision@1 measures.
     """
 
     dataset: str = ""
@@ -474,6 +476,7 @@ class TrainConfig:
     pair_weight: float = 0.0
     pair_log_weight: float = 0.0
     pair_eps: float = 1e-3
+    pair_rank_weight: float = 0.0
 
     @property
     def main_per_step(self) -> int:
@@ -481,7 +484,8 @@ class TrainConfig:
         return self.batch_size - self.branch_groups * (1 + self.branches_per_group)
 
     def __post_init__(self) -> None:
-        if min(self.branch_groups, self.branches_per_group) < 0 or min(self.pair_weight, self.pair_log_weight) < 0 \
+        if min(self.branch_groups, self.branches_per_group) < 0 \
+                or min(self.pair_weight, self.pair_log_weight, self.pair_rank_weight) < 0 \
                 or not self.pair_eps > 0:
             raise ValueError("train: branch_groups, branches_per_group, pair_weight, pair_log_weight must be >= 0 "
                              "and pair_eps > 0")
@@ -491,7 +495,7 @@ class TrainConfig:
             raise ValueError(f"train: branch_groups * (1 + branches_per_group) = "
                              f"{self.branch_groups * (1 + self.branches_per_group)} leaves no scene of the dataset "
                              f"in a batch of {self.batch_size}")
-        if (self.pair_weight or self.pair_log_weight) and not self.branches_per_group:
+        if (self.pair_weight or self.pair_log_weight or self.pair_rank_weight) and not self.branches_per_group:
             raise ValueError("train.pair_weight: the paired term needs branches_per_group >= 1")
         if self.cls_loss not in CLS_LOSSES:
             raise ValueError(f"train.cls_loss: expected one of {CLS_LOSSES}, got {self.cls_loss!r}")

@@ -126,12 +126,13 @@ def pair_loss(out: ModelOutput, batch: Batch, pairs: Sequence[tuple[int, int]], 
     The predicted change: the expected trajectory (modes weighted by their probabilities) of the branch
     scene minus the factual's. ``vec`` = smooth-L1 of the two per step, averaged; ``log`` = |log10(eps +
     matched) - log10(eps + mean_t |d(t)|)| with ``matched = sum_k p_k mean_t |branch_k(t) - factual_k(t)|``,
-    the factual's probabilities p (the model side's mode-matched delta). Returns (pair_weight * vec +
-    pair_log_weight * log, {"pair_vec", "pair_log"} as floats).
+    the factual's probabilities p (the model side's mode-matched delta); ``rank`` (:func:`_rank_term`) ranks the
+    branches of each factual scene by those log changes. Returns (pair_weight * vec + pair_log_weight * log +
+    pair_rank_weight * rank, {"pair_vec", "pair_log", "pair_rank"} as floats).
     """
     if not pairs:
         z = out.traj.sum() * 0.0
-        return z, {"pair_vec": 0.0, "pair_log": 0.0}
+        return z, {"pair_vec": 0.0, "pair_log": 0.0, "pair_rank": 0.0}
     ego = batch.ego_index
     fi = ego[torch.tensor([p[0] for p in pairs])]
     bi = ego[torch.tensor([p[1] for p in pairs])]
@@ -148,10 +149,33 @@ def pair_loss(out: ModelOutput, batch: Batch, pairs: Sequence[tuple[int, int]], 
     matched = ((_norm(tb - tf) * valid[:, None]).sum(-1) / steps[:, None] * pf.detach()).sum(1)  # (P,)
     sim_d = (_norm(sim) * valid).sum(1) / steps
     eps = cfg.pair_eps
-    log = (torch.log10(eps + matched) - torch.log10(eps + sim_d)).abs()
+    lp, ls = torch.log10(eps + matched), torch.log10(eps + sim_d)
+    log = (lp - ls).abs()
     vec_m, log_m = vec.mean(), log.mean()
-    loss = cfg.pair_weight * vec_m + cfg.pair_log_weight * log_m
-    return loss, {"pair_vec": float(vec_m.detach()), "pair_log": float(log_m.detach())}
+    rank_m = _rank_term(lp, ls, [p[0] for p in pairs]) if cfg.pair_rank_weight else lp.sum() * 0.0
+    loss = cfg.pair_weight * vec_m + cfg.pair_log_weight * log_m + cfg.pair_rank_weight * rank_m
+    return loss, {"pair_vec": float(vec_m.detach()), "pair_log": float(log_m.detach()),
+                  "pair_rank": float(rank_m.detach())}
+
+
+RANK_TEMPERATURE = 0.5  # [decades] of the ranking term's softmax
+
+
+def _rank_term(lp: torch.Tensor, ls: torch.Tensor, group: Sequence[int]) -> torch.Tensor:
+    """ListNet over the branches of each factual scene: the cross-entropy of the softmax of the predicted log
+    changes against the softmax of the simulated ones (temperature ``RANK_TEMPERATURE`` decades), averaged
+    over the groups with at least two branches whose simulated changes differ (a group where all are equal
+    has nothing to rank)."""
+    g = torch.tensor(group)
+    terms = []
+    for k in torch.unique(g):
+        sel = g == k
+        if int(sel.sum()) < 2 or float(ls[sel].max() - ls[sel].min()) <= 0:
+            continue
+        target = torch.softmax(ls[sel] / RANK_TEMPERATURE, 0)
+        terms.append(-(target * torch.log_softmax(lp[sel] / RANK_TEMPERATURE, 0)).sum()
+                     + (target * torch.log(target.clamp(min=1e-12))).sum())  # minus the target's entropy: 0 at best
+    return torch.stack(terms).mean() if terms else lp.sum() * 0.0
 
 
 __all__ = ["BranchPool", "TRAIN_BRANCHES", "factual_dataset_of", "load_pool", "pair_loss"]

@@ -145,7 +145,7 @@ def train_step(model: Predictor, opt: torch.optim.Optimizer, batch: Batch, cfg: 
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.precision == "bfloat16"):
         out = model(batch)
     loss, stats = prediction_loss(out, batch, cfg)
-    if pairs and (cfg.pair_weight or cfg.pair_log_weight):
+    if pairs and (cfg.pair_weight or cfg.pair_log_weight or cfg.pair_rank_weight):
         extra, pstats = pair_loss(out, batch, pairs, cfg)
         loss = loss + extra
         stats = {**stats, **pstats, "loss": float(loss.detach())}
@@ -221,7 +221,8 @@ def fit(model_cfg: ModelConfig, train_cfg: TrainConfig, train_scenes: Sequence[S
     for epoch in range(start, train_cfg.epochs if not stopped_early else start):
         model.train()
         order = epoch_order(len(train_scenes), train_cfg.seed, epoch)
-        sums, n, first = {"loss": 0.0, "cls": 0.0, "reg": 0.0, "pair_vec": 0.0, "pair_log": 0.0}, 0, 0
+        sums = {"loss": 0.0, "cls": 0.0, "reg": 0.0, "pair_vec": 0.0, "pair_log": 0.0, "pair_rank": 0.0}
+        n, first = 0, 0
         if partial and epoch == start:  # a mid-epoch resume: the steps done are skipped, their sums kept
             sums, n, first = {**sums, **partial["sums"]}, int(partial["n"]), int(partial["step"])
         saved_at = time.perf_counter()
