@@ -68,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
     from attnimp_sumo.model.checkpoints import check_inputs
     from attnimp_sumo.model.pairs import load_pool
     from attnimp_sumo.model.train import fit, resolve_init
-    from attnimp_sumo.scenes.shards import load_dataset, read_index
+    from attnimp_sumo.scenes.shards import detach, load_dataset, read_index
 
     cfg_path = resolve_config(args.config)
     data = cfgmod.read_config(cfg_path, ("model", "train"))
@@ -91,7 +91,9 @@ def run(args: argparse.Namespace) -> int:
         if not (out / "last.pt").is_file():
             raise ValueError(f"{out}: nothing to resume (no last.pt)")
         old = cfgmod.read_toml(out / "config.toml") if (out / "config.toml").is_file() else {}
-        if old and old != {"model": cfgmod.to_dict(model_cfg), "train": cfgmod.to_dict(train_cfg)}:
+        # compared as configs, so a field added since (its default is the old behaviour) does not block a resume
+        if old and (cfgmod.load_section(ModelConfig, old, "model") != model_cfg
+                    or cfgmod.load_section(TrainConfig, old, "train") != train_cfg):
             raise ValueError(f"{out}/config.toml: differs from the config given now; resume needs the same config")
     elif existing:
         refuse_occupied(out, hint=" (a training run: add --resume to continue it)" if "last.pt" in existing else "")
@@ -113,8 +115,10 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"{train_cfg.dataset}: no scenes of split {train_cfg.train_split!r} (has {sorted(splits)})")
     train = load_dataset(train_cfg.dataset, split=train_cfg.train_split)
     val = load_dataset(train_cfg.dataset, split=train_cfg.val_split) if train_cfg.val_split in splits else []
-    train = evenly_spaced(train, train_cfg.max_train_scenes)
-    val = evenly_spaced(val, train_cfg.max_val_scenes)
+    if 0 < train_cfg.max_train_scenes < len(train):  # copies, so the unused shards are freed
+        train = [detach(s) for s in evenly_spaced(train, train_cfg.max_train_scenes)]
+    if 0 < train_cfg.max_val_scenes < len(val):
+        val = [detach(s) for s in evenly_spaced(val, train_cfg.max_val_scenes)]
     h, f = train[0].history_len, train[0].future_len
     if (h, f) != (model_cfg.history_steps, model_cfg.future_steps):
         raise ValueError(f"{train_cfg.dataset}: scenes have {h} history / {f} future steps, [model] expects "

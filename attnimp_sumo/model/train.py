@@ -33,7 +33,7 @@ from attnimp_sumo.common import config as cfgmod
 from attnimp_sumo.common.config import ModelConfig, TrainConfig
 from attnimp_sumo.common.scene import Scene
 from attnimp_sumo.model.batch import Batch, collate
-from attnimp_sumo.model.checkpoints import config_dict, read_checkpoint, save_checkpoint
+from attnimp_sumo.model.checkpoints import read_checkpoint, save_checkpoint
 from attnimp_sumo.model.network import ModelOutput, Predictor, build_model
 from attnimp_sumo.model.pairs import BranchPool, pair_loss
 
@@ -204,7 +204,11 @@ def fit(model_cfg: ModelConfig, train_cfg: TrainConfig, train_scenes: Sequence[S
     if resume:
         last = out / "last.pt"
         model_l, ck = read_checkpoint(last, expected=model_cfg)
-        if ck.get("train_config") != config_dict(train_cfg):
+        try:  # compared as configs: a field added since (its default is the old behaviour) does not block it
+            same = cfgmod.from_dict(TrainConfig, ck.get("train_config") or {}, "train_config") == train_cfg
+        except ValueError:
+            same = False
+        if not same:
             raise ValueError(f"{last}: was trained with another [train] config; resume needs the same one")
         model.load_state_dict(model_l.state_dict())
         opt.load_state_dict(ck["optimizer"])

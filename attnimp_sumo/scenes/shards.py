@@ -7,6 +7,7 @@ model side (train, evaluate, score) and the report's gallery.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
@@ -160,6 +161,18 @@ def iter_shards(path: str | Path, split: str | None = None) -> Iterator[list[Sce
     """The dataset's scenes shard by shard (one list per shard), optionally of one split only."""
     for name in _shards_of(path, split):
         yield load_shard(Path(path) / name)
+
+
+def detach(scene: Scene) -> Scene:
+    """The scene with its own copies of every array: a loaded scene's arrays are views into its whole shard, so
+    keeping a few scenes of many shards would keep all of them in memory."""
+    def cp(v):  # noqa: ANN001, ANN202
+        if isinstance(v, np.ndarray):
+            return v.copy()
+        if isinstance(v, dict):
+            return {k: cp(x) for k, x in v.items()}
+        return v
+    return dataclasses.replace(scene, **{f.name: cp(getattr(scene, f.name)) for f in dataclasses.fields(scene)})
 
 
 def load_dataset(path: str | Path, split: str | None = None) -> list[Scene]:
