@@ -98,6 +98,18 @@ def test_the_same_seed_gives_the_same_weights_and_resume_continues_the_same_run(
     assert ck["format_version"] == FORMAT_VERSION and "val_ego_minFDE6" in ck["metrics"]
 
 
+def test_resume_accepts_a_run_saved_before_a_config_field_existed_but_not_another_config(tmp_path):
+    train = [synthetic_scene(i, num_agents=4) for i in range(4)]
+    cfg = tiny_train_config(time_limit=1e-9)
+    fit(TINY, cfg, train, [], tmp_path / "a", progress=False)
+    ck = torch.load(tmp_path / "a" / "last.pt", weights_only=False)
+    del ck["train_config"]["pair_rank_weight"]  # as written before the field was added (default: off)
+    torch.save(ck, tmp_path / "a" / "last.pt")
+    assert fit(TINY, cfg, train, [], tmp_path / "a", resume=True, progress=False)["epochs_done"] == 2
+    with pytest.raises(ValueError, match="another \\[train\\] config"):
+        fit(TINY, dataclasses.replace(cfg, lr=1e-4), train, [], tmp_path / "a", resume=True, progress=False)
+
+
 def _saved(tmp_path: Path) -> tuple[Path, dict]:
     p = tmp_path / "m.pt"
     save_checkpoint(p, build_model(TINY, seed=0))
@@ -207,7 +219,7 @@ def test_train_and_evaluate_commands_write_checkpoints_metrics_and_refuse_a_used
 SHIPPED = Path(__file__).resolve().parent.parent / "attnimp_sumo" / "checkpoints"
 
 
-@pytest.mark.parametrize("kind", ["lanegcn", "transformer"])
+@pytest.mark.parametrize("kind", ["lanegcn", "transformer", "lanegcn-cf", "transformer-cf"])
 def test_shipped_checkpoint_loads_strictly_and_reproduces_its_recorded_metrics(kind):
     """The committed checkpoint, with the model config of the committed train config, on the committed
     test-split subset: the metrics recorded beside it to 1e-3 m (CPU float round-off only)."""
