@@ -2,8 +2,8 @@
 
 ``python -m attnimp_sumo.model.shipped_subset --dataset DATASET_DIR [--folder attnimp_sumo/checkpoints]``
 takes 3 evenly spaced test-split scenes per scenario family (12 on the four generated families), writes
-them as one shard and records every metric of each shipped checkpoint (``lanegcn.pt``, ``transformer.pt``
-in the folder) and of constant velocity on them. ``tests/test_train.py`` loads each checkpoint strictly and
+them as one shard and records every metric of each shipped checkpoint (``lanegcn.pt``, ``transformer.pt`` and the counterfactually
+trained ``lanegcn-cf.pt``, ``transformer-cf.pt``, those in the folder) and of constant velocity on them. ``tests/test_train.py`` loads each checkpoint strictly and
 checks it reproduces these numbers to 1e-3 m. Run it after replacing a checkpoint.
 """
 
@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 PER_FAMILY = 3
-KINDS = ("lanegcn", "transformer")
+KINDS = ("lanegcn", "transformer", "lanegcn-cf", "transformer-cf")  # those present in the folder
 
 
 def pick_scenes(index, per_family: int = PER_FAMILY) -> list[str]:
@@ -49,6 +49,8 @@ def main(argv: list[str] | None = None) -> int:
     scenes = [by_id[i] for i in wanted]
     metrics = {}
     for kind in KINDS:
+        if not (folder / f"{kind}.pt").is_file():
+            continue
         model = load_checkpoint(folder / f"{kind}.pt")
         check_inputs(model.cfg, a.dataset)
         metrics[kind] = evaluate_scenes(model, scenes, baselines=("cv",))["predictors"]
