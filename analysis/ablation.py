@@ -25,7 +25,7 @@ def _read(path: str, name: str) -> dict[str, Any]:
 def _pairs(items: list[str]) -> list[tuple[str, str]]:
     out = []
     for it in items:
-        name, sep, path = it.partition("=")
+        name, sep, path = it.rpartition("=")  # the last "=": a name may hold one, a path rarely
         if not sep or not name or not path:
             raise ValueError(f"{it!r}: expected NAME=EVAL_DIR")
         out.append((name, path))
