@@ -236,3 +236,20 @@ def test_rank_term_is_zero_for_the_simulated_order_and_positive_when_reversed():
     rev = torch.tensor([0.5, -1.0, -3.0, 9.0, -9.0])
     assert float(_rank_term(rev, ls, group)) > 1.0
     assert float(_rank_term(rev, torch.zeros(5), group)) == 0.0
+
+
+def test_poll_centres_gives_polls_numbers_and_marks_absent_vehicles(tmp_path: Path) -> None:
+    from attnimp_sumo.common.config import SimConfig
+    from attnimp_sumo.sim import session as simmod
+    from tests.test_counterfactual import make_grid
+
+    grid = make_grid(tmp_path)
+    with simmod.SumoSession(grid / "scenario.sumocfg", seed=2, sim=SimConfig()) as s:
+        s.step_until(60.0)
+        ids = [*sorted(s.vehicle_ids())[:12], "not-a-vehicle"]
+        st = s.poll(ids)
+        got, valid = s.poll_centres(ids)
+    assert valid.tolist() == st["valid"].tolist() and valid.sum() >= 5 and not valid[-1]
+    for k, i in (("x", 0), ("y", 1), ("yaw", 2), ("speed", 3)):
+        np.testing.assert_allclose(got[valid, i], st[k][valid], rtol=0, atol=1e-9)
+    assert np.isnan(got[~valid]).all()

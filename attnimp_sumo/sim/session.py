@@ -222,24 +222,22 @@ class SumoSession:
         return {"x": x, "y": y, "yaw": yaw, "speed": speed, "lane_id": lane, "valid": valid}
 
     def poll_centres(self, ids: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
-        """(states (n, 4): centre x, y [m], yaw [rad], speed [m/s]; valid (n,) bool) of vehicles ``ids`` now,
-        the same numbers as :meth:`poll` (bit for bit) at a fraction of its cost: one id list, then libsumo's raw
-        getters through ``map`` for the vehicles present (a branch recording every agent's future calls this
-        after every step). A vehicle not in the simulation is invalid with NaN states."""
+        """(states (n, 4): centre x, y [m], yaw [rad], speed [m/s]; valid (n,) bool) of vehicles ``ids`` now:
+        :meth:`poll`'s numbers (to float round-off: the trigonometry is vectorised) at a fraction of its cost,
+        one id list, then libsumo's raw getters through ``map`` for the vehicles present (a branch recording every
+        agent's future calls this after every step: 8 ms per 80-step horizon for 80 vehicles against 26 ms
+        with a Python loop). A vehicle not in the simulation is invalid with NaN states."""
         present = set(libsumo.vehicle.getIDList())
-        here = [v for v in ids if v in present]
-        out = np.full((len(ids), 4), np.nan)
         valid = np.fromiter((v in present for v in ids), dtype=bool, count=len(ids))
+        here = [v for v, ok in zip(ids, valid, strict=True) if ok]
+        out = np.full((len(ids), 4), np.nan)
         if here:
-            pos = list(map(_GET_POS, here))
-            ang = list(map(_GET_ANGLE, here))
-            spd = list(map(_GET_SPEED, here))
-            rows = []
-            for vid, (fx, fy), a, sp in zip(here, pos, ang, spd, strict=True):
-                length = self.static_of(vid)[0]
-                h = float(sumo_angle_to_yaw(a))
-                rows.append((fx - 0.5 * length * math.cos(h), fy - 0.5 * length * math.sin(h), h, float(sp)))
-            out[valid] = np.array(rows)
+            n = len(here)
+            pos = np.array(list(map(_GET_POS, here)), dtype=np.float64).reshape(n, 2)
+            h = np.asarray(sumo_angle_to_yaw(np.fromiter(map(_GET_ANGLE, here), np.float64, n)), np.float64)
+            half = 0.5 * np.fromiter((self.static_of(v)[0] for v in here), np.float64, n)
+            out[valid] = np.column_stack([pos[:, 0] - half * np.cos(h), pos[:, 1] - half * np.sin(h), h,
+                                          np.fromiter(map(_GET_SPEED, here), np.float64, n)])
         return out, valid
 
     # ------------------------------------------------------------------ recorder (attnimp_sumo.sim.recorder)
