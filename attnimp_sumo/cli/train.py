@@ -66,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
     from attnimp_sumo.common import config as cfgmod
     from attnimp_sumo.common.config import ModelConfig, TrainConfig
     from attnimp_sumo.model.checkpoints import check_inputs
-    from attnimp_sumo.model.pairs import load_pool
+    from attnimp_sumo.model.pairs import factual_dataset_of, load_pool
     from attnimp_sumo.model.train import fit, resolve_init
     from attnimp_sumo.scenes.shards import detach, load_dataset, read_index
 
@@ -104,6 +104,7 @@ def run(args: argparse.Namespace) -> int:
     index = read_index(train_cfg.dataset)
     check_inputs(model_cfg, train_cfg.dataset)
     for b in train_cfg.branch_datasets:
+        factual_dataset_of(b)  # a branch dataset whose factual dataset is there, or one line
         check_inputs(model_cfg, b)
     if train_cfg.init_checkpoint:
         resolve_init(train_cfg.init_checkpoint)

@@ -66,6 +66,8 @@ def factual_dataset_of(branch_dir: str | Path) -> Path:
     """The factual dataset a branch dataset was built from (its config's ``[dataset] factual_dataset``), or one
     ValueError line."""
     p = Path(branch_dir)
+    if not (p / "index.parquet").is_file():
+        raise ValueError(f"{p}: branch dataset not found (no index.parquet); make one with `attnimp dataset branches`")
     cfg = read_toml(p / "config.toml") if (p / "config.toml").is_file() else {}
     ds = cfg.get("dataset", {})
     if ds.get("kind") != "branches":
