@@ -97,7 +97,7 @@ def test_pair_loss_is_zero_for_the_control_and_trains_the_predicted_change(study
         opt.zero_grad()
         loss.backward()
         opt.step()
-    assert float(loss) < 0.5 * first, (first, float(loss))
+    assert float(loss.detach()) < 0.5 * first, (first, float(loss.detach()))
 
 
 def dataclass_inputs(study: Study):  # noqa: F811
