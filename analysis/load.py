@@ -17,10 +17,12 @@ import numpy as np
 import pandas as pd
 
 from attnimp_sumo.common import schemas
+from attnimp_sumo.common.scene import family_of
+from sumo_scenarios.families import FAMILIES as _GENERATED
 
 SCORE_REQUIRED = schemas.SCORES_REQUIRED
 CF_REQUIRED = schemas.COUNTERFACTUALS_REQUIRED
-FAMILIES = ("grid", "spider", "rand", "arterial")
+FAMILIES = tuple(_GENERATED)  # the generated families, in the report's order
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,12 +47,6 @@ class Inputs:
     notes: tuple[str, ...]
     scores_paths: tuple[str, ...]
     cf_dirs: tuple[str, ...]
-
-
-def family_of(scenario: str) -> str:
-    """Scenario family from its name: ``grid-s3`` -> ``grid``; a name of no generated family is imported."""
-    head = str(scenario).split("-", 1)[0].split("_", 1)[0]
-    return head if head in FAMILIES else "imported"
 
 
 def _read_parquet(path: Path, what: str) -> pd.DataFrame:

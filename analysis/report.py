@@ -45,7 +45,7 @@ def noise_floor(placebo: np.ndarray, cfg: ReportConfig) -> tuple[float, str]:
     if p.size == 0:
         return cfg.min_floor, f"no placebo branch in the counterfactuals: the floor is {cfg.min_floor * 1000:g} mm"
     q = float(np.percentile(p, cfg.placebo_quantile))
-    floor = max(q, cfg.min_floor)
+    floor = cfg.noise_floor(p)
     return floor, (f"the noise floor is max({cfg.placebo_quantile:g}th percentile of the {p.size} placebo branches' "
                    f"sim traj delta = {q:.3g} m, {cfg.min_floor * 1000:g} mm) = {floor:.3g} m; "
                    f"{int((p > 0).sum())} of the placebos moved the ego at all")

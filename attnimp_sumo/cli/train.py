@@ -80,7 +80,6 @@ def run(args: argparse.Namespace) -> int:
         train_cfg = dataclasses.replace(train_cfg, branch_datasets=tuple(str(Path(b).resolve()) for b in args.branches))
     if args.init:
         train_cfg = dataclasses.replace(train_cfg, init_checkpoint=str(args.init))
-    train_cfg = TrainConfig(**{f.name: getattr(train_cfg, f.name) for f in dataclasses.fields(TrainConfig)})
     if not train_cfg.dataset:
         raise ValueError(f"{cfg_path}: [train] dataset is empty; give --dataset DATASET_DIR")
     out = Path(args.out)

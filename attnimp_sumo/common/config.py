@@ -827,6 +827,15 @@ class ReportConfig:
         if self.gallery < 0:
             raise ValueError(f"report.gallery: expected >= 0 scenes, got {self.gallery}")
 
+    def noise_floor(self, placebo: Any) -> float:
+        """The noise floor [m] of a run: max(``placebo_quantile`` of its placebo branches' finite sim traj deltas,
+        ``min_floor``), or ``min_floor`` when there is none (the report's and ``attnimp evaluate``'s)."""
+        import numpy as np
+
+        p = np.asarray(placebo, dtype=np.float64)
+        p = p[np.isfinite(p)]
+        return max(float(np.percentile(p, self.placebo_quantile)), self.min_floor) if p.size else self.min_floor
+
 
 # ------------------------------------------------------------------------------------- config sections
 

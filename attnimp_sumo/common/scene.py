@@ -47,6 +47,15 @@ NODE_FIELDS = ("node_lane", "node_ctr", "node_vec", "node_width", "node_speed_li
                "node_tl_controlled", "node_tl_state", "node_tl_since")
 
 
+def family_of(scenario: str) -> str:
+    """Scenario family from its name: ``grid-s3`` -> ``grid`` (a family of ``sumo_scenarios``); a name of no
+    generated family is ``imported``."""
+    from sumo_scenarios.families import FAMILIES
+
+    head = str(scenario).split("-", 1)[0].split("_", 1)[0]
+    return head if head in FAMILIES else "imported"
+
+
 def make_scene_id(scenario: str, seed: int, t0: float, ego_id: str) -> str:
     """The one scene key every stage uses: ``scenario/seed/t0 in deciseconds/ego``."""
     return f"{scenario}/s{seed}/t{round(t0 * 10):07d}/{ego_id}"

@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import re
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -39,7 +38,7 @@ import torch
 
 from attnimp_sumo.common import schemas
 from attnimp_sumo.common.config import ReportConfig
-from attnimp_sumo.common.scene import Scene
+from attnimp_sumo.common.scene import Scene, family_of
 from attnimp_sumo.model.batch import collate
 from attnimp_sumo.model.importance import ego_modes, mode_deltas
 from attnimp_sumo.model.network import Predictor
@@ -85,20 +84,10 @@ def read_branches(cf_dirs: Sequence[str | Path], scene_ids: set[str] | None = No
     return Branches(by, np.asarray(placebo, np.float64), tuple(srcs))
 
 
-def noise_floor(placebo: np.ndarray, cfg: ReportConfig | None = None) -> float:
-    """The report's noise floor [m]: max(placebo_quantile of the placebo deltas, min_floor)."""
-    cfg = cfg or ReportConfig()
-    p = placebo[np.isfinite(placebo)]
-    return max(float(np.percentile(p, cfg.placebo_quantile)), cfg.min_floor) if p.size else cfg.min_floor
-
-
 def population(scenario: str) -> str:
     """``generated`` for a scenario of a ``sumo_scenarios`` family (``grid-s3``, ``rand-s131-dense``), else its
     name (an imported scenario)."""
-    from sumo_scenarios.families import FAMILIES
-
-    head = scenario.split("-")[0]
-    return "generated" if head in FAMILIES and re.search(r"-s\d+", scenario) else scenario
+    return "generated" if family_of(scenario) != "imported" else scenario
 
 
 def _ade_fde(modes: np.ndarray, probs: np.ndarray, gt: np.ndarray) -> tuple[float, float, float]:
@@ -242,7 +231,7 @@ def evaluate_counterfactuals(model: Predictor, scenes: Sequence[Scene], branches
     if df.empty:
         raise ValueError("evaluate: none of the evaluated scenes has a loo / remove_all branch in the counterfactuals "
                          "(another dataset, split or --max-scenes?)")
-    floor = noise_floor(branches.placebo)
+    floor = ReportConfig().noise_floor(branches.placebo)
     res = {"all": summarise(df, floor), "unmatched_branches": int(df.attrs.get("unmatched", 0)),
            "counterfactuals": list(branches.sources), "placebo_branches": int(branches.placebo.size)}
     for pop in sorted(df["population"].unique()):
@@ -269,5 +258,5 @@ def format_summary(res: Mapping[str, Any]) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["Branches", "auroc", "branch_records", "evaluate_counterfactuals", "format_summary", "noise_floor",
+__all__ = ["Branches", "auroc", "branch_records", "evaluate_counterfactuals", "format_summary",
            "per_scene", "population", "read_branches", "summarise"]

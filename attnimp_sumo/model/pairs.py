@@ -82,7 +82,7 @@ def factual_dataset_of(branch_dir: str | Path) -> Path:
 def load_pool(branch_dirs: Sequence[str | Path], split: str = "train", quiet: bool = False) -> BranchPool:
     """The groups of the ``split`` scenes of ``branch_dirs``. A branch whose factual scene is not in its factual
     dataset is refused by id (the pair would be missing its factual half)."""
-    from attnimp_sumo.scenes.shards import load_dataset, read_index
+    from attnimp_sumo.scenes.shards import detach, load_dataset, read_index
 
     factual: dict[str, Scene] = {}
     groups: dict[str, list[Scene]] = {}
@@ -98,7 +98,9 @@ def load_pool(branch_dirs: Sequence[str | Path], split: str = "train", quiet: bo
         of = dict(zip(idx["scene_id"], idx["factual_scene_id"], strict=True))
         need = set(of.values())
         listed = set(read_index(fdir)["scene_id"])
-        have = {s.scene_id: s for s in load_dataset(fdir, split=split) if s.scene_id in need and s.scene_id in listed}
+        # copies: the factual dataset may be large and the pool needs few of its scenes (views keep whole shards)
+        have = {s.scene_id: detach(s) for s in load_dataset(fdir, split=split)
+                if s.scene_id in need and s.scene_id in listed}
         missing = sorted(need - set(have))
         if missing:
             raise ValueError(f"{d}: {len(missing)} branch group(s) have no factual scene in {fdir}, e.g. {missing[:3]}")

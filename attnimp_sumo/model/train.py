@@ -189,8 +189,9 @@ def fit(model_cfg: ModelConfig, train_cfg: TrainConfig, train_scenes: Sequence[S
     out.mkdir(parents=True, exist_ok=True)
     if not train_scenes:
         raise ValueError("train: the training split is empty")
-    if train_cfg.branch_datasets and pool is None:
-        raise ValueError("train: [train] branch_datasets is set; fit needs their pool (pairs.load_pool)")
+    if (train_cfg.branch_datasets or train_cfg.branch_groups) and pool is None:
+        raise ValueError("train: [train] branch_datasets / branch_groups are set; fit needs their pool "
+                         "(pairs.load_pool)")
     torch.manual_seed(train_cfg.seed)
     model = build_model(model_cfg, seed=train_cfg.seed)
     if train_cfg.init_checkpoint and not resume:
