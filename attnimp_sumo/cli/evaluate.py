@@ -85,22 +85,25 @@ def run(args: argparse.Namespace) -> int:
     result = evaluate_scenes(model, scenes, cfg.batch_size, baselines=cfg.baselines, progress=not args.quiet)
     result.update({"checkpoint": str(Path(args.checkpoint).resolve()), "dataset": str(Path(args.dataset).resolve()),
                    "split": cfg.split, "a2a_kind": model.cfg.a2a_kind, "sample": args.sample})
+    cf = records = None
+    if branches is not None:  # computed before anything is written: a failure leaves no half-written folder
+        from attnimp_sumo.model.cf_eval import evaluate_counterfactuals, format_summary
+
+        cf, records = evaluate_counterfactuals(model, scenes, branches, cfg.batch_size, progress=not args.quiet)
+        cf.update({"checkpoint": result["checkpoint"], "dataset": result["dataset"], "split": cfg.split})
     out.mkdir(parents=True, exist_ok=True)
-    cfgmod.atomic_write_bytes(out / "metrics.json", json.dumps(result, indent=2).encode())
+    if cf is not None:
+        cfgmod.atomic_write_bytes(out / "counterfactuals.json", json.dumps(cf, indent=2).encode())
+        records.to_parquet(out / "counterfactual_branches.parquet", index=False)
     cfgmod.write_config(out / "config.toml", {"evaluate": cfg, "model": model.cfg,
                                               "run": {"checkpoint": result["checkpoint"], "dataset": result["dataset"],
                                                       "sample": args.sample,
                                                       "counterfactuals": [str(Path(c).resolve()) for c in
                                                                           args.counterfactuals or ()]}})
+    cfgmod.atomic_write_bytes(out / "metrics.json", json.dumps(result, indent=2).encode())  # last: the folder is done
     print(f"{args.checkpoint} ({model.cfg.a2a_kind}) on {len(scenes)} scenes of {args.dataset} [{cfg.split}]:")
     print(format_table(result))
-    if branches is not None:
-        from attnimp_sumo.model.cf_eval import evaluate_counterfactuals, format_summary
-
-        cf, records = evaluate_counterfactuals(model, scenes, branches, cfg.batch_size, progress=not args.quiet)
-        cf.update({"checkpoint": result["checkpoint"], "dataset": result["dataset"], "split": cfg.split})
-        cfgmod.atomic_write_bytes(out / "counterfactuals.json", json.dumps(cf, indent=2).encode())
-        records.to_parquet(out / "counterfactual_branches.parquet", index=False)
+    if cf is not None:
         print(format_summary(cf))
         if cf["unmatched_branches"]:
             print(f"evaluate: {cf['unmatched_branches']} branch(es) remove a vehicle that is not an agent of the "
