@@ -8,7 +8,6 @@ the same family, parameters and seed give byte-identical files whatever the outp
 from __future__ import annotations
 
 import functools
-import hashlib
 import os
 import re
 import subprocess
@@ -76,9 +75,17 @@ def strip_header_comments(path: Path) -> None:
     path.write_bytes((decl.strip() + b"\n\n" if decl else b"") + rest)
 
 
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with Path(path).open("rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+def sumo_errors(text: str) -> str:
+    """SUMO's error messages in ``text`` (what it printed), continuation lines included, as one line."""
+    lines, keep = [], False
+    for line in text.splitlines():
+        if line.startswith("Error:"):
+            keep = True
+            msg = line[len("Error:"):].strip()
+            if msg and msg != "Could not parse commandline options.":
+                lines.append(msg)
+        elif keep and line.startswith(" "):
+            lines.append(line.strip())
+        else:
+            keep = False
+    return " ".join(lines)

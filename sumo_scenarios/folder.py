@@ -18,9 +18,8 @@ from xml.sax.saxutils import quoteattr
 
 import tomli_w
 
-from attnimp_sumo.common.files import clean_stale, publish, stage_for
-
 from . import _sumo
+from .files import clean_stale, publish, sha256_file, stage_for
 
 SPLITS = ("train", "val", "test")
 SUMOCFG = "scenario.sumocfg"
@@ -59,7 +58,7 @@ def write_manifest(folder: Path, *, name: str, family: str, seed: int, split: st
     the ``/``-separated path relative to ``folder``, sorted)."""
     if split not in SPLITS:
         raise ValueError(f"split: expected one of {list(SPLITS)}, got {split!r}")
-    files = {p.relative_to(folder).as_posix(): _sumo.sha256_file(p) for p in sorted(folder.rglob("*"))
+    files = {p.relative_to(folder).as_posix(): sha256_file(p) for p in sorted(folder.rglob("*"))
              if p.is_file() and p.relative_to(folder).as_posix() != MANIFEST}
     data = {
         "scenario": {"name": name, "family": family, "seed": int(seed), "split": split,

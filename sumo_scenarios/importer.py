@@ -52,9 +52,8 @@ from pathlib import Path
 from typing import Any
 from xml.sax.saxutils import escape, unescape
 
-from attnimp_sumo.common.files import open_input
-
 from . import _sumo
+from .files import open_input
 from .folder import MANIFEST, SUMOCFG, StagingDir, write_manifest, write_sumocfg
 
 #: File options whose files are copied into the folder (in this order; the first three are the inputs).
@@ -126,8 +125,6 @@ def sumo_options() -> dict[str, tuple[str, str, str]]:
 def _sumo_refusal(args: list[str]) -> str | None:
     """Run ``sumo ARGS`` in an empty temporary folder (``{tmp}`` in an argument: that folder): None when it
     succeeds, else SUMO's reason (its ``Error:`` lines as one line)."""
-    from attnimp_sumo.sim.session import sumo_errors  # noqa: PLC0415 - loads libsumo; only when needed
-
     with tempfile.TemporaryDirectory() as d:
         proc = subprocess.run([_sumo.binary("sumo"), *(a.replace("{tmp}", d) for a in args)], cwd=d,
                               capture_output=True, text=True, env=_sumo.tool_env(), stdin=subprocess.DEVNULL)
@@ -135,7 +132,7 @@ def _sumo_refusal(args: list[str]) -> str | None:
         return None
     text = "\n".join(ln for ln in (proc.stderr + "\n" + proc.stdout).splitlines()
                      if not re.match(r"Error: Could not load configuration '.*'\.$", ln))
-    reason = sumo_errors(text)
+    reason = _sumo.sumo_errors(text)
     if not reason:
         lines = [ln.strip() for ln in text.splitlines() if ln.strip() and ln.strip() != "Quitting (on error)."]
         reason = lines[-1] if lines else f"exit status {proc.returncode}"

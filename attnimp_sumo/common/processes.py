@@ -15,6 +15,8 @@ import signal
 import threading
 import time
 
+from sumo_scenarios.files import alive  # noqa: F401 - re-exported (defined at the bottom layer)
+
 
 def die_with_parent() -> None:
     """The calling process gets SIGKILL when its parent dies; if the parent is already gone, exit now."""
@@ -27,17 +29,6 @@ def die_with_parent() -> None:
         return
     if os.getppid() != parent:  # the parent died before prctl
         os._exit(4)
-
-
-def alive(pid: int) -> bool:
-    """Whether process ``pid`` exists (a zombie counts as gone for our purposes only once reaped)."""
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 def watch_process(pid: int, interval: float = 0.5) -> None:

@@ -23,6 +23,7 @@ import numpy as np
 from attnimp_sumo.common.config import SimConfig
 from attnimp_sumo.common.files import read_input_bytes
 from attnimp_sumo.common.geometry import sumo_angle_to_yaw
+from sumo_scenarios._sumo import sumo_errors
 
 _LIVE_SESSION: SumoSession | None = None
 
@@ -380,22 +381,6 @@ _TLS_STATE = _tls_state_getter()
 _C = libsumo.constants
 _RAW_VARS = (_C.VAR_POSITION, _C.VAR_ANGLE, _C.VAR_SPEED, _C.VAR_ACCELERATION, _C.VAR_LANE_ID,
              _C.VAR_LANEPOSITION, _C.VAR_SIGNALS)
-
-
-def sumo_errors(text: str) -> str:
-    """SUMO's error messages in ``text`` (what it printed), continuation lines included, as one line."""
-    lines, keep = [], False
-    for line in text.splitlines():
-        if line.startswith("Error:"):
-            keep = True
-            msg = line[len("Error:"):].strip()
-            if msg and msg != "Could not parse commandline options.":
-                lines.append(msg)
-        elif keep and line.startswith(" "):
-            lines.append(line.strip())
-        else:
-            keep = False
-    return " ".join(lines)
 
 
 def _start_capturing_stderr(command: Sequence[str]) -> None:

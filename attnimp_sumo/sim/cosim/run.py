@@ -109,11 +109,7 @@ def run_cosim(inputs: Sequence[str | Path], out: str | Path, st: CosimSettings, 
     if not ckpt.is_file():
         raise ValueError(f"{ckpt}: checkpoint not found")
     sources = _sources(inputs, seed, end)
-    if st.runner.backend == "ray":
-        try:
-            import ray  # noqa: F401
-        except ImportError:
-            raise ValueError("--backend ray: Ray is not installed (pip install 'attnimp-sumo[distributed]')") from None
+    rn.check_backend(st.runner)
     # check, lock, config.toml, parts/, earlier failures cleared; a start that wrote nothing is taken back
     with rn.claim_out(out, _sections(sources, st, ckpt)):
         if st.runner.backend == "local" and len(sources) == 1 and "torch" not in sys.modules:

@@ -28,7 +28,8 @@ from pathlib import Path
 from typing import Any
 
 from attnimp_sumo.common.files import atomic_write_bytes, sha256_file
-from attnimp_sumo.sim.runner.executors import Executor, check_backend, describe_failure, make_executor
+from attnimp_sumo.sim.runner.backends import check_backend, make_executor
+from attnimp_sumo.sim.runner.executors import Executor, describe_failure
 from attnimp_sumo.sim.runner.inputs import (
     Source,
     check_run_sim,
