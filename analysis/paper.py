@@ -43,12 +43,6 @@ TABLE2: dict[str, tuple[float, ...]] = {
 #: Table 3: Pearson (R²) of the most attended agent's attention, by layer aggregation, with the pred traj delta.
 TABLE3: dict[str, tuple[float, float]] = {"max": (0.524, 0.275), "mean": (0.498, 0.248), "last": (0.512, 0.262)}
 
-#: The figures, as the paper describes them (no image is in the source).
-FIGURE1 = ("the ego trajectory L2 delta after removing the highest attended agent: the bulk within 0-3 m, a long "
-           "tail to about 20 m")
-FIGURE2 = "mean normalised attention per 4 x 4 m cell in the ego frame: the mass ahead of the ego, little behind"
-
-
 def table1_cell(row: int, key: str) -> str:
     """A Table 1 value as printed (``.477``)."""
     return TABLE1[row][key]

@@ -413,11 +413,6 @@ def study_runs(study: Study, work: Path) -> list[tuple[Path, int, str]]:
     return out
 
 
-def scenario_dirs(work: Path, study: Study) -> list[Path]:
-    """The scenario folders a study simulates (after the scenario stages ran)."""
-    return list(dict.fromkeys(d for d, _, _ in study_runs(study, work)))
-
-
 def later_stages(study: Study, work: Path, train: bool = False) -> list[Stage]:
     """Stages whose argv depends on the scenario folders the first stages wrote."""
     s = study.study

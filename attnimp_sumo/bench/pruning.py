@@ -30,7 +30,7 @@ def compare(src: Any, sim: Any, horizon: Any, scene_cfg: Any, t0: float, scenes:
     from attnimp_sumo.sim import session as simmod
     from attnimp_sumo.sim.branching import Branch, deltas, run_forked
     from attnimp_sumo.sim.counterfactual import SceneSpec, live_scene
-    from attnimp_sumo.sim.pruning import run_pruned
+    from attnimp_sumo.sim.pruning import AGREE_M, run_pruned
 
     cfg = CounterfactualConfig(prune=True, prune_reach=reach)
     steps = horizon.future_steps
@@ -62,7 +62,7 @@ def compare(src: Any, sim: Any, horizon: Any, scene_cfg: Any, t0: float, scenes:
                 rows.append({"t0": spec.t0, "ego": spec.ego_id, "vehicles": len(ids), "branches": len(branches),
                              "mode": info["mode"], "reach_m": info["reach_m"], "pruned": info["pruned"],
                              "full_cpu_s": full_cpu, "pruned_cpu_s": pr_cpu, "full_wall_s": full_wall,
-                             "pruned_wall_s": pr_wall, "agree_1mm": float(np.mean(diff <= 1e-3)) if diff.size else None,
+                             "pruned_wall_s": pr_wall, "agree_1mm": float(np.mean(diff <= AGREE_M)) if diff.size else None,
                              "max_disagreement_m": float(diff.max()) if diff.size else 0.0})
     if not rows:
         raise ValueError(f"{src.scenario}: no passenger car in the simulation at t0 = {t0:g} s to branch from")

@@ -4,8 +4,8 @@ Each subcommand lives in its own module of this package with a ``register(subpar
 adds its parser and sets ``func`` (called with the parsed namespace, returning an exit code). This
 package is the only place that reads argv or the environment.
 
-Errors the user can fix (bad paths, bad fields, bad config) are raised as ``UserError`` or
-``ValueError`` by the library and printed here as one line, exit code 2.
+Errors the user can fix (bad paths, bad fields, bad config) are raised as ``ValueError`` (or
+``FileNotFoundError`` / ``FileExistsError``) by the library and printed here as one line, exit code 2.
 """
 
 from __future__ import annotations
@@ -17,17 +17,12 @@ from collections.abc import Sequence
 
 from attnimp_sumo.cli.args import OneLineParser
 
-# Modules that provide subcommands, in the order --help lists them. A module that is not there yet
-# is skipped, so the command works while the project grows.
+# Modules that provide subcommands, in the order --help lists them.
 SUBCOMMAND_MODULES = (
     "scenarios", "simulate", "dataset", "train", "train_scorer", "evaluate", "score", "counterfactual",
     "report", "demo", "experiment", "cosim", "bench",
     "export_branch",
 )
-
-
-class UserError(Exception):
-    """An error in the user's input: printed as one line, no traceback."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -44,13 +39,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"attnimp-sumo {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in SUBCOMMAND_MODULES:
-        try:
-            mod = importlib.import_module(f"attnimp_sumo.cli.{name}")
-        except ModuleNotFoundError as e:
-            if e.name == f"attnimp_sumo.cli.{name}":
-                continue
-            raise
-        mod.register(sub)
+        importlib.import_module(f"attnimp_sumo.cli.{name}").register(sub)
     return parser
 
 
@@ -65,7 +54,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         return int(args.func(args) or 0)
-    except (UserError, ValueError, FileNotFoundError, FileExistsError) as e:
+    except (ValueError, FileNotFoundError, FileExistsError) as e:
         msg = str(e).splitlines()[0] if str(e) else type(e).__name__
         print(f"attnimp {args.command}: error: {msg}", file=sys.stderr)
         return 2

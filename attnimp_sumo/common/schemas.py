@@ -156,11 +156,6 @@ def score_names(columns: Iterable[str]) -> list[str]:
     return sorted(c[len("rank_"):] for c in columns if c.startswith("rank_"))
 
 
-def score_layers(columns: Iterable[str]) -> int:
-    """The A2A layer count of a scores table (its ``gamma_l<k>`` columns)."""
-    return sum(1 for c in columns if c.startswith("gamma_l"))
-
-
 #: The columns every scores.parquet has, whatever its scorers (two A2A layers: the shipped predictors).
 SCORES_REQUIRED: tuple[str, ...] = tuple(
     c for c in scores([], 2).names

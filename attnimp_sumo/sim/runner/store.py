@@ -128,7 +128,9 @@ def _summary(table: pa.Table, scenes_total: int, infos: Sequence[Mapping[str, An
 
 def _pruning(infos: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     """How the scenes ran with ``counterfactual.prune`` and, for the validation sample, how the pruned
-    deltas agree with the full ones (``sim.pruning``)."""
+    deltas agree with the full ones (``sim.pruning``; within ``AGREE_M``)."""
+    from attnimp_sumo.sim.pruning import AGREE_M
+
     pr = [i["prune"] for i in infos if "prune" in i]
     modes = {m: sum(p["mode"] == m for p in pr) for m in ("pruned", "widened", "full")}
     reach = [p["reach_m"] for p in pr if p.get("reach_m") is not None]
@@ -140,9 +142,9 @@ def _pruning(infos: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
                     "vehicles_pruned_mean": float(np.mean([p["pruned"] for p in pr])) if pr else None},
         "pruning_validation": {
             "scenes": len({r["scene_id"] for r in rows}), "deltas": int(diffs.size),
-            "agree_within_1mm": float(np.mean(diffs <= 1e-3)) if diffs.size else None,
+            "agree_within_1mm": float(np.mean(diffs <= AGREE_M)) if diffs.size else None,
             "max_disagreement_m": float(diffs.max()) if diffs.size else None,
-            "disagreements": sorted((r for r in rows if r["diff"] > 1e-3), key=lambda r: -r["diff"]),
+            "disagreements": sorted((r for r in rows if r["diff"] > AGREE_M), key=lambda r: -r["diff"]),
         },
     }
 
