@@ -263,6 +263,21 @@ def test_model_free_scorers_give_one_finite_score_per_non_ego_agent() -> None:
             assert np.isfinite(s).all(), name
 
 
+def test_the_model_scorers_take_the_rules_from_the_one_registry_with_the_configs_parameters() -> None:
+    from attnimp_sumo.common.config import ImportanceConfig
+
+    cfg = ImportanceConfig(horizon=3.0, dt=0.5, lane_lookahead=15.0)
+    table = imp.scorers("lanegcn", cfg)
+    rules = [n for n in table if n in bl.MODEL_FREE_SCORERS]
+    assert rules == list(bl.MODEL_FREE_SCORERS)  # every rule, in the registry's order
+    scene = junction_scene()
+    bound = bl.model_free_scorers(cfg.horizon, cfg.dt, cfg.lane_lookahead)
+    for name in rules:
+        np.testing.assert_array_equal(table[name](scene, None), bound[name](scene), err_msg=name)
+    np.testing.assert_array_equal(table["ttc"](scene, None), bl.score_ttc(scene, None, 3.0, 0.5))
+    np.testing.assert_array_equal(table["lane_relation"](scene, None), bl.score_lane_relation(scene, None, 15.0))
+
+
 def test_distance_score_is_minus_the_distance() -> None:
     scene = junction_scene()
     np.testing.assert_allclose(bl.score_distance(scene)[5], -20.0, atol=1e-5)

@@ -60,13 +60,7 @@ from attnimp_sumo.scoring.attention import (
     removal_deltas,
     rollout,
 )
-from attnimp_sumo.scoring.baselines import (
-    score_closest_approach,
-    score_distance,
-    score_lane_relation,
-    score_lane_relation_mapped,
-    score_ttc,
-)
+from attnimp_sumo.scoring.baselines import model_free_scorers
 
 # ------------------------------------------------------------------------------ model side
 
@@ -354,11 +348,7 @@ def scorers(a2a_kind: str, cfg: ImportanceConfig | None = None) -> dict[str, Cal
     """Every scorer for a model kind, by name, in the column order of scores.parquet."""
     cfg = cfg or ImportanceConfig()
     out: dict[str, Callable[[Scene, Any], np.ndarray]] = {f"attention_{h}": _attention(h) for h in AGGREGATIONS}
-    out["distance"] = score_distance
-    out["ttc"] = lambda s, v=None: score_ttc(s, v, cfg.horizon, cfg.dt)
-    out["closest_approach"] = lambda s, v=None: score_closest_approach(s, v, cfg.horizon)
-    out["lane_relation"] = lambda s, v=None: score_lane_relation(s, v, cfg.lane_lookahead)
-    out["lane_relation_mapped"] = lambda s, v=None: score_lane_relation_mapped(s, v, cfg.lane_lookahead)
+    out.update(model_free_scorers(cfg.horizon, cfg.dt, cfg.lane_lookahead))
     if a2a_kind == "transformer":
         out["softmax"] = score_softmax
     out["rollout"] = score_rollout

@@ -47,6 +47,8 @@ matched to the connection it fits best, usually the straight one; its route is n
 from __future__ import annotations
 
 import dataclasses
+import functools
+import inspect
 import math
 from collections import deque
 from collections.abc import Callable
@@ -516,6 +518,8 @@ def score_lane_relation_mapped(scene: Scene, view: Any = None, lookahead: float 
     return _lane_relation_score(scene, lookahead, infer_agent_lanes(scene))
 
 
+#: The one registry of the scorers that need no model, by name, in the column order of scores.parquet
+#: (each ``fn(scene, view=None, ...)``, with its defaults; :func:`model_free_scorers` binds a config's).
 MODEL_FREE_SCORERS: dict[str, Callable[..., np.ndarray]] = {
     "distance": score_distance,
     "ttc": score_ttc,
@@ -523,3 +527,15 @@ MODEL_FREE_SCORERS: dict[str, Callable[..., np.ndarray]] = {
     "lane_relation": score_lane_relation,
     "lane_relation_mapped": score_lane_relation_mapped,
 }
+
+
+def model_free_scorers(horizon: float = 8.0, dt: float = 0.1, lane_lookahead: float = 60.0
+                       ) -> dict[str, Callable[..., np.ndarray]]:
+    """:data:`MODEL_FREE_SCORERS` with the parameters they take bound: ``horizon`` [s] and ``dt`` [s] of the
+    constant-velocity extrapolation, ``lane_lookahead`` [m] of the lane-relation rule (``ImportanceConfig``)."""
+    given = {"horizon": horizon, "dt": dt, "lookahead": lane_lookahead}
+    out: dict[str, Callable[..., np.ndarray]] = {}
+    for name, fn in MODEL_FREE_SCORERS.items():
+        kw = {k: v for k, v in given.items() if k in inspect.signature(fn).parameters}
+        out[name] = functools.partial(fn, **kw) if kw else fn
+    return out
