@@ -23,6 +23,8 @@ import re
 import numpy as np
 import pandas as pd
 
+from attnimp_sumo.scoring.ranking import avg_rank, kendall, ndcg_at_k, precision_at_1, spearman  # noqa: F401
+
 MIN_SCENES = 3  # fewer scenes than this: no correlation is reported
 
 
@@ -253,67 +255,8 @@ def auroc(score: np.ndarray, label: np.ndarray, scene: np.ndarray, n_boot: int,
 # ------------------------------------------------------------------------------------- per-scene ranks
 
 
-def _avg_rank(a: np.ndarray) -> np.ndarray:
-    """Average ranks (1-based, ties share their mean rank), as scipy.stats.rankdata, without overhead."""
-    sorter = np.argsort(a, kind="mergesort")
-    inv = np.empty(a.size, dtype=np.int64)
-    inv[sorter] = np.arange(a.size)
-    s = a[sorter]
-    obs = np.r_[True, s[1:] != s[:-1]]
-    dense = obs.cumsum()[inv]
-    count = np.r_[np.flatnonzero(obs), a.size]
-    return 0.5 * (count[dense] + count[dense - 1] + 1)
-
-
-def spearman(a: np.ndarray, b: np.ndarray) -> float:
-    """Spearman rho (Pearson of average ranks) of one scene's agents; NaN when fewer than 3 agents or
-    either side is constant."""
-    if a.size < 3 or np.ptp(a) == 0 or np.ptp(b) == 0:
-        return math.nan
-    ra, rb = _avg_rank(a), _avg_rank(b)
-    ra, rb = ra - ra.mean(), rb - rb.mean()
-    return float(np.clip((ra * rb).sum() / math.sqrt((ra * ra).sum() * (rb * rb).sum()), -1.0, 1.0))
-
-
-def kendall(a: np.ndarray, b: np.ndarray) -> float:
-    """Kendall tau-b of one scene's agents (O(n^2) pairs, fine for scene sizes); NaN when fewer than
-    3 agents or either side is constant."""
-    if a.size < 3 or np.ptp(a) == 0 or np.ptp(b) == 0:
-        return math.nan
-    iu = np.triu_indices(a.size, 1)
-    dx = np.sign(a[:, None] - a[None, :])[iu]
-    dy = np.sign(b[:, None] - b[None, :])[iu]
-    n0 = dx.size
-    n1, n2 = int((dx == 0).sum()), int((dy == 0).sum())
-    return float(np.clip((dx * dy).sum() / math.sqrt((n0 - n1) * (n0 - n2)), -1.0, 1.0))
-
-
-def ndcg_at_k(score: np.ndarray, gain: np.ndarray, k: int = 3) -> float:
-    """NDCG@k of ranking by ``score`` (descending; ties broken pessimistically) with ``gain`` >= 0.
-
-    NaN when every gain is 0 (nothing to find in this scene).
-    """
-    gain = np.clip(np.asarray(gain, dtype=np.float64), 0.0, None)
-    if gain.size == 0 or gain.max() <= 0:
-        return math.nan
-    disc = 1.0 / np.log2(np.arange(2, k + 2))
-    # pessimistic ties: among equal scores the lowest gain comes first
-    order = np.lexsort((gain, -np.asarray(score, dtype=np.float64)))[:k]
-    ideal = np.sort(gain)[::-1][:k]
-    return float((gain[order] * disc[: order.size]).sum() / (ideal * disc[: ideal.size]).sum())
-
-
-def precision_at_1(score: np.ndarray, gain: np.ndarray) -> float:
-    """1 if the top-scored agent is the one whose deletion moved the ego most, else 0.
-
-    Ties in score count as a fraction (1 / number tied at the top if the right one is among them).
-    NaN when every gain is 0.
-    """
-    if gain.size == 0 or gain.max() <= 0:
-        return math.nan
-    top = np.flatnonzero(score == score.max())
-    best = np.flatnonzero(gain == gain.max())
-    return float(np.isin(top, best).sum() / top.size)
+# The per-scene metrics (avg_rank, spearman, kendall, ndcg_at_k, precision_at_1) are defined once, in
+# attnimp_sumo.scoring.ranking (training and the counterfactual evaluation use them too).
 
 
 # ------------------------------------------------------------------------ all scenes at once (vectorised)
@@ -491,7 +434,7 @@ def pooled_auroc(score: np.ndarray, label: np.ndarray) -> float:
     npos, nneg = int(label.sum()), int((~label).sum())
     if npos == 0 or nneg == 0:
         return math.nan
-    r = _avg_rank(score)
+    r = avg_rank(score)
     return float((r[label].sum() - npos * (npos + 1) / 2) / (npos * nneg))
 
 

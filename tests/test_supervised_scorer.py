@@ -241,15 +241,11 @@ def test_a_killed_run_resumes_to_the_same_weights_without_recomputing_features(t
 
 def test_metrics_are_the_reports() -> None:
     from analysis import stats
+    from attnimp_sumo.scoring import ranking
 
-    rng = np.random.default_rng(0)
-    for _ in range(50):
-        n = int(rng.integers(1, 9))
-        score = rng.integers(0, 4, n).astype(float)
-        gain = np.where(rng.random(n) < 0.5, 0.0, rng.random(n))
-        p1, rho = sup.scene_metrics(score, gain)
-        np.testing.assert_equal(p1, stats.precision_at_1(score, gain))
-        np.testing.assert_allclose(rho, stats.spearman(score, gain), equal_nan=True)
+    # one definition: training's per-scene metrics are the report's
+    assert sup.scene_metrics is ranking.scene_metrics and sup.ranking_summary is ranking.ranking_summary
+    assert stats.spearman is ranking.spearman and stats.precision_at_1 is ranking.precision_at_1
 
 
 def test_listnet_prefers_the_target_order() -> None:
@@ -283,3 +279,13 @@ def test_feature_columns_match_their_names_and_the_model_view() -> None:
             if emb:  # the attention vector's norm is the layer's gamma
                 g = np.stack([col[f"g_last{k}"] for k in range(model.cfg.hidden)], 1)
                 np.testing.assert_allclose(np.linalg.norm(g, axis=1), view.gamma[-1, 1:], rtol=1e-4, atol=1e-6)
+
+
+def test_the_auto_floor_is_the_reports_noise_floor() -> None:
+    from attnimp_sumo.common.config import ReportConfig
+
+    placebo = np.r_[np.linspace(0.0, 0.02, 101), np.nan]
+    assert sup.resolve_floor(sup.SupervisedConfig(), placebo) == ReportConfig().noise_floor(placebo)
+    assert sup.resolve_floor(sup.SupervisedConfig(), placebo) == pytest.approx(np.percentile(placebo[:-1], 99))
+    assert sup.resolve_floor(sup.SupervisedConfig(min_floor=0.5), placebo) == 0.5
+    assert sup.resolve_floor(sup.SupervisedConfig(floor=0.25), placebo) == 0.25

@@ -43,6 +43,7 @@ from attnimp_sumo.model.batch import collate
 from attnimp_sumo.model.importance import ego_modes, mode_deltas
 from attnimp_sumo.model.network import Predictor
 from attnimp_sumo.scoring.attention import drop_agents
+from attnimp_sumo.scoring.ranking import avg_rank
 
 BRANCHES = ("loo", "remove_all")
 DELTAS = ("top", "matched", "weighted")
@@ -158,19 +159,13 @@ def _pearson(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.corrcoef(a, b)[0, 1])
 
 
-def _ranks(x: np.ndarray) -> np.ndarray:
-    from scipy.stats import rankdata
-
-    return rankdata(x, method="average")
-
-
 def auroc(score: np.ndarray, label: np.ndarray) -> float:
     """Mann-Whitney AUROC of ``score`` for the boolean ``label`` (ties one half); NaN without both classes."""
     label = np.asarray(label, bool)
     n1, n0 = int(label.sum()), int((~label).sum())
     if n1 == 0 or n0 == 0:
         return math.nan
-    r = _ranks(np.asarray(score, np.float64))
+    r = avg_rank(np.asarray(score, np.float64))
     return float((r[label].sum() - n1 * (n1 + 1) / 2) / (n1 * n0))
 
 
@@ -186,7 +181,7 @@ def per_scene(df: pd.DataFrame, col: str, floor: float) -> tuple[float, float, i
             continue
         hit.append(float(s[int(np.argmax(p))] >= s.max()))
         if len(g) >= 3 and s.std() > 0 and p.std() > 0:
-            rho.append(float(np.corrcoef(_ranks(p), _ranks(s))[0, 1]))
+            rho.append(float(np.corrcoef(avg_rank(p), avg_rank(s))[0, 1]))
     return (float(np.mean(rho)) if rho else math.nan, float(np.mean(hit)) if hit else math.nan, len(hit))
 
 

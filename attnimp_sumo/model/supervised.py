@@ -74,6 +74,7 @@ from attnimp_sumo.scoring.baselines import (
     score_lane_relation,
     time_to_collision,
 )
+from attnimp_sumo.scoring.ranking import ranking_summary, scene_metrics  # noqa: F401 - scene_metrics: tests
 
 FORMAT = "attnimp-supervised-scorer"
 FORMAT_VERSION = 1
@@ -464,58 +465,6 @@ def load_scorer(path: str | Path) -> SupervisedScorer:
     return SupervisedScorer(net, cfg, meta, str(p))
 
 
-# ----------------------------------------------------------------------------------------- evaluation
-
-
-def _avg_rank(a: np.ndarray) -> np.ndarray:
-    """1-based average ranks (ties share their mean rank)."""
-    order = np.argsort(a, kind="mergesort")
-    s = a[order]
-    obs = np.r_[True, s[1:] != s[:-1]]
-    dense = obs.cumsum()
-    count = np.r_[np.flatnonzero(obs), a.size]
-    ranks = np.empty(a.size)
-    ranks[order] = 0.5 * (count[dense] + count[dense - 1] + 1)
-    return ranks
-
-
-def scene_metrics(score: np.ndarray, gain: np.ndarray) -> tuple[float, float]:
-    """(precision@1, Spearman) of one scene as the report defines them (``analysis/stats.py``): p@1 is the
-    share of the top-scored agents (ties share) among the largest-gain ones, NaN when every gain is 0;
-    Spearman the Pearson of average ranks, NaN with fewer than 3 agents or a constant side."""
-    score, gain = np.asarray(score, np.float64), np.clip(np.asarray(gain, np.float64), 0.0, None)
-    p1 = math.nan
-    if gain.size and gain.max() > 0:
-        top = score == score.max()
-        p1 = float((top & (gain == gain.max())).sum() / top.sum())
-    rho = math.nan
-    if score.size >= 3 and np.ptp(score) > 0 and np.ptp(gain) > 0:
-        ra, rb = _avg_rank(score), _avg_rank(gain)
-        ra, rb = ra - ra.mean(), rb - rb.mean()
-        rho = float(np.clip((ra * rb).sum() / math.sqrt((ra * ra).sum() * (rb * rb).sum()), -1.0, 1.0))
-    return p1, rho
-
-
-def ranking_summary(score: np.ndarray, delta: np.ndarray, starts: np.ndarray, floor: float) -> dict[str, Any]:
-    """Mean precision@1 and Spearman over scenes (rows of scene k are ``starts[k]:starts[k+1]``), gains =
-    delta above ``floor`` else 0, with the number of scenes each is defined on."""
-    gain = np.where(delta > floor, delta, 0.0)
-    p1s, rhos = [], []
-    for k in range(len(starts) - 1):
-        a, b = int(starts[k]), int(starts[k + 1])
-        p1, rho = scene_metrics(score[a:b], gain[a:b])
-        p1s.append(p1)
-        rhos.append(rho)
-    p1a, rhoa = np.array(p1s), np.array(rhos)
-
-    def mean(v: np.ndarray) -> float | None:
-        v = v[np.isfinite(v)]
-        return float(v.mean()) if v.size else None
-
-    return {"p_at_1": mean(p1a), "spearman": mean(rhoa), "scenes_p_at_1": int(np.isfinite(p1a).sum()),
-            "scenes_spearman": int(np.isfinite(rhoa).sum()), "scenes": len(starts) - 1}
-
-
 # ----------------------------------------------------------------------------------------------- labels
 
 
@@ -573,11 +522,13 @@ def read_counterfactuals(folders: Sequence[str | Path]) -> tuple[Any, np.ndarray
 
 
 def resolve_floor(cfg: SupervisedConfig, placebo: np.ndarray) -> float:
-    """The no-effect floor [m]: a number as given, or "auto": max(99th percentile of the placebos, min_floor)."""
+    """The no-effect floor [m]: a number as given, or "auto": the report's noise floor
+    (``ReportConfig.noise_floor``: max(99th percentile of the placebos, ``min_floor``))."""
     if cfg.floor != "auto":
         return float(cfg.floor)
-    p = placebo[np.isfinite(placebo)]
-    return max(float(np.percentile(p, 99)), cfg.min_floor) if p.size else cfg.min_floor
+    from attnimp_sumo.common.config import ReportConfig
+
+    return ReportConfig(min_floor=cfg.min_floor).noise_floor(placebo)
 
 
 def check_same_scene_config(dataset: str | Path, cf_configs: dict[str, Any]) -> None:
