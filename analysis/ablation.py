@@ -13,6 +13,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from attnimp_sumo.common import schemas
+
 
 def _read(path: str, name: str) -> dict[str, Any]:
     p = Path(path) / name
@@ -48,7 +50,7 @@ def cf_table(runs: list[tuple[str, str]], population: str = "all", delta: str = 
             lines.append(f"| {name} | no {population} scene |" + " |" * 9)
             continue
         b = res[population]["branches"]
-        lo, ra = b.get("loo", {}), b.get("remove_all", {})
+        lo, ra = b.get(schemas.LOO, {}), b.get(schemas.REMOVE_ALL, {})
         d = lo.get(delta, {})
         lines.append(
             f"| {name} | {lo.get('count', 0)} | {_f(lo.get('cf_ade1'), 2)} / {_f(lo.get('factual_ade1'), 2)} | "

@@ -32,6 +32,8 @@ import pandas as pd  # noqa: E402
 from matplotlib.animation import PillowWriter  # noqa: E402
 from PIL import Image  # noqa: E402
 
+from attnimp_sumo.common import schemas
+
 FRAMES = 20  # frames over the horizon: 0.4 s apart for 8 s
 DPI = 72
 COLOURS = 255  # palette size of the quantised frames (fewer merge the small vehicle markers into grey)
@@ -151,13 +153,13 @@ def write_scene_animation(path: str | Path, scene_agents: pd.DataFrame, cf_scene
     fmt = path.suffix.lstrip(".").lower()
     if fmt not in FORMATS:
         raise ValueError(f"{path}: an animation is .png (APNG) or .gif")
-    ctrl = cf_scene[cf_scene["branch"] == "control"]
+    ctrl = cf_scene[cf_scene["branch"] == schemas.CONTROL]
     d = scene_agents["sim_traj_delta"].to_numpy(float) if len(scene_agents) else np.zeros(0)
     if ctrl.empty or not np.isfinite(d).any():
         return None
     removed = scene_agents.iloc[int(np.nanargmax(d))]
     rid = str(removed["agent_id"])
-    loo = cf_scene[(cf_scene["branch"] == "loo") & cf_scene["removed_ids"].map(lambda v: list(v) == [rid])]
+    loo = cf_scene[(cf_scene["branch"] == schemas.LOO) & cf_scene["removed_ids"].map(lambda v: list(v) == [rid])]
     control = ctrl.iloc[0]
     deletion = loo.iloc[0] if len(loo) else None
     pb = scene_agents.iloc[0]["pred_before_x"]

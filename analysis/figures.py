@@ -16,6 +16,8 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 from matplotlib.colors import LogNorm  # noqa: E402
 
+from attnimp_sumo.common import schemas
+
 DPI = 80
 
 
@@ -170,7 +172,7 @@ def gallery_scene(agents: pd.DataFrame, cf_scene: pd.DataFrame, attention: str, 
     ax.plot([0], [0], marker="^", ms=12, color="red", mec="k", ls="none", zorder=4, label="ego")
     d = agents["sim_traj_delta"].to_numpy(float)
     removed = agents.iloc[int(np.nanargmax(d))] if np.isfinite(d).any() else None
-    ctrl = cf_scene[cf_scene["branch"] == "control"]
+    ctrl = cf_scene[cf_scene["branch"] == schemas.CONTROL]
     if len(ctrl):
         c = ctrl.iloc[0]
         ax.plot(-np.asarray(c["ego_y"]), np.asarray(c["ego_x"]), "k-", lw=2, label="ego, factual (sim)")

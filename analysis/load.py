@@ -220,11 +220,9 @@ def load_inputs(scores_paths: list[str | Path], cf_dirs: list[str | Path]) -> In
     sc = read_scores(scores_paths, set(cf["scene_id"].astype(str)), cf_desc)
     notes: list[str] = []
 
-    ctrl = cf[cf["branch"] == "control"].drop_duplicates("scene_id").set_index("scene_id")
+    ctrl = cf[cf["branch"] == schemas.CONTROL].drop_duplicates("scene_id").set_index("scene_id")
     ego_of = ctrl["ego_id"] if len(ctrl) else cf.drop_duplicates("scene_id").set_index("scene_id")["ego_id"]
-    loo = cf[(cf["branch"] == "loo") & (cf["removed_ids"].map(len) == 1)].copy()
-    loo["agent_id"] = loo["removed_ids"].map(lambda v: v[0])
-    loo = loo.drop_duplicates(["scene_id", "agent_id"])
+    loo = schemas.loo_rows(cf, ", ".join(str(d) for d in cf_dirs))
     sim_cols = [c for c in ("sim_traj_delta", "sim_final_disp", "sim_max_disp", "sim_angular_delta",
                             "sim_speed_mad", "lane_seq_changed", "common_steps", "ego_arrived") if c in cf.columns]
     keep = ["scene_id", "agent_id", *sim_cols, "ego_x", "ego_y"]
@@ -250,7 +248,7 @@ def load_inputs(scores_paths: list[str | Path], cf_dirs: list[str | Path]) -> In
     agents = _cf_errors(agents, ctrl, horizon)
 
     ra = sc[sc["row_kind"] == "remove_all"].copy()
-    rall = cf[cf["branch"] == "remove_all"].drop_duplicates("scene_id")
+    rall = cf[cf["branch"] == schemas.REMOVE_ALL].drop_duplicates("scene_id")
     ra = ra.merge(rall[["scene_id", *sim_cols, "ego_x", "ego_y"]].rename(columns={"ego_x": "cf_x", "ego_y": "cf_y"}),
                   on="scene_id", how="left")
     ra = _cf_errors(ra, ctrl, horizon)
@@ -263,6 +261,6 @@ def load_inputs(scores_paths: list[str | Path], cf_dirs: list[str | Path]) -> In
     agents["score_nearest_ahead"] = np.where(ahead, -dist, -1e6 - dist)
     if not len(ctrl):
         notes.append("no control branch in the counterfactuals: the model's counterfactual error is n/a.")
-    placebo = cf.loc[cf["branch"] == "placebo", "sim_traj_delta"].to_numpy(np.float64)
+    placebo = cf.loc[cf["branch"] == schemas.PLACEBO, "sim_traj_delta"].to_numpy(np.float64)
     return Inputs(agents.reset_index(drop=True), ra.reset_index(drop=True), cf, placebo[np.isfinite(placebo)],
                   tuple(notes), tuple(str(p) for p in scores_paths), tuple(str(d) for d in cf_dirs))

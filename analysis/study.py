@@ -31,6 +31,7 @@ import pandas as pd
 
 from analysis.load import load_inputs, read_toml_or_empty
 from analysis.tables import population_of
+from attnimp_sumo.common import schemas
 
 
 @dataclasses.dataclass(frozen=True)
@@ -112,7 +113,7 @@ def open_study(study_dir: str | Path, scores: list[str | Path] | None = None) ->
         return df
 
     cf = tag(inputs.cf)
-    placebo = cf[(cf["branch"] == "placebo") & np.isfinite(pd.to_numeric(cf["sim_traj_delta"], errors="coerce"))]
+    placebo = cf[(cf["branch"] == schemas.PLACEBO) & np.isfinite(pd.to_numeric(cf["sim_traj_delta"], errors="coerce"))]
     return StudyTables(tag(inputs.agents), tag(inputs.remove_all), cf, placebo.reset_index(drop=True),
                        inputs.notes, inputs.scores_paths, str(cf_dir))
 

@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from attnimp_sumo.common import schemas
 from attnimp_sumo.common.scene import make_scene_id
 
 SCENARIOS = ("grid-s1", "grid-s2", "spider-s1", "rand-s1", "arterial-s1", "bologna-pasubio")
@@ -151,14 +152,14 @@ def make_synthetic(n_scenes: int = 200, seed: int = 0, a2a_kinds: tuple[str, ...
                         ego_speed=np.full(steps, speed, np.float32).tolist(),
                         ego_lanes=["e0_0"])
 
-        cf_rows.append(cf_row("control", [], 0.0))
-        cf_rows.append(cf_row("control2", [], 0.0))
+        cf_rows.append(cf_row(schemas.CONTROL, [], 0.0))
+        cf_rows.append(cf_row(schemas.CONTROL2, [], 0.0))
         placebo = abs(rng.normal(0.0, 0.003)) if rng.random() < 0.3 else 0.0
-        cf_rows.append(cf_row("placebo", [f"far{s}"], placebo))
+        cf_rows.append(cf_row(schemas.PLACEBO, [f"far{s}"], placebo))
         for j in range(n):
-            cf_rows.append(cf_row("loo", [ids[j]], float(sim[j])))
+            cf_rows.append(cf_row(schemas.LOO, [ids[j]], float(sim[j])))
         all_delta = float(1.2 * sim.max() + abs(rng.normal(0, 0.5)))
-        cf_rows.append(cf_row("remove_all", list(ids), all_delta))
+        cf_rows.append(cf_row(schemas.REMOVE_ALL, list(ids), all_delta))
         if n >= 2:  # the two most attended removed together (as runner.topk_removal_sets asks for)
             first, second = np.argsort(-g2, kind="stable")[:2]
             cf_rows.append(cf_row("set:top2_attention_last", [ids[first], ids[second]],

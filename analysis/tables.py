@@ -18,6 +18,7 @@ from analysis import paper
 from analysis import stats as st
 from analysis.load import FAMILIES, family_of
 from analysis.stats import Stat
+from attnimp_sumo.common import schemas
 
 QUANTILES = (0, 30, 50, 80, 90, 100)
 PAPER_NA = "n/a (no such number in the paper)"
@@ -292,7 +293,7 @@ def joint_removals(agents: pd.DataFrame, cf: pd.DataFrame, ctx: Ctx) -> list[dic
 def sparsity(cf: pd.DataFrame, floor: float) -> list[dict]:
     """How sparse the sim ground truth is (docs/DESIGN.md, Performance): shares of the leave-one-out deletions
     that moved the ego by more than a threshold, and the exactness of control vs control2."""
-    loo = cf[cf["branch"] == "loo"]
+    loo = cf[cf["branch"] == schemas.LOO]
     d = loo["sim_traj_delta"].to_numpy(float)
     d = d[np.isfinite(d)]
     rows = []
@@ -305,12 +306,12 @@ def sparsity(cf: pd.DataFrame, floor: float) -> list[dict]:
                  "value": float((per > floor).mean()) if len(per) else None, "count": f"{int((per > floor).sum())} of {len(per)}"})
     rows.append({"quantity": "largest sim traj delta of a deletion [m]", "value": float(d.max()) if d.size else None,
                  "count": str(d.size)})
-    pl = cf.loc[cf["branch"] == "placebo", "sim_traj_delta"].to_numpy(float)
+    pl = cf.loc[cf["branch"] == schemas.PLACEBO, "sim_traj_delta"].to_numpy(float)
     pl = pl[np.isfinite(pl)]
     rows.append({"quantity": "share of scenes whose placebo deletion (a vehicle too far to matter) moved the ego > 1 mm",
                  "value": float((pl > 1e-3).mean()) if pl.size else None,
                  "count": f"{int((pl > 1e-3).sum())} of {pl.size}" if pl.size else "no placebo branch"})
-    c2 = cf.loc[cf["branch"] == "control2", "sim_traj_delta"].to_numpy(float)
+    c2 = cf.loc[cf["branch"] == schemas.CONTROL2, "sim_traj_delta"].to_numpy(float)
     rows.append({"quantity": "control vs control2: largest sim traj delta [m] (exact branching: 0)",
                  "value": float(np.nanmax(c2)) if c2.size and np.isfinite(c2).any() else None,
                  "count": f"{c2.size} scenes" if c2.size else "no control2 branch"})

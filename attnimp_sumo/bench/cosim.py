@@ -132,8 +132,10 @@ def _compare(ours_path: Path, theirs_path: Path) -> dict[str, int]:
     import numpy as np
     import pandas as pd
 
+    from attnimp_sumo.common import schemas
+
     ours, theirs = pd.read_parquet(ours_path), pd.read_parquet(theirs_path)
-    ours = ours.assign(removed=ours.removed_ids.map(tuple), kind=ours.branch.replace({"loo": "one"}))
+    ours = ours.assign(removed=ours.removed_ids.map(tuple), kind=ours.branch.replace({schemas.LOO: "one"}))
     theirs = theirs.assign(removed=theirs.removed_ids.map(tuple),
                            kind=theirs.branch.where(~theirs.branch.str.startswith("set:one"), "one"))
     m = ours.merge(theirs, on=["scene_id", "kind", "removed"], suffixes=("", "_off"))

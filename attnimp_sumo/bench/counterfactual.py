@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from attnimp_sumo.common import schemas
 from attnimp_sumo.common.config import (
     CounterfactualConfig,
     HorizonConfig,
@@ -145,12 +146,12 @@ def _scene(session, cf, simmod, src, t0, scene_cfg, horizon_s, v_max, steps, cfg
     for i in dense[:20]:
         spec = cf.SceneSpec(src.scenario, src.seed, t0, ids[i])
         live = cf.live_scene(session, spec.ego_id, scene_cfg, horizon_s, v_max)
-        (ctrl,), _ = cf.run_forked(session, spec, [cf.Branch("control")], steps, cfg=cfg)
+        (ctrl,), _ = cf.run_forked(session, spec, [cf.Branch(schemas.CONTROL)], steps, cfg=cfg)
         if not ctrl.arrived and len(live.agent_ids) >= 2:
             break
     else:
         raise ValueError(f"{src.path}: no passenger car at t0 = {t0} s with agents that stays for the horizon")
-    branches = [cf.Branch("control")] + [cf.Branch("loo", (a,)) for a in live.agent_ids[: n_branches - 1]]
+    branches = [cf.Branch(schemas.CONTROL)] + [cf.Branch(schemas.LOO, (a,)) for a in live.agent_ids[: n_branches - 1]]
     out: dict = {"t0": t0, "vehicles": len(ids), "agents": len(live.agent_ids), "ego": spec.ego_id,
                  "n_branches": len(branches)}
     # fork alone

@@ -17,6 +17,8 @@ from typing import Any
 
 import numpy as np
 
+from attnimp_sumo.common import schemas
+
 
 def _cpu() -> float:
     me, ch = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -49,7 +51,7 @@ def compare(src: Any, sim: Any, horizon: Any, scene_cfg: Any, t0: float, scenes:
             for i in dense[:egos]:
                 spec = SceneSpec(src.scenario, src.seed, s.time, ids[i])
                 live = live_scene(s, ids[i], scene_cfg, horizon_s, v_max)
-                branches = [Branch("control"), *(Branch("loo", (a,)) for a in live.agent_ids)]
+                branches = [Branch(schemas.CONTROL), *(Branch(schemas.LOO, (a,)) for a in live.agent_ids)]
                 c, w = _cpu(), time.perf_counter()
                 full, _ = run_forked(s, spec, branches, steps, cfg=cfg)
                 full_cpu, full_wall = _cpu() - c, time.perf_counter() - w

@@ -62,8 +62,22 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
 from pathlib import Path
+from typing import Any
 
 import pyarrow as pa
+
+# ---------------------------------------------------------------- the branch column of counterfactuals.parquet
+
+#: The names of the branches of a scene, the values of counterfactuals.parquet's ``branch`` column (and of
+#: ``sim.counterfactual.Branch.name``): written and read through these constants only.
+CONTROL = "control"  # nothing removed: the simulation's own future, re-run from the saved state
+CONTROL2 = "control2"  # a second control: how far two re-runs of the same state differ
+PLACEBO = "placebo"  # one far vehicle removed: the noise floor of a deletion
+LOO = "loo"  # one vehicle of the scene removed (leave one out)
+REMOVE_ALL = "remove_all"  # every other vehicle of the scene removed
+SET = "set"  # a named set of vehicles removed (``set:<name>``; scenes.branches, sim.cosim)
+#: The per-scene branches in the order a scene's rows are written.
+BRANCH_ORDER = (CONTROL, CONTROL2, PLACEBO, LOO, REMOVE_ALL)
 
 _f32, _f64, _i32, _i64, _s, _b = pa.float32(), pa.float64(), pa.int32(), pa.int64(), pa.string(), pa.bool_()
 
@@ -163,6 +177,21 @@ SCORES_REQUIRED: tuple[str, ...] = tuple(
 #: The counterfactuals columns the report needs.
 COUNTERFACTUALS_REQUIRED = ("scene_id", "scenario", "ego_id", "branch", "removed_ids", "sim_traj_delta",
                             "sim_angular_delta", "common_steps", "ego_x", "ego_y")
+
+
+def loo_rows(cf: Any, path: str | Path = "counterfactuals") -> Any:
+    """The leave-one-out join key of a counterfactuals table (a pandas DataFrame): its ``loo`` rows with
+    ``agent_id`` (str), the one vehicle each removes, one row per (scene_id, agent_id) (a repeat is dropped,
+    the first kept). A ``loo`` row that removes other than one vehicle is refused in one line naming
+    ``path`` and the scene. The one rule of the report, the supervised scorer's labels and their tests."""
+    loo = cf[cf["branch"].astype(str) == LOO]
+    n = loo["removed_ids"].map(lambda v: 0 if v is None else len(v))
+    if (n != 1).any():
+        bad = loo[n != 1].iloc[0]
+        raise ValueError(f"{path}: the loo branch of scene {bad['scene_id']} removes {int(n[n != 1].iloc[0])} "
+                         f"vehicles, expected exactly one")
+    loo = loo.assign(agent_id=loo["removed_ids"].map(lambda v: str(v[0])))
+    return loo.drop_duplicates(["scene_id", "agent_id"])
 
 
 def require(columns: Iterable[str], required: Iterable[str], path: str | Path, what: str = "") -> None:

@@ -45,7 +45,7 @@ from attnimp_sumo.model.network import Predictor
 from attnimp_sumo.scoring.attention import drop_agents
 from attnimp_sumo.scoring.ranking import avg_rank
 
-BRANCHES = ("loo", "remove_all")
+BRANCHES = (schemas.LOO, schemas.REMOVE_ALL)
 DELTAS = ("top", "matched", "weighted")
 LOG_CLIP = 1e-4  # [m] as the report's log10 deltas
 _COLUMNS = ("scene_id", "scenario", "branch", "removed_ids", "sim_traj_delta", "ego_x", "ego_y")
@@ -73,7 +73,7 @@ def read_branches(cf_dirs: Sequence[str | Path], scene_ids: set[str] | None = No
             raise ValueError(f"{d}: no counterfactuals.parquet (a folder written by `attnimp counterfactual`)")
         schemas.require(pq.read_schema(f).names, _COLUMNS, f)
         t = pq.read_table(f, columns=list(_COLUMNS)).to_pandas()
-        placebo += t.loc[t["branch"] == "placebo", "sim_traj_delta"].astype(float).tolist()
+        placebo += t.loc[t["branch"] == schemas.PLACEBO, "sim_traj_delta"].astype(float).tolist()
         t = t[t["branch"].isin(BRANCHES)]
         if scene_ids is not None:
             t = t[t["scene_id"].isin(scene_ids)]
@@ -212,7 +212,7 @@ def summarise(df: pd.DataFrame, floor: float) -> dict[str, Any]:
                 "pearson_log10": _pearson(np.log10(np.maximum(p, LOG_CLIP)), np.log10(np.maximum(s, LOG_CLIP))),
                 "auroc": auroc(p, s > floor),
             }
-            if br == "loo":
+            if br == schemas.LOO:
                 m["spearman_per_scene"], m["precision_at_1"], m["ranked_scenes"] = per_scene(d, f"pred_{k}", floor)
             r[k] = m
         out["branches"][br] = r

@@ -20,13 +20,14 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from attnimp_sumo.common import schemas
 from attnimp_sumo.common.config import TrainConfig, read_toml
 from attnimp_sumo.common.scene import Scene
 from attnimp_sumo.model.batch import Batch
 from attnimp_sumo.model.network import ModelOutput
 
 #: The branches a group draws from (the controls equal their factual scene; placebos do not change the ego).
-TRAIN_BRANCHES = ("loo", "remove_all")
+TRAIN_BRANCHES = (schemas.LOO, schemas.REMOVE_ALL)
 
 
 @dataclasses.dataclass

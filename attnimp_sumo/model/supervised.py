@@ -500,16 +500,11 @@ def read_counterfactuals(folders: Sequence[str | Path]) -> tuple[Any, np.ndarray
                 raise ValueError(f"{path}: scene {sid} is also in {owner[sid]}; give each scene's counterfactuals once")
             owner[sid] = str(path)
         br = df["branch"].astype(str)
-        placebos.append(df.loc[br == "placebo", "sim_traj_delta"].to_numpy(np.float64))
-        loo = df[(br == "loo") | br.str.startswith("loo:")]
-        n_rem = loo["removed_ids"].map(len)
-        if (n_rem != 1).any():
-            bad = loo[n_rem != 1].iloc[0]
-            raise ValueError(f"{path}: the loo branch of scene {bad.scene_id} removes {len(bad.removed_ids)} vehicles, "
-                             f"expected exactly one")
+        placebos.append(df.loc[br == schemas.PLACEBO, "sim_traj_delta"].to_numpy(np.float64))
+        loo = schemas.loo_rows(df, path)
         frames.append(pd.DataFrame({"scene_id": loo["scene_id"].astype(str).to_numpy(),
                                     "scenario": loo["scenario"].astype(str).to_numpy(),
-                                    "agent_id": loo["removed_ids"].map(lambda r: str(r[0])).to_numpy(),
+                                    "agent_id": loo["agent_id"].to_numpy(),
                                     "delta": loo["sim_traj_delta"].to_numpy(np.float64), "folder": str(path)}))
         cfg_path = path.parent / "config.toml"
         configs[str(path)] = read_toml(cfg_path) if cfg_path.is_file() else {}

@@ -82,8 +82,8 @@ from attnimp_sumo.scenes.build import SceneError
 from attnimp_sumo.scoring.attention import drop_agents
 
 #: The branch kinds ``--branches`` takes (``set`` = every ``set:<name>`` branch; ``set:<name>`` one of them).
-BRANCH_KINDS = ("control", "control2", "placebo", "loo", "remove_all", "set")
-DEFAULT_BRANCHES = ("loo", "remove_all", "control")
+BRANCH_KINDS = (*schemas.BRANCH_ORDER, schemas.SET)
+DEFAULT_BRANCHES = (schemas.LOO, schemas.REMOVE_ALL, schemas.CONTROL)
 #: The counterfactuals columns a branch scene needs beyond the ego's (``[counterfactual] record_agents``).
 AGENT_TRACK_COLUMNS = tuple(schemas.COUNTERFACTUAL_AGENT_FIELDS.names)
 _NEEDED = ("scene_id", "branch", "removed_ids", "ego_x", "ego_y", "ego_yaw", *AGENT_TRACK_COLUMNS)
@@ -105,14 +105,14 @@ RERUN_HINT = ("re-run `attnimp counterfactual` into a new --out with `[counterfa
 def branch_scene_id(factual_id: str, branch: str, removed_ids: Sequence[str] = ()) -> str:
     """``<factual id>#<branch>``, with ``:<removed id>`` for the one-vehicle branches (loo, placebo)."""
     tag = branch
-    if branch in ("loo", "placebo") and len(removed_ids) == 1:
+    if branch in (schemas.LOO, schemas.PLACEBO) and len(removed_ids) == 1:
         tag += f":{removed_ids[0]}"
     return f"{factual_id}{SEPARATOR}{tag}"
 
 
 def wanted(branch: str, kinds: Sequence[str]) -> bool:
     """Whether ``branch`` (a table's branch name) is one of ``kinds`` (``BRANCH_KINDS`` or ``set:<name>``)."""
-    return branch in kinds or ("set" in kinds and branch.startswith("set:"))
+    return branch in kinds or (schemas.SET in kinds and branch.startswith(f"{schemas.SET}:"))
 
 
 def parse_kinds(text: str | Sequence[str]) -> tuple[str, ...]:
@@ -230,7 +230,7 @@ def branch_scene(factual: Scene, branch: BranchTracks | Mapping[str, Any],
     """
     b = _as_tracks(branch)
     c = _as_tracks(control) if control is not None else b
-    if c.branch != "control":
+    if c.branch != schemas.CONTROL:
         raise ValueError(f"branch {b.scene_id} {b.branch}: branch_scene needs the scene's control branch")
     sid = factual.scene_id
     if b.scene_id != sid or c.scene_id != sid:
@@ -325,7 +325,7 @@ class BranchTable:
         cols = [*_NEEDED, *(["agent_yaw"] if "agent_yaw" in names else [])]
         t = pq.read_table(path, columns=cols)
         br = t.column("branch").to_pylist()
-        keep = np.array([x == "control" or wanted(x, kinds) for x in br], dtype=bool)
+        keep = np.array([x == schemas.CONTROL or wanted(x, kinds) for x in br], dtype=bool)
         t = t.filter(pa.array(keep)).combine_chunks()
         self.scene_id = [str(x) for x in t.column("scene_id").to_pylist()]
         self.branch = [str(x) for x in t.column("branch").to_pylist()]
@@ -448,7 +448,7 @@ def build_branch_dataset(cf_dirs: Sequence[str | Path], dataset: str | Path, out
         per: dict[str, tuple[int, list[int]]] = {}
         for i in range(t.num_rows):
             ctrl, rows = per.setdefault(t.scene_id[i], (-1, []))
-            if t.branch[i] == "control" and ctrl < 0:
+            if t.branch[i] == schemas.CONTROL and ctrl < 0:
                 per[t.scene_id[i]] = (i, rows)
             if wanted(t.branch[i], kinds):
                 rows.append(i)
@@ -529,7 +529,7 @@ def build_branch_dataset(cf_dirs: Sequence[str | Path], dataset: str | Path, out
                             seen.add(sid)
                             built.append(scene)
                             meta.append((fact.scene_id, t.branch[i], t.removed[i], split_of[fact.scene_id]))
-                            kind = "set" if t.branch[i].startswith("set:") else t.branch[i]
+                            kind = schemas.SET if t.branch[i].startswith(f"{schemas.SET}:") else t.branch[i]
                             kinds_built[kind] = kinds_built.get(kind, 0) + 1
                             n_built += 1
                         except SceneError as e:

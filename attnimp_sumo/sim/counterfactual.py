@@ -48,6 +48,7 @@ from typing import Any
 
 import numpy as np
 
+from attnimp_sumo.common import schemas
 from attnimp_sumo.common.config import (
     CounterfactualConfig,
     HorizonConfig,
@@ -68,7 +69,7 @@ from attnimp_sumo.sim.branching import (
 )
 from attnimp_sumo.sim.pruning import run_pruned
 
-BRANCH_ORDER = ("control", "control2", "placebo", "loo", "remove_all")
+BRANCH_ORDER = schemas.BRANCH_ORDER
 
 
 
@@ -243,15 +244,15 @@ def scene_branches(live: LiveScene, cfg: CounterfactualConfig,
                    extra_sets: Iterable[tuple[str, Sequence[str]]] = (), scene_id: str = "") -> list[Branch]:
     """The branches of a scene in table order (control first); ``scene_id`` seeds the leave-one-out
     sample (``cfg.loo_sample``)."""
-    out = [Branch("control")]
+    out = [Branch(schemas.CONTROL)]
     if cfg.control2:
-        out.append(Branch("control2"))
+        out.append(Branch(schemas.CONTROL2))
     if cfg.placebo and live.placebo_id:
-        out.append(Branch("placebo", (live.placebo_id,)))
+        out.append(Branch(schemas.PLACEBO, (live.placebo_id,)))
     if cfg.leave_one_out:
-        out += [Branch("loo", (a,)) for a in loo_agents(live.agent_ids, cfg, scene_id)]
+        out += [Branch(schemas.LOO, (a,)) for a in loo_agents(live.agent_ids, cfg, scene_id)]
     if cfg.remove_all and live.agent_ids:
-        out.append(Branch("remove_all", live.agent_ids))
+        out.append(Branch(schemas.REMOVE_ALL, live.agent_ids))
     out += [Branch(f"set:{name}", tuple(ids)) for name, ids in extra_sets]
     return out
 

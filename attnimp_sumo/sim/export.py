@@ -47,6 +47,7 @@ from xml.sax.saxutils import quoteattr
 import numpy as np
 import tomli_w
 
+from attnimp_sumo.common import schemas
 from attnimp_sumo.common.config import (
     HorizonConfig,
     SceneConfig,
@@ -633,7 +634,7 @@ def _meta(e: Exported, study: StudyInputs, src: Source, pose: tuple[float, float
         "export": {
             "scene_id": e.spec.scene_id, "scenario": e.spec.scenario, "seed": e.spec.seed, "t0": e.spec.t0,
             "ego_id": e.spec.ego_id, "removed_ids": list(e.removed),
-            "branch": e.check.table_branch or ("control" if not e.removed else "removal"),
+            "branch": e.check.table_branch or (schemas.CONTROL if not e.removed else "removal"),
             "begin": e.begin, "end": e.end, "sumo_config": CONFIG, "state": STATE, "files": list(e.files),
             "study": str(study.path.resolve()), "study_kind": study.kind,
             "config_file": str(Path(study.config_file).resolve()) if study.config_file else "",

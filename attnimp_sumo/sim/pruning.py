@@ -37,6 +37,7 @@ from typing import Any
 
 import numpy as np
 
+from attnimp_sumo.common import schemas
 from attnimp_sumo.common.config import CounterfactualConfig
 from attnimp_sumo.common.processes import die_with_parent
 from attnimp_sumo.sim import session as simmod
@@ -126,13 +127,13 @@ def run_pruned(session: simmod.SumoSession, spec: Any, live: Any, branches: Sequ
     dist = np.asarray(live.distances if live.distances is not None else np.zeros(0), dtype=np.float64)
     retries = retries if retries is not None else []
     (control,), (control_s,) = run_forked(session, spec, [branches[0]], steps, retries=retries, **kw)
-    placebo = [i for i, b in enumerate(branches[1:]) if b.name == "placebo"]
-    rest = [b for b in branches[1:] if b.name != "placebo"]
+    placebo = [i for i, b in enumerate(branches[1:]) if b.name == schemas.PLACEBO]
+    rest = [b for b in branches[1:] if b.name != schemas.PLACEBO]
     budget = cfg.branch_timeout * (cfg.branch_retries + 1) * (len(branches) + 1)
 
     def attempt() -> tuple[bool, list[BranchTrack], list[float], list[dict[str, Any]], float]:
         got: list[dict[str, Any]] = []
-        (pc,), (sec,) = run_forked(session, spec, [Branch("control")], steps, retries=got, **kw)
+        (pc,), (sec,) = run_forked(session, spec, [Branch(schemas.CONTROL)], steps, retries=got, **kw)
         if not _same(control, pc):
             return False, [], [], got, sec
         tr, ss = run_forked(session, spec, rest, steps, retries=got, **kw)

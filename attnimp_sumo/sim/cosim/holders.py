@@ -19,6 +19,7 @@ from typing import Any
 
 import pandas as pd
 
+from attnimp_sumo.common import schemas
 from attnimp_sumo.common.config import CounterfactualConfig
 from attnimp_sumo.common.pipe import FrameReader, encode, read_message
 from attnimp_sumo.common.processes import die_with_parent
@@ -86,9 +87,9 @@ def cosim_branches(live: cf.LiveScene, cfg: CounterfactualConfig, loo_ids: Seque
                    sets: Sequence[tuple[str, Sequence[str]]]) -> list[cf.Branch]:
     """control (+ control2), placebo, ``loo`` of ``loo_ids`` only (the top-k), remove_all, the sets."""
     base = cf.scene_branches(live, dataclasses.replace(cfg, leave_one_out=False, remove_all=False))
-    out = base + [cf.Branch("loo", (a,)) for a in loo_ids]
+    out = base + [cf.Branch(schemas.LOO, (a,)) for a in loo_ids]
     if cfg.remove_all and live.agent_ids:
-        out.append(cf.Branch("remove_all", live.agent_ids))
+        out.append(cf.Branch(schemas.REMOVE_ALL, live.agent_ids))
     return out + [cf.Branch(f"set:{n}", tuple(ids)) for n, ids in sets]
 
 

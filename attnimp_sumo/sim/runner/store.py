@@ -103,9 +103,9 @@ def merge(out: str | Path, specs: Sequence[Any], sets: SetsByScene,
 def _summary(table: pa.Table, scenes_total: int, infos: Sequence[Mapping[str, Any]],
              failed: Sequence[Mapping[str, Any]], wall_seconds: float) -> dict[str, Any]:
     df = table.select(["scene_id", "branch", "identical_to_control", "ego_arrived", "common_steps"]).to_pandas()
-    c2 = df[df.branch == "control2"]
-    pl = df[df.branch == "placebo"]
-    ctrl = df[df.branch == "control"]
+    c2 = df[df.branch == schemas.CONTROL2]
+    pl = df[df.branch == schemas.PLACEBO]
+    ctrl = df[df.branch == schemas.CONTROL]
     bsec = [x for i in infos for x in i.get("branch_seconds", [])]
     return {
         "scenes_total": scenes_total, "scenes_done": len(infos), "scenes_failed": len(failed),
