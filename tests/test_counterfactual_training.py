@@ -199,6 +199,12 @@ def test_evaluate_counterfactuals_scores_the_deletion_scene_against_the_simulate
     assert "counterfactuals (noise floor" in printed
     res = json.loads((out / "counterfactuals.json").read_text())
     rec = pd.read_parquet(out / "counterfactual_branches.parquet")
+    import pyarrow.parquet as pq
+
+    from attnimp_sumo.common import schemas
+
+    assert pq.read_schema(out / "counterfactual_branches.parquet").remove_metadata() == schemas.COUNTERFACTUAL_BRANCHES
+    assert not [q.name for q in out.iterdir() if q.name.endswith(".tmp")]  # written through a rename
     n_loo = int((study.table["branch"] == "loo").sum())
     assert res["all"]["branches"]["loo"]["count"] == n_loo == int((rec["branch"] == "loo").sum())
     # one branch by hand: the deletion scene's top mode against the ego's simulated branch future

@@ -94,7 +94,9 @@ def run(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     if cf is not None:
         cfgmod.atomic_write_bytes(out / "counterfactuals.json", json.dumps(cf, indent=2).encode())
-        records.to_parquet(out / "counterfactual_branches.parquet", index=False)
+        from attnimp_sumo.model.cf_eval import branch_records_bytes
+
+        cfgmod.atomic_write_bytes(out / "counterfactual_branches.parquet", branch_records_bytes(records))
     cfgmod.write_config(out / "config.toml", {"evaluate": cfg, "model": model.cfg,
                                               "run": {"checkpoint": result["checkpoint"], "dataset": result["dataset"],
                                                       "sample": args.sample,

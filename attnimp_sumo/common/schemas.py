@@ -56,6 +56,13 @@ sim_final_disp, sim_max_disp [m], sim_angular_delta [rad], sim_speed_mad [m/s], 
 common_steps, ego_arrived, identical_to_control, and the ego over the horizon in the ego frame (ego_x,
 ego_y [m], ego_yaw [rad], ego_speed [m/s], ego_lanes). With ``counterfactual.record_agents`` the
 :data:`COUNTERFACTUAL_AGENT_FIELDS` follow (the scene's agents over the branch; absent steps invalid).
+
+``counterfactual_branches.parquet`` (``attnimp evaluate --counterfactuals``; :data:`COUNTERFACTUAL_BRANCHES`)
+one row per evaluated loo / remove_all branch: scene_id, scenario, population, branch, removed_ids,
+sim_delta [m] (the branch's sim_traj_delta), the model's reaction to the same removal pred_top /
+pred_matched / pred_weighted [m] (top mode, mode-matched, probability-weighted), and the model's error on
+the branch's simulated future and on the factual one, cf_ade1 / cf_min_ade / cf_min_fde and factual_ade1
+/ factual_min_ade / factual_min_fde [m] (NaN when the ego arrived before the horizon's end).
 """
 
 from __future__ import annotations
@@ -113,6 +120,12 @@ COUNTERFACTUALS = pa.schema([
     ("identical_to_control", _b),
     ("ego_x", pa.list_(_f32)), ("ego_y", pa.list_(_f32)), ("ego_yaw", pa.list_(_f32)), ("ego_speed", pa.list_(_f32)),
     ("ego_lanes", pa.list_(_s)),
+])
+COUNTERFACTUAL_BRANCHES = pa.schema([
+    ("scene_id", _s), ("scenario", _s), ("population", _s), ("branch", _s), ("removed_ids", pa.list_(_s)),
+    ("sim_delta", _f64), ("pred_top", _f64), ("pred_matched", _f64), ("pred_weighted", _f64),
+    ("cf_ade1", _f64), ("cf_min_ade", _f64), ("cf_min_fde", _f64),
+    ("factual_ade1", _f64), ("factual_min_ade", _f64), ("factual_min_fde", _f64),
 ])
 COUNTERFACTUAL_AGENT_FIELDS = pa.schema([
     ("agent_ids", pa.list_(_s)), ("agent_x", pa.list_(pa.list_(_f32))), ("agent_y", pa.list_(pa.list_(_f32))),

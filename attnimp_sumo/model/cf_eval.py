@@ -151,6 +151,21 @@ def branch_records(model: Predictor, scenes: Sequence[Scene], branches: Branches
     return df
 
 
+def branch_records_bytes(df: pd.DataFrame) -> bytes:
+    """``counterfactual_branches.parquet`` of :func:`branch_records`' rows, built with
+    :data:`schemas.COUNTERFACTUAL_BRANCHES` (an empty frame gives an empty table of those columns)."""
+    import io
+
+    import pyarrow as pa
+
+    cols = schemas.COUNTERFACTUAL_BRANCHES.names
+    df = df.reindex(columns=cols) if len(df) else pd.DataFrame({c: pd.Series(dtype=object) for c in cols})
+    table = pa.Table.from_pandas(df, schema=schemas.COUNTERFACTUAL_BRANCHES, preserve_index=False)
+    sink = io.BytesIO()
+    pq.write_table(table, sink)
+    return sink.getvalue()
+
+
 def _pearson(a: np.ndarray, b: np.ndarray) -> float:
     ok = np.isfinite(a) & np.isfinite(b)
     a, b = a[ok], b[ok]
