@@ -56,6 +56,7 @@ from attnimp_sumo.common.config import (
 )
 from attnimp_sumo.common.files import atomic_write_bytes, lock_folder, sha256_file
 from attnimp_sumo.common.processes import die_with_parent
+from attnimp_sumo.common.resume import check_same_config
 
 SHIPPED_CHECKPOINTS = Path(__file__).parent / "checkpoints"
 
@@ -582,8 +583,7 @@ def _run_study(study: Study, work: Path, train: bool, log: Callable[[str], None]
     cfg = work / "study.toml"
     wanted = study_record(study)
     if cfg.exists():
-        if _without_empty_entries(read_toml(cfg)) != tomllib.loads(tomli_w.dumps(wanted)):
-            raise ValueError(f"{cfg}: this folder holds a study made with another config; use another --out")
+        check_same_config(cfg, _without_empty_entries(read_toml(cfg)), tomllib.loads(tomli_w.dumps(wanted)), "a study")
     else:
         write_config(cfg, wanted)
     for name, sections in STAGE_SECTIONS.items():

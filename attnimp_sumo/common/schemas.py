@@ -112,6 +112,8 @@ DATASET_INDEX = pa.schema([
     ("scene_id", _s), ("scenario", _s), ("split", _s), ("shard", _s), ("num_agents", _i64), ("num_nodes", _i64),
     ("seed", _i64), ("t0", _f64), ("ego_id", _s),
 ])
+#: The columns a branch dataset's index.parquet (``attnimp dataset branches``) adds to :data:`DATASET_INDEX`.
+BRANCH_INDEX = pa.schema([("factual_scene_id", _s), ("branch", _s), ("removed_ids", pa.list_(_s))])
 COUNTERFACTUALS = pa.schema([
     ("scene_id", _s), ("scenario", _s), ("seed", _i64), ("t0", _f64), ("ego_id", _s), ("branch", _s),
     ("removed_ids", pa.list_(_s)),

@@ -88,8 +88,7 @@ DEFAULT_BRANCHES = (schemas.LOO, schemas.REMOVE_ALL, schemas.CONTROL)
 AGENT_TRACK_COLUMNS = tuple(schemas.COUNTERFACTUAL_AGENT_FIELDS.names)
 _NEEDED = ("scene_id", "branch", "removed_ids", "ego_x", "ego_y", "ego_yaw", *AGENT_TRACK_COLUMNS)
 #: The extra columns of a branch dataset's index.parquet (after ``schemas.INDEX_COLUMNS``).
-BRANCH_INDEX = pa.schema([("factual_scene_id", pa.string()), ("branch", pa.string()),
-                          ("removed_ids", pa.list_(pa.string()))])
+BRANCH_INDEX = schemas.BRANCH_INDEX
 BRANCH_INDEX_COLUMNS = tuple(BRANCH_INDEX.names)
 SEPARATOR = "#"
 #: A control branch must replay the factual scene's future to this [m] (the two ego frames differ by float32

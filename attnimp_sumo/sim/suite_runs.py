@@ -32,6 +32,7 @@ from typing import Any
 from attnimp_sumo.common.config import read_toml
 from attnimp_sumo.common.files import atomic_write_bytes, lock_folder, umask_mode
 from attnimp_sumo.common.processes import die_with_parent
+from attnimp_sumo.common.resume import check_same_config
 
 SUITE_FILE = "suite.toml"
 
@@ -75,7 +76,12 @@ def _complete(run_dir: Path, seed: int) -> str | None:
         got = read_toml(p).get("seed")
     except ValueError as e:
         return str(e)
-    return None if got == seed else f"{run_dir} holds a run of seed {got}, not {seed}; remove it or use another --out"
+    try:
+        check_same_config(p, {"run": {"seed": got}}, {"run": {"seed": seed}}, f"a run (seed {got}, not {seed})",
+                          hint="remove it or use another --out")
+    except ValueError as e:
+        return str(e)
+    return None
 
 
 def _last_line(text: str) -> str:

@@ -3,7 +3,7 @@
 An ``--out`` that exists must be a folder holding a counterfactual ``config.toml`` (or be empty). Its
 recorded config must equal this run's in every section that changes results (:data:`RESULT_SECTIONS`;
 the keys of :data:`NON_RESULT_KEYS` and the whole ``[runner]`` section do not count), else the run is
-refused in one line. Used by ``attnimp counterfactual`` and ``attnimp cosim``.
+refused in one line (the project's one resume rule, ``common.resume``). Used by ``attnimp counterfactual`` and ``attnimp cosim``.
 
 A run holds its ``--out`` (:func:`claim_out`): an exclusive ``flock`` on ``OUT/.lock``, which the OS
 releases when the process dies, so a second live run on the same folder is refused in one line naming the
@@ -25,6 +25,7 @@ from typing import Any
 
 from attnimp_sumo.common.config import SECTIONS, read_toml, to_dict, write_config
 from attnimp_sumo.common.files import LOCK, clean_stale, lock_folder
+from attnimp_sumo.common.resume import check_same_config
 
 #: What a run creates in its --out before its first scene (taken back when the start fails).
 _SETUP = ("config.toml", "parts", "plans", "progress", "lanes", "score_parts", "points", "retries.jsonl")
@@ -47,13 +48,7 @@ def check_out(out: Path, sections: Mapping[str, Any]) -> None:
         return
     old = read_toml(cfg)
     new = _comparable({k: to_dict(v) if dataclasses.is_dataclass(v) else v for k, v in sections.items()})
-    old_c = _comparable(old)
-    for sec in RESULT_SECTIONS:
-        if old_c.get(sec) != new.get(sec):
-            keys = sorted(k for k in set(old_c.get(sec, {})) | set(new.get(sec, {}))
-                          if old_c.get(sec, {}).get(k) != new.get(sec, {}).get(k))
-            raise ValueError(f"{out}: holds results of another config ([{sec}] differs: {', '.join(keys)}); "
-                             f"use another --out")
+    check_same_config(out, _comparable(old), new, "results", RESULT_SECTIONS)
 
 
 def _comparable(d: Mapping[str, Any]) -> dict[str, Any]:
