@@ -166,7 +166,7 @@ def table1_ranks(agents: pd.DataFrame, ctx: Ctx) -> list[dict]:
             delta = np.where(delta > ctx.floor, delta, 0.0)
         m = st.scene_rank_metrics(st.SceneGroups.of(codes), d[ctx.attention].to_numpy(float), delta)
         per = pd.Series(m["spearman"], index=pd.Index(np.asarray(uniq), name="scene_id"))
-        ranks = (st._avg_rank(d[ctx.attention].to_numpy(float)), st._avg_rank(delta))
+        ranks = (st.avg_rank(d[ctx.attention].to_numpy(float)), st.avg_rank(delta))
         rows.append({"delta": f"{name} ({col})", "scenes": int(np.isfinite(per.to_numpy()).sum()),
                      "per-scene Spearman (mean)": st.mean_over_scenes(per.to_numpy(float), ctx.n_boot, ctx.rng,
                                                                       "Spearman (needs 3+ agents)",
@@ -414,7 +414,7 @@ def model_vs_sim(agents: pd.DataFrame, remove_all: pd.DataFrame, ctx: Ctx, metri
             continue
         ok = np.isfinite(p)
         logp = np.log10(np.maximum(p, 1e-4))
-        rp, rs = st._avg_rank(p[ok]), st._avg_rank(sim_d[ok])
+        rp, rs = st.avg_rank(p[ok]), st.avg_rank(sim_d[ok])
         m = metrics.get(col)
         rows += [
             {"model-side delta": name, "comparison": "Pearson of log10 deltas (clipped at 0.1 mm), every leave-one-out",
