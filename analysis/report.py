@@ -530,7 +530,8 @@ def _prepare_out(out: Path) -> None:
 
 def build_report(scores: list[str | Path], counterfactuals: list[str | Path], out: str | Path,
                  cfg: ReportConfig | None = None, dataset: str | None = None,
-                 second_truth: str | Path | None = None) -> Path:
+                 second_truth: str | Path | None = None, external: list[str | Path] | None = None,
+                 export: str | Path | None = None) -> Path:
     """Write the report into ``out`` (built in a temporary sibling folder, then renamed); returns
     the path of index.html. ``second_truth``: another report folder whose headline is set beside this
     one's (:mod:`analysis.truths`)."""
@@ -541,11 +542,24 @@ def build_report(scores: list[str | Path], counterfactuals: list[str | Path], ou
         raise ValueError(f"{out}: the second truth must be another report folder than --out")
     _prepare_out(out)
     inputs = load_inputs(list(scores), list(counterfactuals))
+    ext = None
+    if external:  # anyone's scorer / predictor keyed by an export-av2 folder (analysis.external)
+        from analysis.external import add_scores, read_external
+
+        if not export:
+            raise ValueError("--external: give the export-av2 folder its ids refer to with --export DIR")
+        ext = read_external(list(external), export)
+        agents, ext_notes = add_scores(inputs.agents, ext)
+        inputs = dataclasses.replace(inputs, agents=agents, notes=(*inputs.notes, *ext_notes))
     tmp = staging_dir(out.parent, out.name)
     try:
         (tmp / "figures").mkdir()
         (tmp / "tables").mkdir()
         sections, meta = compute(inputs, cfg, tmp / "figures", dataset, other)
+        if ext is not None:
+            from analysis.robustness import robustness_section
+
+            sections.append(robustness_section(ext, inputs, cfg))
         for s in sections:
             for t in s.tables:
                 t.to_frame().to_csv(tmp / "tables" / f"{t.name}.csv", index=False)
@@ -559,7 +573,9 @@ def build_report(scores: list[str | Path], counterfactuals: list[str | Path], ou
             "scores": [str(Path(p).resolve()) for p in scores],
             "counterfactuals": [str(Path(d).resolve()) for d in counterfactuals],
             **({"dataset": str(Path(dataset).resolve())} if dataset else {}),
-            **({"second_truth": str(Path(second_truth).resolve())} if second_truth else {})}})
+            **({"second_truth": str(Path(second_truth).resolve())} if second_truth else {}),
+            **({"external": [str(Path(p).resolve()) for p in external], "export": str(Path(export).resolve())}
+               if ext is not None else {})}})
         if out.exists():
             old = out.with_name(f".{out.name}.old-{os.getpid()}")
             os.replace(out, old)

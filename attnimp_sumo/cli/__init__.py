@@ -22,7 +22,7 @@ from attnimp_sumo.cli.args import OneLineParser
 SUBCOMMAND_MODULES = (
     "scenarios", "simulate", "dataset", "train", "train_scorer", "evaluate", "score", "counterfactual",
     "report", "demo", "experiment", "cosim", "bench",
-    "export_branch",
+    "export_branch", "export_av2",
 )
 
 

@@ -31,6 +31,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--second-truth", default=None, metavar="REPORT_DIR",
                    help="optional: another report folder of the same scenarios simulated another way (e.g. with driver "
                         "noise); its headline is set beside this one's")
+    p.add_argument("--external", action="append", default=None, metavar="FILE",
+                   help="optional: an external results table (Parquet/CSV, docs/av2.md): score_<name> per track (joins every "
+                        "scorer table) or K trajectories per exported scenario (the robustness and model-vs-sim tables); "
+                        "repeat for several; needs --export")
+    p.add_argument("--export", default=None, metavar="EXPORT_DIR",
+                   help="the `attnimp export-av2` folder whose ids the --external files use")
     p.add_argument("--config", default=None, metavar="FILE", help="TOML with a [report] section (see analysis.report.ReportConfig)")
     p.set_defaults(func=run)
 
@@ -44,6 +50,7 @@ def run(args: argparse.Namespace) -> int:
     over = {k: v for k, v in (("bootstrap", args.bootstrap), ("seed", args.seed)) if v is not None}
     if over:
         cfg = config.from_dict(ReportConfig, {**config.to_dict(cfg), **over}, "report")
-    index = build_report(args.scores, args.counterfactuals, args.out, cfg, args.dataset, args.second_truth)
+    index = build_report(args.scores, args.counterfactuals, args.out, cfg, args.dataset, args.second_truth,
+                         args.external, args.export)
     print(f"report: {index}")
     return 0

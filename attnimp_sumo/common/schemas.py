@@ -176,3 +176,34 @@ def require(columns: Iterable[str], required: Iterable[str], path: str | Path, w
     missing = [c for c in required if c not in have]
     if missing:
         raise ValueError(f"{path}: missing column(s) {missing}" + (f" ({what})" if what else ""))
+
+
+# ---------------------------------------------------------------- Argoverse 2 export (attnimp export-av2)
+#: ``index.parquet`` of an export: one row per exported scenario. kind: factual | remove_noncausal |
+#: remove_causal | loo; factual_scenario_id: the scenario it perturbs (itself for a factual one); scene_id:
+#: the project's scene id (``<factual>#loo:<id>``, ``#set:causal``, ``#set:noncausal`` for branches);
+#: removed_track_ids: the deleted tracks; future: "factual" (recorded) | "resimulated"; sim_effect_m [m]: how far
+#: the deletion moved the ego's simulated future (sim_traj_delta against the control; 0 for factual);
+#: floor_m [m]: the noise floor the causal / non-causal split used.
+AV2_INDEX = pa.schema([
+    ("scenario_id", _s), ("kind", _s), ("factual_scenario_id", _s), ("scene_id", _s),
+    ("removed_track_ids", pa.list_(_s)), ("split", _s), ("scenario", _s), ("num_tracks", _i64), ("future", _s),
+    ("sim_effect_m", _f64), ("floor_m", _f64),
+])
+#: ``labels.parquet`` of an export: per factual scenario and non-focal track: sim_effect_m [m] (its own
+#: leave-one-out deletion; NaN when it has no branch, ``labelled`` False), relation (its relation class to the
+#: ego, ``scoring.mechanisms``), floor_m [m], causal (sim_effect_m > floor_m).
+AV2_LABELS = pa.schema([
+    ("scenario_id", _s), ("track_id", _s), ("sim_effect_m", _f64), ("relation", _s), ("floor_m", _f64),
+    ("causal", _b), ("labelled", _b),
+])
+#: External results (``attnimp report --external FILE``; docs/av2.md), Parquet or CSV, keyed by the exported
+#: ids. A scores table: scenario_id (a factual scenario), track_id, then one or more ``score_<name>`` float
+#: columns (higher = more important). A predictions table: scenario_id (any exported scenario), predictor str,
+#: mode int, probability float, x, y (list<float>, the focal track's future positions at the scenario's future
+#: timesteps, the map's frame [m]); one row per mode, K modes per (scenario, predictor).
+EXTERNAL_SCORES_REQUIRED = ("scenario_id", "track_id")
+EXTERNAL_PREDICTIONS = pa.schema([
+    ("scenario_id", _s), ("predictor", _s), ("mode", _i64), ("probability", _f64), ("x", pa.list_(_f64)),
+    ("y", pa.list_(_f64)),
+])
