@@ -115,7 +115,10 @@ def test_perturbation_sets_are_the_simulated_deletions(exported: tuple[Path, Pat
         for kind, causal in (("remove_causal", True), ("remove_noncausal", False)):
             k = index[(index["factual_scenario_id"] == r.scenario_id) & (index["kind"] == kind)]
             want = sorted(lab.index[(lab["causal"] == causal) & lab["labelled"]])
-            assert sorted(k["removed_track_ids"].iloc[0]) == want if want else k.empty
+            if want:
+                assert len(k) == 1 and sorted(k["removed_track_ids"].iloc[0]) == want, (kind, want, k)
+            else:
+                assert k.empty
             for kr in k.itertuples():
                 tracks = set(pd.read_parquet(ex / "scenarios" / kr.scenario_id / f"scenario_{kr.scenario_id}.parquet",
                                              columns=["track_id"])["track_id"])
