@@ -119,9 +119,16 @@ def load_study(path: str | Path) -> Study:
     study = Study(**kwargs)
     base = Path(path).absolute().parent
     entries = tuple(dataclasses.replace(e, path=str(_entry_path(base, e.path))) for e in study.study.scenario)
-    study = dataclasses.replace(study, study=dataclasses.replace(study.study, scenario=entries))
+    external = tuple(_external_spec(base, x) for x in study.study.external)
+    study = dataclasses.replace(study, study=dataclasses.replace(study.study, scenario=entries, external=external))
     check_scenarios(study)
     return study
+
+
+def _external_spec(base: Path, spec: str) -> str:
+    """``file.py:attr`` relative to the study TOML's folder made absolute; ``module:attr`` as it is."""
+    mod, _, attr = spec.rpartition(":")
+    return f"{(base / mod).resolve()}:{attr}" if mod.endswith(".py") else spec
 
 
 def _entry_path(base: Path, path: str) -> str | Path:
@@ -465,6 +472,21 @@ def later_stages(study: Study, work: Path, train: bool = False) -> list[Stage]:
                 "--dataset", str(dataset)]
     for sc in scores:
         rep_argv += ["--scores", str(sc)]
+    if s.external:  # docs/av2.md: the export, every predictor on it (shipped and external), into the report
+        export, ext = work / "export", work / "external"
+        ex_argv = ["export-av2", str(work), "--out", str(export), "--no-progress"]
+        stages.append(Stage("export-av2", export, ex_argv + (["--workers", str(s.workers)] if s.workers else [])))
+        files = []
+        for name, ck in ckpts:
+            files.append(ext / f"predict-{name}.parquet")
+            stages.append(Stage(f"predict-av2 {name}", files[-1], ["predict-av2", str(export), "--checkpoint", str(ck),
+                                                                   "--name", name, "--out", str(files[-1]),
+                                                                   "--no-progress"], group="predict"))
+        for i, spec in enumerate(s.external):
+            files.append(ext / f"external-{i}-{_slug(spec.rpartition(':')[2])}.parquet")
+            stages.append(Stage(f"run-external {spec}", files[-1], ["run-external", str(export), "--model", spec,
+                                                                   "--out", str(files[-1])]))
+        rep_argv += ["--export", str(export)] + [a for f in files for a in ("--external", str(f))]
     stages.append(Stage("report", report / "index.html", rep_argv))
     return stages
 
@@ -565,6 +587,9 @@ def check_study(study: Study, train: bool = False) -> None:
     """Everything about a study that can be checked before a stage runs: every scenario entry
     (:func:`check_scenarios`) and, without ``train``, every checkpoint. One ValueError line each."""
     check_scenarios(study)
+    if study.study.external and not study.counterfactual.record_agents:
+        raise ValueError("study.external: the Argoverse 2 export needs every agent's future in every branch; add "
+                         "[counterfactual] record_agents = true")
     if not train:
         for c in study.study.checkpoints:
             checkpoint_path(c)
@@ -616,5 +641,8 @@ def _without_empty_entries(data: dict[str, Any]) -> dict[str, Any]:
         sec = {k: v for k, v in sec.items() if k != "scenario"}
         data = {**data, "study": sec}
     if isinstance(sec, dict) and sec.get("supervised") == "":  # folders made before the option existed resume
-        data = {**data, "study": {k: v for k, v in sec.items() if k != "supervised"}}
+        sec = {k: v for k, v in sec.items() if k != "supervised"}
+        data = {**data, "study": sec}
+    if isinstance(sec, dict) and sec.get("external") == []:  # likewise for [study] external
+        data = {**data, "study": {k: v for k, v in sec.items() if k != "external"}}
     return data

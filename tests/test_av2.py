@@ -31,6 +31,7 @@ scenes_per_run = 2
 checkpoints = ["lanegcn"]
 bootstrap = 10
 workers = 2
+external = ["examples/constant_velocity.py:ConstantVelocity", "examples/constant_velocity.py:Distance"]
 
 [[study.scenario]]
 name = "cross"
@@ -60,13 +61,16 @@ def cli(*argv: str) -> None:
 
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
-    """(study folder, export folder) after `attnimp experiment` and `attnimp export-av2`."""
+    """(study folder, export folder) after `attnimp experiment` of a study TOML naming the example's predictor and
+    scorer: its chain ran export-av2, predict-av2 (the shipped checkpoint), run-external (the example) and the
+    report with --external."""
     tmp = tmp_path_factory.mktemp("av2")
     shutil.copytree(CROSS, tmp / "scenario-folder")
+    (tmp / "examples").mkdir()
+    shutil.copy(EXAMPLE, tmp / "examples")  # the TOML names it relative to its own folder
     (tmp / "study.toml").write_text(STUDY)
     cli("experiment", tmp / "study.toml", "--out", tmp / "study")
-    cli("export-av2", tmp / "study", "--out", tmp / "export", "--no-progress", "--workers", "2")
-    return tmp / "study", tmp / "export"
+    return tmp / "study", tmp / "study" / "export"
 
 
 def test_av2_loaders_read_every_exported_scenario_and_map(exported: tuple[Path, Path]) -> None:
@@ -128,20 +132,31 @@ def test_perturbation_sets_are_the_simulated_deletions(exported: tuple[Path, Pat
     assert "Licence of the maps" in (ex / "README.md").read_text()
 
 
-def test_example_round_trip_export_example_report(exported: tuple[Path, Path], tmp_path: Path) -> None:
+def _check_report(rep: Path, predictors: set[str]) -> None:
+    sv = pd.read_csv(rep / "tables" / "scorers_vs_sim.csv")
+    assert "ext_distance" in set(sv["scorer"])
+    rob = pd.read_csv(rep / "tables" / "robustness.csv")
+    assert predictors <= set(rob["predictor"])
+    cvr = rob[(rob["predictor"] == "constant_velocity") & rob["perturbation"].str.contains("factual future")]
+    # constant velocity reads the ego's history only, which no deletion changes: exactly no change
+    assert len(cvr) and (cvr.loc[cvr["metric"] != "prediction moved (top mode, mean L2)", "relative change [%]"] == 0).all()
+    assert "25-38 %" in (rep / "report.md").read_text()
+
+
+def test_study_toml_runs_the_example_end_to_end_export_example_report(exported: tuple[Path, Path]) -> None:
+    study, _ = exported
+    _check_report(study / "report", {"constant_velocity", "lanegcn"})
+
+
+def test_example_round_trip_by_hand_with_a_csv(exported: tuple[Path, Path], tmp_path: Path) -> None:
     study, ex = exported
-    cv, dist = tmp_path / "cv.parquet", tmp_path / "dist.csv"
+    cv, dist = tmp_path / "cv.csv", tmp_path / "dist.csv"
     cli("run-external", ex, "--model", f"{EXAMPLE}:ConstantVelocity", "--out", cv)
     cli("run-external", ex, "--model", f"{EXAMPLE}:Distance", "--out", dist)
     rep = tmp_path / "report"
     cli("report", "--scores", study / "scores-lanegcn.parquet", "--counterfactuals", study / "counterfactuals",
         "--out", rep, "--bootstrap", "10", "--export", ex, "--external", cv, "--external", dist)
-    sv = pd.read_csv(rep / "tables" / "scorers_vs_sim.csv")
-    assert "ext_distance" in set(sv["scorer"])
-    rob = pd.read_csv(rep / "tables" / "robustness.csv")
-    cvr = rob[(rob["predictor"] == "constant_velocity") & rob["perturbation"].str.contains("factual future")]
-    assert len(cvr) and (cvr.loc[cvr["metric"] != "prediction moved (top mode, mean L2)", "relative change [%]"] == 0).all()
-    assert "25-38 %" in (rep / "report.md").read_text()
+    _check_report(rep, {"constant_velocity"})
 
 
 def _one_line(capsys: pytest.CaptureFixture[str], *argv: object) -> str:
@@ -191,3 +206,16 @@ def test_a_study_without_agent_tracks_says_which_option_to_rerun_with(exported: 
                    copy / "counterfactuals" / "counterfactuals.parquet")
     err = _one_line(capsys, "export-av2", copy, "--out", tmp_path / "ex")
     assert "record_agents = true" in err and "attnimp experiment" in err
+
+
+def test_a_study_naming_an_external_model_without_agent_tracks_is_refused_before_it_runs(tmp_path: Path) -> None:
+    from attnimp_sumo.pipeline import check_study, load_study
+
+    shutil.copytree(CROSS, tmp_path / "scenario-folder")
+    toml = tmp_path / "study.toml"
+    toml.write_text(STUDY.replace("record_agents = true", "record_agents = false"))
+    with pytest.raises(ValueError, match=r"record_agents = true"):
+        check_study(load_study(toml))
+    toml.write_text(STUDY.replace('"examples/constant_velocity.py:Distance"', '"no-colon"'))
+    with pytest.raises(ValueError, match=r"study.external: expected module:attribute"):
+        load_study(toml)

@@ -687,6 +687,11 @@ class StudyConfig:
     supervised: a supervised importance scorer (``attnimp train-scorer``: a shipped name such as
         "supervised", or a path; "" = none), added to the scores of the *first* checkpoint, the predictor it
         was trained with (``attnimp score --supervised``; another predictor is refused).
+    external: external scorers / predictors (``attnimp_sumo.api``) named ``module:attribute`` or
+        ``path/to/file.py:attribute`` (relative to the study TOML): the study then also exports itself
+        (``attnimp export-av2`` into ``export/``), runs the shipped checkpoints (``attnimp predict-av2``) and each
+        of these (``attnimp run-external``) on the export into ``external/``, and reports them all with
+        ``--external`` (docs/av2.md). Needs ``[counterfactual] record_agents = true``.
     scenario: scenario entries (``[[study.scenario]]`` tables, :class:`ScenarioEntry`): a user's own
         ``.sumocfg`` or scenario folders, each imported into the study and simulated per seed. Entry
         names are unique (the Pasubio shorthand's ``bologna-pasubio`` included), and so are their run
@@ -705,9 +710,13 @@ class StudyConfig:
     workers: int = 0
     bootstrap: int = 1000
     supervised: str = ""
+    external: tuple[str, ...] = ()
     scenario: tuple[ScenarioEntry, ...] = ()
 
     def __post_init__(self) -> None:
+        bad_ext = [x for x in self.external if not isinstance(x, str) or ":" not in x.strip(":")]
+        if bad_ext:
+            raise ValueError(f"study.external: expected module:attribute or path/to/file.py:attribute, got {bad_ext[0]!r}")
         if self.pasubio_end <= self.pasubio_begin:
             raise ValueError("study.pasubio_end: expected a time after study.pasubio_begin")
         if self.scenes_per_run < 0 or self.workers < 0 or self.bootstrap < 10:
