@@ -4,10 +4,15 @@ Each family builds one ``.net.xml`` from its parameters and the seed, inside a w
 relative file names (see ``_sumo``). Networks are kept small (about 1 km across, a few hundred lanes)
 so that 600-900 s of traffic simulate in seconds.
 
-- ``grid``: signalised Manhattan grid, 2-3 lanes, traffic lights at every inner junction, a dedicated
-  left-turn lane on every approach.
+- ``grid``: Manhattan grid, a dedicated left-turn lane on every approach; the seed draws the block
+  lengths, each street's lanes and priority, each junction's type (traffic lights, priority,
+  right-before-left) and the signal plans.
 - ``spider``: radial city (arms and rings) with priority junctions; the centre is an unsignalised
-  roundabout (ring traffic has right of way, entering arms yield).
+  roundabout (ring traffic has right of way, entering arms yield); the seed draws the arm count and
+  angles, the ring radii and each arm's lanes.
+
+Every family's network depends on the seed (a test checks that the networks of a suite's train, val and
+test scenarios are pairwise distinct), so an unseen seed is an unseen map.
 - ``rand``: ``netgenerate --rand`` irregular network with road types of different speeds and lane
   counts, so that junction types mix (traffic lights at big junctions, priority, right-before-left).
 - ``arterial``: a main corridor (2 lanes each way) crossed by unsignalised side streets that must
@@ -17,6 +22,7 @@ so that 600-900 s of traffic simulate in seconds.
 from __future__ import annotations
 
 import dataclasses
+import math
 import random
 from collections.abc import Callable
 from pathlib import Path
@@ -91,23 +97,93 @@ class Family:
 _COMMON = ["--no-warnings", "true", "--xml-validation", "never", "--precision", "2"]
 
 
+def _jittered(rng: random.Random, start: float, n: int, mean: float, jitter: float, least: float) -> list[float]:
+    """``n`` increasing positions from ``start``, gaps of ``mean * U(1 - jitter, 1 + jitter)`` (at least
+    ``least``), rounded to 0.1 m."""
+    out, pos = [], start
+    for i in range(n):
+        if i:
+            pos += max(least, mean * rng.uniform(1.0 - jitter, 1.0 + jitter))
+        out.append(round(pos, 1))
+    return out
+
+
 def _grid(p: Params, seed: int, wd: Path) -> str:
+    """Manhattan grid whose layout the seed draws; every approach to an inner junction has a left-turn lane.
+
+    From ``seed``: the spacing of the columns and of the rows (``block_length`` times U(1 - jitter,
+    1 + jitter)), the through lanes of every street (``lanes`` or one fewer, each street for its whole
+    length), each street's priority, the type of every inner junction (traffic light with probability
+    ``tls_share``, right-before-left with ``right_before_left_share``, else priority: the street with more
+    lanes has right of way), the cycle of the signal plans (``tls_cycle`` times U(0.75, 1.25), in 5 s) and
+    which signals run half a cycle offset. Built from plain .nod/.edg XML with netconvert, which guesses
+    the connections (the extra lane of every approach becomes its left-turn lane) and the signal programs.
+    """
+    rng = random.Random(seed * 6151 + 29)
+    nx, ny = int(p["x_number"]), int(p["y_number"])
+    turn = float(p["turn_lane_length"])
+    least = 2.0 * turn + 20.0
+    att = float(p["attach_length"])
+    xs = _jittered(rng, att, nx, float(p["block_length"]), float(p["block_jitter"]), least)
+    ys = _jittered(rng, att, ny, float(p["block_length"]), float(p["block_jitter"]), least)
+    top = int(p["lanes"])
+    col_lanes = [top if rng.random() < 0.5 else max(1, top - 1) for _ in range(nx)]
+    row_lanes = [top if rng.random() < 0.5 else max(1, top - 1) for _ in range(ny)]
+    col_prio = [2 * n + rng.randint(0, 1) for n in col_lanes]
+    row_prio = [2 * n + rng.randint(0, 1) for n in row_lanes]
+    p_tls, p_rbl = float(p["tls_share"]), float(p["right_before_left_share"])
+    nodes: dict[str, tuple[float, float, str]] = {}
+    tls: list[str] = []
+    for i, x in enumerate(xs):
+        for j, y in enumerate(ys):
+            u = rng.random()
+            kind = "traffic_light" if u < p_tls else "right_before_left" if u < p_tls + p_rbl else "priority"
+            nid = f"{chr(65 + i)}{j}"
+            nodes[nid] = (x, y, kind)
+            if kind == "traffic_light":
+                tls.append(nid)
+    for i, x in enumerate(xs):
+        nodes[f"bottom{i}"] = (x, round(ys[0] - att, 1), "priority")
+        nodes[f"top{i}"] = (x, round(ys[-1] + att, 1), "priority")
+    for j, y in enumerate(ys):
+        nodes[f"left{j}"] = (round(xs[0] - att, 1), y, "priority")
+        nodes[f"right{j}"] = (round(xs[-1] + att, 1), y, "priority")
+    streets: list[tuple[list[str], int, int]] = []  # node chain, through lanes, priority
+    for i in range(nx):
+        streets.append(([f"bottom{i}", *(f"{chr(65 + i)}{j}" for j in range(ny)), f"top{i}"],
+                        col_lanes[i], col_prio[i]))
+    for j in range(ny):
+        streets.append(([f"left{j}", *(f"{chr(65 + i)}{j}" for i in range(nx)), f"right{j}"],
+                        row_lanes[j], row_prio[j]))
+    inner = {f"{chr(65 + i)}{j}" for i in range(nx) for j in range(ny)}
+    speed = float(p["speed"])
+    edges: list[str] = []
+    for chain, lanes, prio in streets:
+        for a, b in zip(chain[:-1], chain[1:], strict=True):
+            for u, v in ((a, b), (b, a)):
+                attrs = f'priority="{prio}" speed="{speed:.2f}"'
+                if v not in inner:
+                    edges.append(f'    <edge id="{u}{v}" from="{u}" to="{v}" numLanes="{lanes}" {attrs}/>')
+                    continue
+                (ux, uy, _), (vx, vy, _) = nodes[u], nodes[v]
+                d = math.hypot(vx - ux, vy - uy)
+                split = f"{u}{v}.turn"
+                nodes[split] = (round(vx - (vx - ux) * turn / d, 2), round(vy - (vy - uy) * turn / d, 2), "priority")
+                edges.append(f'    <edge id="{u}{v}" from="{u}" to="{split}" numLanes="{lanes}" {attrs}/>')
+                edges.append(f'    <edge id="{split}" from="{split}" to="{v}" numLanes="{lanes + 1}" {attrs}/>')
+    lines = [f'    <node id="{n}" x="{x:.2f}" y="{y:.2f}" type="{k}"/>' for n, (x, y, k) in nodes.items()]
+    (wd / "grid.nod.xml").write_text("<nodes>\n" + "\n".join(lines) + "\n</nodes>\n")
+    (wd / "grid.edg.xml").write_text("<edges>\n" + "\n".join(edges) + "\n</edges>\n")
+    cycle = max(30, int(round(float(p["tls_cycle"]) * rng.uniform(0.75, 1.25) / 5.0)) * 5)
+    shifted = sorted(n for n in tls if rng.random() < 0.5)
+    extra = ["--tls.default-type", "static", "--tls.cycle.time", str(cycle),
+             "--tls.left-green.time", str(int(p["tls_left_green"]))]
+    if shifted:
+        extra += ["--tls.half-offset", ",".join(shifted)]
     out = "grid.net.xml"
-    _sumo.run([
-        _sumo.binary("netgenerate"), "--grid",
-        "--grid.x-number", str(p["x_number"]), "--grid.y-number", str(p["y_number"]),
-        "--grid.length", repr(float(p["block_length"])),
-        "--grid.attach-length", repr(float(p["attach_length"])),
-        "--default.lanenumber", str(p["lanes"]),
-        "--default.speed", repr(float(p["speed"])),
-        "--turn-lanes", "1", "--turn-lanes.length", repr(float(p["turn_lane_length"])),
-        "--default.junctions.type", "traffic_light",
-        "--tls.default-type", "static",
-        "--tls.cycle.time", str(p["tls_cycle"]),
-        "--tls.left-green.time", str(p["tls_left_green"]),
-        "--no-turnarounds", "true",
-        "--seed", str(seed), *_COMMON, "-o", out,
-    ], wd, "netgenerate --grid")
+    _netconvert(wd, "grid.nod.xml", "grid.edg.xml", out, seed, tuple(extra))
+    (wd / "grid.nod.xml").unlink()
+    (wd / "grid.edg.xml").unlink()
     return out
 
 
@@ -120,15 +196,25 @@ def _spider(p: Params, seed: int, wd: Path) -> str:
     ``centre_radius``, made one-way counter-clockwise and recognised by netconvert as a roundabout (ring
     traffic has right of way, entering arms yield). Radial arms have priority 2, outer rings 1; every
     junction is a ``priority`` junction, none has a signal.
+
+    From ``seed``: the number of arms (``arms`` - 1, ``arms`` or ``arms`` + 1, within 3..8), each arm's angle
+    (its even share of the circle plus up to a quarter of it either way), each ring's distance from the one
+    inside it (``ring_spacing`` times U(0.75, 1.25)), and each arm's lanes (the other of 1 / 2 lanes than
+    ``lanes`` with probability 0.3; rings keep ``lanes``).
     """
-    import math
     import xml.etree.ElementTree as ET
 
-    arms = int(p["arms"])
+    rng = random.Random(seed * 3571 + 11)
+    arms = min(8, max(3, int(p["arms"]) + rng.choice((-1, 0, 0, 1))))
+    circles = int(p["circles"])
+    jitter = [rng.uniform(-0.25, 0.25) * 2.0 * math.pi / arms for _ in range(arms)]
+    spacing = [float(p["ring_spacing"]) * rng.uniform(0.75, 1.25) for _ in range(circles)]
+    other_lanes = 2 if int(p["lanes"]) == 1 else 1
+    arm_lanes = [other_lanes if rng.random() < 0.3 else int(p["lanes"]) for _ in range(arms)]
     prefix = "sp"
     _sumo.run([
         _sumo.binary("netgenerate"), "--spider",
-        "--spider.arm-number", str(arms), "--spider.circle-number", str(p["circles"]),
+        "--spider.arm-number", str(arms), "--spider.circle-number", str(circles),
         "--spider.space-radius", repr(float(p["ring_spacing"])),
         "--spider.attach-length", repr(float(p["attach_length"])),
         "--spider.omit-center",
@@ -146,14 +232,25 @@ def _spider(p: Params, seed: int, wd: Path) -> str:
     ring_letter = min(n.get("id", "")[0] for n in nodes)
     ring = {n.get("id") for n in nodes if n.get("id", "")[0] == ring_letter}
     r_c = float(p["centre_radius"])
+    letters = sorted({n.get("id", "")[0] for n in nodes if n.get("type") != "dead_end"})
+    radius = {ring_letter: r_c}
+    for k, letter in enumerate(letters[1:]):
+        radius[letter] = radius[letters[k]] + spacing[k]
+    old_r: dict[str, float] = {}
     for n in nodes:
+        x, y = float(n.get("x", 0)) - cx, float(n.get("y", 0)) - cy
+        old_r.setdefault(n.get("id", "")[0], math.hypot(x, y))
+    for n in nodes:
+        nid = n.get("id", "")
         if n.get("type") != "dead_end":
             n.set("type", "priority")
-        if n.get("id") in ring:
-            x, y = float(n.get("x", 0)) - cx, float(n.get("y", 0)) - cy
-            d = math.hypot(x, y)
-            n.set("x", f"{cx + r_c * x / d:.2f}")
-            n.set("y", f"{cy + r_c * y / d:.2f}")
+            r = radius[nid[0]]
+        else:  # the attach node keeps its offset from the outer ring
+            r = radius[letters[-1]] + old_r[nid[0]] - old_r[letters[-1]]
+        x, y = float(n.get("x", 0)) - cx, float(n.get("y", 0)) - cy
+        a = math.atan2(y, x) + jitter[int(nid[1:]) - 1]
+        n.set("x", f"{cx + r * math.cos(a):.2f}")
+        n.set("y", f"{cy + r * math.sin(a):.2f}")
 
     def arm_of(node: str) -> int:
         return int(node[1:])
@@ -170,6 +267,7 @@ def _spider(p: Params, seed: int, wd: Path) -> str:
             e.set("priority", "3")
         elif arm_of(a) == arm_of(b):
             e.set("priority", "2")  # radial arm
+            e.set("numLanes", str(arm_lanes[arm_of(a) - 1]))
         else:
             e.set("priority", "1")  # outer ring
     ntree.write(nod, encoding="UTF-8", xml_declaration=True)
@@ -292,16 +390,25 @@ def _arterial(p: Params, seed: int, wd: Path) -> str:
 
 FAMILIES: dict[str, Family] = {
     "grid": Family(
-        "grid", "signalised Manhattan grid: traffic lights, 2-3 lanes, dedicated left-turn lanes",
+        "grid", "Manhattan grid with seeded blocks, lanes per street, junction types (lights, priority, "
+                "right-before-left) and signal plans; dedicated left-turn lanes",
         {
             "x_number": Param(4, "junctions along x", minimum=2, maximum=8),
             "y_number": Param(4, "junctions along y", minimum=2, maximum=8),
-            "block_length": Param(250.0, "distance between junctions [m]", minimum=80, maximum=500),
+            "block_length": Param(250.0, "mean distance between junctions [m]", minimum=80, maximum=500),
+            "block_jitter": Param(0.35, "each block's length is block_length x U(1 - jitter, 1 + jitter)",
+                                  minimum=0, maximum=0.6),
             "attach_length": Param(100.0, "length of the roads leaving the grid [m]", minimum=20, maximum=400),
-            "lanes": Param(2, "through lanes per direction (a left-turn lane is added)", choices=(2, 3)),
+            "lanes": Param(2, "through lanes per direction of the widest streets (each street has this or one "
+                              "fewer; a left-turn lane is added on every approach)", choices=(2, 3)),
             "speed": Param(13.89, "speed limit [m/s]", minimum=5, maximum=30),
             "turn_lane_length": Param(30.0, "length of the left-turn lanes [m]", minimum=10, maximum=100),
-            "tls_cycle": Param(90, "traffic-light cycle [s]", minimum=30, maximum=180),
+            "tls_share": Param(0.6, "share of inner junctions with traffic lights", minimum=0, maximum=1),
+            "right_before_left_share": Param(0.15, "share of inner junctions that are right-before-left "
+                                             "(the rest: priority, the wider street has right of way)",
+                                             minimum=0, maximum=1),
+            "tls_cycle": Param(90, "mean traffic-light cycle [s] (each network's: x U(0.75, 1.25))",
+                               minimum=30, maximum=180),
             "tls_left_green": Param(6, "protected left-turn green [s] (0 = none)", minimum=0, maximum=30),
         },
         _grid, fringe_factor=5.0, min_distance=300.0,
@@ -309,12 +416,14 @@ FAMILIES: dict[str, Family] = {
     "spider": Family(
         "spider", "radial city: arms and rings, priority junctions, an unsignalised roundabout centre",
         {
-            "arms": Param(6, "radial arms", minimum=3, maximum=8),
+            "arms": Param(6, "radial arms (each network: this, one fewer or one more)", minimum=3, maximum=8),
             "centre_radius": Param(25.0, "radius of the central roundabout [m]", minimum=12, maximum=60),
             "circles": Param(4, "rings", minimum=2, maximum=6),
-            "ring_spacing": Param(110.0, "distance between rings [m]", minimum=50, maximum=250),
+            "ring_spacing": Param(110.0, "mean distance between rings [m] (each ring's: x U(0.75, 1.25))",
+                                  minimum=50, maximum=250),
             "attach_length": Param(80.0, "length of the roads leaving the outer ring [m]", minimum=0, maximum=300),
-            "lanes": Param(1, "lanes per direction", choices=(1, 2)),
+            "lanes": Param(1, "lanes per direction of the rings and most arms (an arm has the other count "
+                              "with probability 0.3)", choices=(1, 2)),
             "speed": Param(13.89, "speed limit [m/s]", minimum=5, maximum=30),
         },
         _spider, fringe_factor=3.0, min_distance=250.0, density_scale=1.5,

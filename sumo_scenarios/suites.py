@@ -12,6 +12,11 @@ Presets:
   test 301-306 per family, in blocks of the densities' order (medium 101-115, heavy 116-130, dense
   131-145; val medium 201-202, heavy 203-204, dense 205-206; test likewise 301-306). None of these is a
   seed of ``default`` (1-6). Imported scenarios (Bologna Pasubio) are in no generated suite.
+- ``benchmark``: the three tiers of the benchmark (docs/DESIGN.md, "The benchmark protocol"). Train and
+  val exactly as ``large`` (the same 180 train and 24 val scenarios); test: per family and density 3 seeds
+  of their own (401-409 per family: 9 runs per family, 36 in all) that no choice ever saw (``large``'s
+  test seeds 301-306 were read for choices, so they are spent). Every family's network depends on the
+  seed, and ``sumo_scenarios/networks.json`` records every entry's network hash: the tiers share none.
 
 An entry's ``density`` (None: the preset's) is its own; the folder of such an entry is named like the
 scenario (``grid-s131-dense``), the others ``<family>-s<seed>`` as before.
@@ -96,6 +101,8 @@ PRESETS: dict[str, Preset] = {
                     SuiteEntry("spider", 1, "val"), SuiteEntry("arterial", 1, "test")), end=300.0),
     "large": Preset(_mixed_entries(tuple(FAMILIES), LARGE_DENSITIES, {"train": 15, "val": 2, "test": 2},
                                    {"train": 101, "val": 201, "test": 301}), end=600.0),
+    "benchmark": Preset(_mixed_entries(tuple(FAMILIES), LARGE_DENSITIES, {"train": 15, "val": 2, "test": 3},
+                                       {"train": 101, "val": 201, "test": 401}), end=600.0),
 }
 
 

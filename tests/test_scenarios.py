@@ -50,23 +50,68 @@ def test_same_family_params_and_seed_give_byte_identical_files_in_another_folder
     assert not any(b"generated on" in p.read_bytes()[:2000] for p in again.iterdir())
 
 
-def test_another_seed_gives_another_random_network(generated: dict[str, Path], tmp_path: Path) -> None:
-    other = sumo_scenarios.generate("rand", 2, tmp_path / "r2", end=SHORT_END)
-    assert _sha(other)["rand.net.xml"] != _sha(generated["rand"])["rand.net.xml"]
+@pytest.mark.parametrize("family", ["grid", "spider", "rand", "arterial"])
+def test_another_seed_gives_another_network_in_every_family(
+        family: str, generated: dict[str, Path], tmp_path: Path) -> None:
+    other = sumo_scenarios.generate(family, 2, tmp_path / "s2", end=SHORT_END)
+    (net,) = other.glob("*.net.xml")
+    assert _sha(other)[net.name] != _sha(generated[family])[net.name]
 
 
-def test_grid_is_signalised_with_two_lanes_and_dedicated_left_turn_lanes(generated: dict[str, Path]) -> None:
+def _grid_layout(root: ET.Element) -> tuple[list[float], set[int], dict[str, str]]:
+    """Sorted x of the inner junctions, through-lane counts of the streets, inner junction types."""
+    inner = {j.get("id"): j for j in root.iter("junction")
+             if len(j.get("id", "")) == 2 and j.get("id", "")[0].isalpha() and j.get("id", "")[1].isdigit()}
+    xs = sorted({round(float(j.get("x")), 1) for j in inner.values()})
+    through = {len(e.findall("lane")) for e in root.iter("edge")
+               if e.get("function") != "internal" and not e.get("id", "").endswith(".turn")}
+    return xs, through, {k: j.get("type") for k, j in inner.items()}
+
+
+def test_grid_draws_blocks_lanes_junction_types_and_signals_from_the_seed(
+        generated: dict[str, Path], tmp_path: Path) -> None:
+    roots = [_net(generated["grid"])] + [
+        _net(sumo_scenarios.generate("grid", s, tmp_path / f"g{s}", end=SHORT_END)) for s in (2, 3)]
+    layouts = [_grid_layout(r) for r in roots]
+    gaps = [tuple(round(b - a, 1) for a, b in zip(xs[:-1], xs[1:], strict=True)) for xs, _, _ in layouts]
+    assert len(set(gaps)) == 3 and len({g for gs in gaps for g in gs}) > 3  # blocks differ within and across
+    assert set().union(*(t for _, t, _ in layouts)) == {1, 2}  # streets of one and of two through lanes
+    kinds = [t for _, _, types in layouts for t in types.values()]
+    assert {"traffic_light", "priority", "right_before_left"} <= set(kinds)
+    assert len({tuple(sorted(types.items())) for _, _, types in layouts}) == 3
+    cycles = {sum(int(ph.get("duration")) for ph in r.find("tlLogic").iter("phase")) for r in roots}
+    assert len(cycles) >= 2
+
+
+def test_every_grid_approach_to_a_junction_has_its_own_left_turn_lane(generated: dict[str, Path]) -> None:
     root = _net(generated["grid"])
-    assert len(root.findall("tlLogic")) == 16  # 4 x 4 inner junctions
-    assert list(_junction_types(root).values()).count("traffic_light") == 16
-    lanes_per_edge = [len(e.findall("lane")) for e in root.iter("edge") if e.get("function") != "internal"]
-    assert min(lanes_per_edge) >= 2
+    types = _grid_layout(root)[2]
+    approaches = [e for e in root.iter("edge") if e.get("id", "").endswith(".turn")]
+    assert len(approaches) == sum(4 for _ in types)  # four approaches into every inner junction
     dirs_of_lane: dict[tuple[str, str], set[str]] = {}
     for c in _connections(root):
         dirs_of_lane.setdefault((c.get("from"), c.get("fromLane")), set()).add(c.get("dir"))
-    left_only = [k for k, d in dirs_of_lane.items() if d == {"l"}]
-    assert len(left_only) >= 16 * 4 - 8  # every approach into a signalised junction has its own left lane
-    assert all(c.get("tl") for c in _connections(root) if c.get("dir") == "l")
+    for e in approaches:
+        top = str(len(e.findall("lane")) - 1)
+        assert dirs_of_lane[(e.get("id"), top)] == {"l"}, e.get("id")
+    signalised = {k for k, t in types.items() if t == "traffic_light"}
+    assert len(root.findall("tlLogic")) == len(signalised) > 0
+    assert all(c.get("tl") in signalised for c in _connections(root) if c.get("tl"))
+
+
+def test_spider_draws_arms_radii_and_lanes_from_the_seed(generated: dict[str, Path], tmp_path: Path) -> None:
+    roots = [_net(generated["spider"])] + [
+        _net(sumo_scenarios.generate("spider", s, tmp_path / f"s{s}", end=SHORT_END)) for s in (2, 3, 4)]
+    arms = [len(r.find("roundabout").get("nodes").split()) for r in roots]
+    assert len(set(arms)) >= 2 and set(arms) <= {5, 6, 7}
+    radii = []
+    for r in roots:
+        pts = [(float(j.get("x")), float(j.get("y"))) for j in r.iter("junction") if j.get("type") != "internal"]
+        cx, cy = sum(x for x, _ in pts) / len(pts), sum(y for _, y in pts) / len(pts)
+        radii.append(round(max(((x - cx) ** 2 + (y - cy) ** 2) ** 0.5 for x, y in pts)))
+    assert len(set(radii)) == 4
+    lanes = {len(e.findall("lane")) for r in roots for e in r.iter("edge") if e.get("function") != "internal"}
+    assert lanes == {1, 2}
 
 
 def test_spider_centre_is_an_unsignalised_roundabout_where_entering_arms_yield(
@@ -75,7 +120,7 @@ def test_spider_centre_is_an_unsignalised_roundabout_where_entering_arms_yield(
     assert root.findall("tlLogic") == []
     (rb,) = root.findall("roundabout")
     ring_nodes, ring_edges = set(rb.get("nodes").split()), set(rb.get("edges").split())
-    assert len(ring_nodes) == 6 and len(ring_edges) == 6
+    assert len(ring_nodes) == len(ring_edges) >= 5
     types = _junction_types(root)
     assert {types[n] for n in ring_nodes} == {"priority"}
     assert set(types.values()) <= {"priority", "dead_end"}
@@ -326,6 +371,6 @@ def test_cli_param_of_the_wrong_type_is_one_line(tmp_path: Path, capsys: pytest.
 def test_network_too_small_for_any_trip_is_one_line_and_leaves_nothing(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="no trip of at least") as e:
         sumo_scenarios.generate("grid", 5, tmp_path / "tiny", end=60.0, x_number=2, y_number=2,
-                                block_length=80.0, attach_length=20.0)
+                                block_length=80.0, block_jitter=0.0, attach_length=20.0)
     assert "\n" not in str(e.value)
     assert list(tmp_path.iterdir()) == []

@@ -1,7 +1,7 @@
 """``attnimp scenarios``: generate, suite, measure, import, list.
 
     attnimp scenarios generate --family grid --seed 3 --out DIR [--density light|medium|heavy|dense] [--param lanes=3 ...]
-    attnimp scenarios suite --out DIR [--preset default|demo|large]
+    attnimp scenarios suite --out DIR [--preset default|demo|large|benchmark]
     attnimp scenarios measure SUITE_DIR --runs RUNS_DIR --dataset DATASET_DIR
     attnimp scenarios import PATH.sumocfg --out DIR [--name N] [--begin S] [--end S]
     attnimp scenarios list
@@ -55,7 +55,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                                     "per family train seeds 101-145, val 201-206, test 301-306, in blocks of "
                                     "medium, heavy, dense). Writes suite.toml.")
     s.add_argument("--out", required=True, type=Path, help="suite folder to create")
-    s.add_argument("--preset", default="default", help="default | demo | large")
+    s.add_argument("--preset", default="default", help="default | demo | large | benchmark")
     s.add_argument("--end", default=None, type=float, help="override the preset's end [s]")
     s.add_argument("--density", default=None,
                    help="override the preset's density (not for a preset that mixes densities, like large)")
