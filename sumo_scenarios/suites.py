@@ -31,6 +31,8 @@ scenario (``grid-s131-dense``), the others ``<family>-s<seed>`` as before.
 from __future__ import annotations
 
 import dataclasses
+import os
+import shutil
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -132,7 +134,12 @@ def suite(out_dir: str | Path, preset: str = "default", *, end: float | None = N
         if d not in DENSITIES:
             raise ValueError(f"--density: expected one of {list(DENSITIES)}, got {d!r}")
     rows = []
+    out = Path(out_dir).absolute()
+    # Each scenario is generated (atomically) into a parts folder beside the suite first, so a killed run
+    # resumes with the scenarios it finished; the suite folder itself appears only when complete.
+    parts = out.parent / f".{out.name}.parts"
     with StagingDir(out_dir) as tmp:
+        parts.mkdir(parents=True, exist_ok=True)
         bar = None
         if progress:
             from tqdm import tqdm
@@ -140,7 +147,10 @@ def suite(out_dir: str | Path, preset: str = "default", *, end: float | None = N
             bar = tqdm(total=len(pre.entries), desc="scenarios", unit="scn", file=sys.stderr)
         for e in pre.entries:
             folder_name = _folder_name(e)
-            d = generate(e.family, e.seed, tmp / folder_name, e.density or density, end=end, split=e.split)
+            d = parts / folder_name
+            if not _complete_part(d, e, end, e.density or density):
+                shutil.rmtree(d, ignore_errors=True)
+                generate(e.family, e.seed, d, e.density or density, end=end, split=e.split)
             name = read_manifest(d)["scenario"]["name"]
             row = {"name": name, "family": e.family, "seed": e.seed, "split": e.split, "dir": folder_name}
             if e.density is not None:
@@ -151,11 +161,25 @@ def suite(out_dir: str | Path, preset: str = "default", *, end: float | None = N
                 bar.update(1)
         if bar is not None:
             bar.close()
+        for r in rows:
+            os.replace(parts / r["dir"], tmp / r["dir"])
         head = {"suite": {"preset": preset, "density": "mixed" if own else density, "end": end,
                           "sumo_version": _sumo.sumo_version()}}
         text = tomli_w.dumps(head) + "".join(f"\n[[scenario]]\n{tomli_w.dumps(r)}" for r in rows)
         (tmp / SUITE_FILE).write_text(text, encoding="utf-8")
+    shutil.rmtree(parts, ignore_errors=True)
     return Path(out_dir)
+
+
+def _complete_part(d: Path, e: SuiteEntry, end: float, density: str) -> bool:
+    """Whether ``d`` is a finished scenario folder of entry ``e`` (from a killed earlier run)."""
+    try:
+        data = read_manifest(d)
+    except (OSError, ValueError):
+        return False
+    sc, params = data["scenario"], data.get("params", {})
+    return (sc.get("family"), sc.get("seed"), sc.get("split"), sc.get("end"), params.get("density")) == (
+        e.family, e.seed, e.split, end, density)
 
 
 def read_suite(folder: str | Path) -> list[dict]:

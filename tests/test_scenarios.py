@@ -374,3 +374,20 @@ def test_network_too_small_for_any_trip_is_one_line_and_leaves_nothing(tmp_path:
                                 block_length=80.0, block_jitter=0.0, attach_length=20.0)
     assert "\n" not in str(e.value)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_killed_suite_resumes_with_the_scenarios_it_finished(tmp_path: Path) -> None:
+    pre = suite_mod.PRESETS["demo"]
+    done, stale = pre.entries[0], pre.entries[1]
+    parts = tmp_path / ".demo.parts"
+    sumo_scenarios.generate(done.family, done.seed, parts / suite_mod._folder_name(done), end=pre.end,
+                            split=done.split)
+    sumo_scenarios.generate(stale.family, stale.seed, parts / suite_mod._folder_name(stale), end=pre.end / 2,
+                            split=stale.split)  # made for another end: not this suite's, so regenerated
+    kept = (parts / suite_mod._folder_name(done) / "scenario.toml").stat().st_mtime_ns
+    out = sumo_scenarios.suite(tmp_path / "demo", "demo")
+    assert (out / suite_mod._folder_name(done) / "scenario.toml").stat().st_mtime_ns == kept
+    again = sumo_scenarios.read_manifest(out / suite_mod._folder_name(stale))["scenario"]
+    assert again["end"] == pre.end
+    assert not parts.exists()
+    assert [r["dir"] for r in sumo_scenarios.read_suite(out)] == [suite_mod._folder_name(e) for e in pre.entries]
