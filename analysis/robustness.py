@@ -8,7 +8,8 @@ minFDE6 (the best of the 6 most probable modes) and ADE1 (the most probable mode
 - **remove non-causal**: every vehicle whose own deletion moved the ego by at most the floor is deleted; the
   error against the factual future (CausalAgents' assumption: the future is unchanged) and against the
   simulator's re-simulation of that joint deletion (``sim_effect_m``, its median printed, says how far the
-  joint deletion really moved the ego: vehicles that do not matter one by one can matter together). A robust
+  joint deletion really moved the ego: vehicles that do not matter one by one can matter together), and on the
+  scenes where that joint deletion also stayed within the floor (the exact version of CausalAgents' test). A robust
   model's error does not change; "prediction moved" is how far its top mode moved.
 - **remove causal**: the vehicles above the floor deleted, the error against the re-simulated (changed)
   future; beside it the factual scenario's prediction against that same re-simulated future (what the error
@@ -72,7 +73,7 @@ def per_scenario(ext: External) -> pd.DataFrame:
             fid = str(r["factual_scenario_id"])
             row = {"predictor": pred, "scenario_id": sid, "kind": r["kind"], "factual_scenario_id": fid,
                    "scene_id": r["scene_id"], "removed": list(r["removed_track_ids"]),
-                   "sim_effect_m": float(r["sim_effect_m"]), **errors(xy, t, v)}
+                   "sim_effect_m": float(r["sim_effect_m"]), "floor_m": float(r["floor_m"]), **errors(xy, t, v)}
             if fid in modes:
                 fxy = modes[fid][0]
                 if fid not in truth:
@@ -110,14 +111,19 @@ def robustness_rows(ps: pd.DataFrame, n_boot: int, rng: st.Resampler) -> list[di
         for kind, label, on in (("remove_noncausal", "remove non-causal, against the factual future (CausalAgents' "
                                                      "assumption: unchanged)", "on_fact_"),
                                 ("remove_noncausal", "remove non-causal, against its re-simulated future", ""),
+                                ("remove_noncausal_exact", "remove non-causal where the joint deletion also moved the ego "
+                                                           "<= the floor (exact: the future is unchanged)", ""),
                                 ("remove_causal", "remove causal, against its re-simulated future", "")):
-            k = g[g["kind"] == kind]
+            if kind == "remove_noncausal_exact":
+                k = g[(g["kind"] == "remove_noncausal") & (g["sim_effect_m"] <= g["floor_m"])]
+            else:
+                k = g[g["kind"] == kind]
             k = k[k["factual_scenario_id"].isin(fact.index)]
             if k.empty:
                 rows.append({"predictor": pred, "perturbation": label, "metric": "all", "scenes": 0,
                              "factual [m]": np.nan, "perturbed [m]": np.nan,
                              "relative change [%]": Stat.na("no such scenario predicted"),
-                             "CausalAgents (reference)": CAUSAL_AGENTS if kind == "remove_noncausal" else ""})
+                             "CausalAgents (reference)": CAUSAL_AGENTS if kind.startswith("remove_noncausal") else ""})
                 continue
             ids = fact.loc[k["factual_scenario_id"], "scene_id"].to_numpy(dtype=object)
             moved = k["pred_delta"].to_numpy(float)
@@ -130,7 +136,8 @@ def robustness_rows(ps: pd.DataFrame, n_boot: int, rng: st.Resampler) -> list[di
                 row = {"predictor": pred, "perturbation": label, "metric": m, "scenes": int(len(k)),
                        "factual [m]": float(np.nanmean(f)), "perturbed [m]": float(np.nanmean(p)),
                        "relative change [%]": _rel(p, f, ids, n_boot, rng),
-                       "CausalAgents (reference)": CAUSAL_AGENTS if on and m == "minADE6" else ""}
+                       "CausalAgents (reference)": CAUSAL_AGENTS if kind.startswith("remove_noncausal") and m == "minADE6"
+                       else ""}
                 if kind == "remove_causal":
                     row["unreacting [m]"] = float(np.nanmean(k[f"fact_on_{m}"].to_numpy(float)))
                 rows.append(row)
@@ -198,7 +205,8 @@ def robustness_section(ext: External, inputs, cfg):  # noqa: ANN001, ANN201 - an
         "ego; minADE6 / minFDE6 = the best of the 6 most probable modes, ADE1 = the most probable mode, against "
         "the factual future (CausalAgents' assumption) and each scenario's own future: for remove non-causal the "
         "simulator's re-simulation of the joint deletion (the median sim effect column says how far it really moved "
-        "the ego: vehicles that do not matter one by one can matter together), for remove causal the re-simulated, changed future ('unreacting' = the factual prediction against that "
+        "the ego: vehicles that do not matter one by one can matter together; the 'exact' rows keep the scenes where "
+        "it also stayed within the floor), for remove causal the re-simulated, changed future ('unreacting' = the factual prediction against that "
         "future: a model that reacts correctly is below it). Relative change = mean(perturbed) / mean(factual) - 1 "
         "over the same scenes, 95% interval over blocks of scenes. CausalAgents' 25-38 % is their change on "
         "deleting human-judged non-causal agents (Waymo Open), printed as the reference. The second table: each "
