@@ -563,11 +563,60 @@ def _run_all(stages: list[Stage], at_once: int, logs: Path, log: Callable[[str],
 
 def check_study(study: Study, train: bool = False) -> None:
     """Everything about a study that can be checked before a stage runs: every scenario entry
-    (:func:`check_scenarios`) and, without ``train``, every checkpoint. One ValueError line each."""
+    (:func:`check_scenarios`), without ``train`` every checkpoint, and the benchmark protocol's map rule
+    (:func:`check_networks`). One ValueError line each."""
     check_scenarios(study)
     if not train:
         for c in study.study.checkpoints:
             checkpoint_path(c)
+    check_networks(study, train)
+
+
+def entry_net_file(entry: ScenarioEntry) -> Path:
+    """The net file a scenario entry's config names (after :func:`check_entry`)."""
+    kind, src = entry_source(entry)
+    if kind == "folder":
+        from sumo_scenarios.folder import SUMOCFG
+
+        src = src / SUMOCFG
+    nets = _sumocfg_inputs(src)[0]["net-file"]
+    if not nets:
+        raise ValueError(f"study.scenario {entry.name!r}: {src}: names no net-file")
+    return nets[0][1]
+
+
+def study_networks(study: Study) -> list[dict[str, Any]]:
+    """(name, split, net_sha256) of every run a study simulates, known before anything runs: the suite's
+    from the network registry (``sumo_scenarios/networks.json``), the entries' from their net files."""
+    from sumo_scenarios import networks
+
+    s = study.study
+    rows: list[dict[str, Any]] = []
+    if s.suite_preset:
+        reg = networks.read_registry()
+        if s.suite_preset not in reg:
+            raise ValueError(f"study.suite_preset {s.suite_preset!r}: not in {networks.REGISTRY} (rebuild it with "
+                             f"`attnimp scenarios networks --write`)")
+        rows += [r for r in reg[s.suite_preset] if r["split"] in s.splits]
+    for e in s.entries():
+        sha = networks.file_network_sha256(entry_net_file(e))
+        rows += [{"name": run, "split": e.split, "net_sha256": sha} for _, run in e.runs()]
+    return rows
+
+
+def check_networks(study: Study, train: bool = False) -> None:
+    """Refuse a study that evaluates a run on a map it trains on, or on a map one of its shipped
+    checkpoints was trained on (``checkpoints/PROVENANCE.json``), naming both runs (the benchmark protocol:
+    a held-out run is on an unseen map)."""
+    from attnimp_sumo.common.provenance import network_clashes
+
+    ckpts = [] if train else [checkpoint_path(c) for c in study.study.checkpoints]
+    if study.study.supervised and not train:
+        ckpts.append(checkpoint_path(study.study.supervised))
+    clashes = network_clashes(study_networks(study), ckpts)
+    if clashes:
+        more = f" (and {len(clashes) - 1} more)" if len(clashes) > 1 else ""
+        raise ValueError(f"study: {clashes[0]}{more}; a held-out run must be on an unseen map")
 
 
 def run_study(study: Study, work: Path, *, train: bool = False, log: Callable[[str], None] = print) -> Path:
@@ -591,6 +640,7 @@ def _run_study(study: Study, work: Path, train: bool, log: Callable[[str], None]
             raise ValueError(f"{cfg}: this folder holds a study made with another config; use another --out")
     else:
         write_config(cfg, wanted)
+    _check_checkpoint_record(study, work, train)
     for name, sections in STAGE_SECTIONS.items():
         write_config(work / "stage-configs" / f"{name}.toml", study.sections(*sections))
     t = time.perf_counter()
@@ -599,6 +649,48 @@ def _run_study(study: Study, work: Path, train: bool, log: Callable[[str], None]
     _run_all(later_stages(study, work, train), at_once, work / "logs", log)
     atomic_write_bytes(work / "study-time.txt", f"{time.perf_counter() - t:.1f} s\n".encode())
     return work / "report" / "index.html"
+
+
+CHECKPOINTS_RECORD = "checkpoints.json"
+
+
+def _check_checkpoint_record(study: Study, work: Path, train: bool) -> None:
+    """Record the sha256 of every checkpoint file the study scores (``checkpoints.json``, with the code's
+    version); a rerun whose files differ from the recorded ones is refused, naming both."""
+    import json
+
+    from attnimp_sumo import __version__
+    from attnimp_sumo.common.provenance import check_recorded_checkpoints, checkpoint_shas
+
+    if train:
+        return
+    s = study.study
+    files = {Path(c).stem: checkpoint_path(c) for c in s.checkpoints}
+    if s.supervised:
+        files[Path(s.supervised).stem] = checkpoint_path(s.supervised)
+    now = checkpoint_shas(files)
+    rec = work / CHECKPOINTS_RECORD
+    if rec.is_file():
+        check_recorded_checkpoints(json.loads(rec.read_text(encoding="utf-8")).get("sha256", {}), now, str(work))
+        return
+    payload = {"attnimp_sumo": __version__, "commit": _git_commit(), "sha256": now,
+               "files": {k: str(v) for k, v in files.items()}}
+    atomic_write_bytes(rec, (json.dumps(payload, indent=1, sort_keys=True) + "\n").encode())
+
+
+def _git_commit() -> str:
+    """The commit of the code that runs, when it runs from a git checkout ("" otherwise)."""
+    root = Path(__file__).resolve().parents[1]
+    if not (root / ".git").exists():
+        return ""
+    try:
+        out = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
+                             timeout=10)
+    except (OSError, subprocess.TimeoutExpired):
+        return ""
+    dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                           capture_output=True, text=True, timeout=10).stdout.strip()
+    return out.stdout.strip() + ("+changes" if dirty and out.stdout.strip() else "")
 
 
 def study_record(study: Study) -> dict[str, Any]:

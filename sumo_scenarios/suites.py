@@ -3,8 +3,9 @@
 Presets:
 - ``default``: every family x seeds 1-6; per family seeds 1-4 are train, 5 val, 6 test (so every family
   is in every split, and test scenarios are unseen seeds), at the default end.
-- ``demo``: one scenario per family (seed 1), short end; split by family: grid and rand train,
-  spider val, arterial test (a small end-to-end run still has all three splits).
+- ``demo``: one scenario per family, short end; split by family: grid and rand train (seed 1), spider
+  val (seed 1), arterial test (seed 7: arterial-s1 is a training map of the fine-tuned checkpoints and
+  the supervised scorer, so it cannot be a held-out run; a small end-to-end run still has all three splits).
 - ``large``: the training suite. Every family x the densities medium, heavy and dense (:data:`LARGE_DENSITIES`),
   end 600 s; per family and density 15 train, 2 val and 2 test seeds (228 scenarios: 180 train, about
   38,900 train scenes at the default sampling of 216 per run). Every (family, density) has seeds of its
@@ -100,7 +101,7 @@ def _mixed_entries(families: Sequence[str], densities: Sequence[str], per_split:
 PRESETS: dict[str, Preset] = {
     "default": Preset(_default_entries(tuple(FAMILIES), range(1, 7)), end=600.0),
     "demo": Preset((SuiteEntry("grid", 1, "train"), SuiteEntry("rand", 1, "train"),
-                    SuiteEntry("spider", 1, "val"), SuiteEntry("arterial", 1, "test")), end=300.0),
+                    SuiteEntry("spider", 1, "val"), SuiteEntry("arterial", 7, "test")), end=300.0),
     "large": Preset(_mixed_entries(tuple(FAMILIES), LARGE_DENSITIES, {"train": 15, "val": 2, "test": 2},
                                    {"train": 101, "val": 201, "test": 301}), end=600.0),
     "benchmark": Preset(_mixed_entries(tuple(FAMILIES), LARGE_DENSITIES, {"train": 15, "val": 2, "test": 3},

@@ -10,6 +10,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -46,14 +47,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.set_defaults(func=_generate)
 
     s = ssub.add_parser("suite", help="a suite of generated scenarios with train/val/test splits (presets "
-                                      "default, demo, large)",
+                                      "default, demo, large, benchmark)",
                         description="Generate a suite: the default preset is every family x seeds 1-6 "
                                     "(per family 1-4 train, 5 val, 6 test); demo is one scenario per "
                                     "family with a short end; large is the training suite: every family x "
                                     "the densities medium, heavy and dense, per family and density 15 train, "
                                     "2 val and 2 test seeds, end 600 s (228 scenarios, ~38,900 train scenes; "
                                     "per family train seeds 101-145, val 201-206, test 301-306, in blocks of "
-                                    "medium, heavy, dense). Writes suite.toml.")
+                                    "medium, heavy, dense); benchmark is large's train and val tiers with "
+                                    "fresh test seeds, 3 per family and density (401-409 per family, 36 "
+                                    "test runs), the test tier of the benchmark protocol (docs/DESIGN.md). "
+                                    "Writes suite.toml.")
     s.add_argument("--out", required=True, type=Path, help="suite folder to create")
     s.add_argument("--preset", default="default", help="default | demo | large | benchmark")
     s.add_argument("--end", default=None, type=float, help="override the preset's end [s]")
@@ -89,6 +93,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     i.add_argument("--end", default=None, type=float,
                    help="end [s] (default: the config's, else the last departure)")
     i.set_defaults(func=_import)
+
+    n = ssub.add_parser("networks", help="the network hash of every suite preset's entries (the map registry)",
+                        description="Every entry of the suite presets with the sha256 of its generated "
+                                    ".net.xml (networks only, no demand: about a second each). Checks that no "
+                                    "network is in two tiers (train / val / test) of a preset. --write "
+                                    "rebuilds the registry sumo_scenarios/networks.json that studies and "
+                                    "tests read; --check regenerates and compares it (exit 1 naming the "
+                                    "first entry that differs).")
+    n.add_argument("--preset", action="append", default=None,
+                   help="a preset (repeatable; default: every preset)")
+    mode = n.add_mutually_exclusive_group()
+    mode.add_argument("--write", action="store_true", help="rewrite sumo_scenarios/networks.json")
+    mode.add_argument("--check", action="store_true", help="compare with sumo_scenarios/networks.json")
+    n.set_defaults(func=_networks)
 
     ls = ssub.add_parser("list", help="families and their parameters",
                          description="List the scenario families, their parameters with defaults, the "
@@ -174,6 +192,38 @@ def _import(a: argparse.Namespace) -> int:
     out = sumo_scenarios.import_scenario(a.sumocfg, a.out, name=a.name, begin=a.begin, end=a.end)
     m = sumo_scenarios.read_manifest(out)["scenario"]
     print(f"{m['name']}: {out} (begin {m['begin']} s, end {m['end']} s)")
+    return 0
+
+
+def _networks(a: argparse.Namespace) -> int:
+    from sumo_scenarios import networks
+    from sumo_scenarios.suites import PRESETS
+
+    names = a.preset or list(PRESETS)
+    for nm in names:
+        if nm not in PRESETS:
+            raise ValueError(f"--preset: expected one of {sorted(PRESETS)}, got {nm!r}")
+    rows = {nm: networks.preset_rows(nm, progress=True) for nm in names}
+    for nm, r in rows.items():
+        networks.check_tiers_disjoint(r, f"preset {nm}")
+        tiers = {t: len({x["net_sha256"] for x in r if x["split"] == t}) for t in networks.TIERS}
+        print(f"{nm}: {len(r)} entries, distinct networks per tier: "
+              + ", ".join(f"{t} {k}" for t, k in tiers.items()) + "; no network in two tiers")
+    if a.write:
+        reg = {} if not networks.REGISTRY.exists() else networks.read_registry()
+        reg.update(rows)
+        networks.write_registry(reg)
+        print(f"written: {networks.REGISTRY}")
+    elif a.check:
+        reg = networks.read_registry()
+        for nm, r in rows.items():
+            if reg.get(nm) != r:
+                old = {x["name"]: x for x in reg.get(nm, [])}
+                bad = next((x["name"] for x in r if old.get(x["name"]) != x), "(entries added or removed)")
+                print(f"{networks.REGISTRY}: preset {nm} differs from the generators at {bad}; "
+                      f"rebuild it with `attnimp scenarios networks --write`", file=sys.stderr)
+                return 1
+        print(f"{networks.REGISTRY}: matches the generators")
     return 0
 
 

@@ -85,6 +85,16 @@ def run_split(path: str | Path) -> tuple[str, str]:
     return name, split
 
 
+def run_network_sha256(path: str | Path) -> str:
+    """The network hash (``sumo_scenarios.networks``) of a run's map, from the sha256 its ``scenario.toml``
+    records for the ``.net.xml`` ("" when the net is gzipped or not listed: its hash is of other bytes)."""
+    from attnimp_sumo.common.config import read_toml
+
+    files = read_toml(Path(path) / "scenario.toml").get("files", {})
+    nets = sorted(k for k in files if k.endswith(".net.xml"))
+    return str(files[nets[0]]) if len(nets) == 1 else ""
+
+
 def load_run(path: str | Path) -> RunInputs:
     """Read and index one run folder (vehicles sorted by time once)."""
     from attnimp_sumo.common.config import SimConfig, read_toml
@@ -219,6 +229,7 @@ def _build_into(tmp: Path, run_dirs: Sequence[str | Path], horizon: HorizonConfi
         flush()
         total_built += n_built
         runs_report.append({"run": str(run.path.resolve()), "scenario": run.scenario, "split": run.split,
+                            "net_sha256": run_network_sha256(run.path),
                             "scenes": int(len(run.scenes)), "built": n_built, "skipped": run_skipped})
     bar.close()
     idx = pd.DataFrame(index_rows, columns=list(schemas.INDEX_COLUMNS))
