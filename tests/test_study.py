@@ -359,7 +359,7 @@ def test_the_smallest_preset_plans_the_stages_it_always_planned(tmp_path: Path) 
     cfgs = w / "stage-configs"
     got = [(st.name, st.output, st.argv, st.resumes_itself, st.group)
            for st in plan(study, w) + later_stages(study, w, train=False)]
-    pas, art = w / "runs" / "bologna-pasubio", w / "runs" / "arterial-s1"
+    pas, art = w / "runs" / "bologna-pasubio", w / "runs" / "arterial-s7"
     sim = ["--config", str(cfgs / "simulate.toml")]
     assert got == [
         ("scenarios", w / "scenarios" / "suite", ["scenarios", "suite", "--preset", "demo", "--out",
@@ -368,7 +368,7 @@ def test_the_smallest_preset_plans_the_stages_it_always_planned(tmp_path: Path) 
             "scenarios", "import", str(builtin_scenario_cfg("bologna-pasubio")), "--out",
             str(w / "scenarios" / "bologna-pasubio"), "--name", "bologna-pasubio", "--begin", "0.0", "--end", "200.0"],
          False, ""),
-        ("simulate arterial-s1", art, ["simulate", str(w / "scenarios" / "suite" / "arterial-s1"), "--seed", "1", *sim,
+        ("simulate arterial-s7", art, ["simulate", str(w / "scenarios" / "suite" / "arterial-s7"), "--seed", "1", *sim,
                                        "--out", str(art), "--end", "300.0"], False, "simulate"),
         ("simulate bologna-pasubio", pas, ["simulate", str(w / "scenarios" / "bologna-pasubio"), "--seed", "1", *sim,
                                            "--out", str(pas), "--end", "200.0"], False, "simulate"),
@@ -385,7 +385,7 @@ def test_the_smallest_preset_plans_the_stages_it_always_planned(tmp_path: Path) 
             "--dataset", str(w / "dataset"), "--scores", str(w / "scores-lanegcn.parquet")], False, ""),
     ]
     trained = [st.name for st in later_stages(study, w, train=True)]
-    assert trained[:3] == ["simulate arterial-s1", "simulate bologna-pasubio", "dataset"]
+    assert trained[:3] == ["simulate arterial-s7", "simulate bologna-pasubio", "dataset"]
     assert trained[3:5] == ["train", "score trained"]
 
 
