@@ -42,7 +42,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("attnimp_sumo", "attnimp_sumo.common"),
     ("attnimp_sumo.scoring",),
     ("attnimp_sumo.scenes",),
-    ("attnimp_sumo.sim", "attnimp_sumo.model"),
+    ("attnimp_sumo.sim", "attnimp_sumo.model", "attnimp_sumo.av2", "attnimp_sumo.api"),
     ("attnimp_sumo.pipeline", "attnimp_sumo.bench"),
     ("analysis",),
     ("attnimp_sumo.cli", "attnimp_sumo.__main__"),
