@@ -1,4 +1,4 @@
-"""What happens when things go wrong, tried as a new user would: every promise of the README's "What
+"""What happens when things go wrong, tried as a new user would: every promise of docs/usage.md's "What
 happens when things go wrong" section, run through the real command line on the tiny cross scenario.
 
 - an OS error (a read-only folder) is one line naming the path and the OS's reason, exit 1, nothing written;
