@@ -20,7 +20,7 @@ import pandas as pd
 
 from analysis import stats as st
 from analysis.load import load_inputs
-from analysis.report import noise_floor
+from analysis.page import noise_floor
 from analysis.tables import per_scene_metrics
 from attnimp_sumo.common.config import ReportConfig
 

@@ -28,6 +28,7 @@ from analysis import animation, figures, paper, stats, truths
 from analysis import mechanisms as mech
 from analysis import tables as T
 from analysis.load import Inputs, load_inputs
+from analysis.page import PARTS, Section, noise_floor  # noqa: F401 - noise_floor: callers import it from here
 from attnimp_sumo.common.config import ReportConfig, write_config
 from attnimp_sumo.common.files import refuse_occupied, staging_dir
 
@@ -37,39 +38,6 @@ PAPER_NOTE = (f"The paper columns: {paper.CITATION}, Tables 1-3 as printed ({pap
               f"on logged data, to be compared by eye. R²: {paper.R2_NOTE}.")
 
 
-
-
-def noise_floor(placebo: np.ndarray, cfg: ReportConfig) -> tuple[float, str]:
-    """The run's placebo noise floor [m] and a sentence that defines it."""
-    p = placebo[np.isfinite(placebo)]
-    if p.size == 0:
-        return cfg.min_floor, f"no placebo branch in the counterfactuals: the floor is {cfg.min_floor * 1000:g} mm"
-    q = float(np.percentile(p, cfg.placebo_quantile))
-    floor = cfg.noise_floor(p)
-    return floor, (f"the noise floor is max({cfg.placebo_quantile:g}th percentile of the {p.size} placebo branches' "
-                   f"sim traj delta = {q:.3g} m, {cfg.min_floor * 1000:g} mm) = {floor:.3g} m; "
-                   f"{int((p > 0).sum())} of the placebos moved the ego at all")
-
-
-@dataclasses.dataclass
-class Section:
-    """One section of the report: ``lead`` is the one sentence saying what it shows (first under the
-    title), ``text`` the definitions; ``part`` groups the sections ("answer", "paper", "details");
-    ``answer`` the generated sentences of the first screen (the answer section only)."""
-
-    title: str
-    text: str = ""
-    tables: list[T.Table] = dataclasses.field(default_factory=list)
-    figures: list[tuple[str, str]] = dataclasses.field(default_factory=list)  # (file name, caption)
-    lead: str = ""
-    part: str = "details"
-    answer: list[str] = dataclasses.field(default_factory=list)
-    layout: str = "figs"  # "figs" (one under the other) | "gallery" (side by side)
-
-
-PARTS = {"truths": "Two ground truths",
-         "paper": "The paper's tables and figures, reproduced and set against the simulation",
-         "details": "Details"}
 
 
 def _with_kind(kind: str, rows: list[dict]) -> list[dict]:

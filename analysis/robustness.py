@@ -190,7 +190,7 @@ def tables(ext: External, floor: float, n_boot: int, rng: st.Resampler) -> list[
 
 def robustness_section(ext: External, inputs, cfg):  # noqa: ANN001, ANN201 - analysis.report types (no cycle)
     """The report's section 12: the robustness table and the external predictors against the simulation."""
-    from analysis.report import Section, noise_floor
+    from analysis.page import Section, noise_floor
 
     floor, _ = noise_floor(inputs.placebo, cfg)
     rng = st.Resampler(cfg.seed, cfg.block_seconds)
