@@ -29,9 +29,13 @@ top-mode prediction after the removal) and pred_before_x/_y (before). The remove
 of removing every other agent and gamma_* = the attention removed (1 - self share). Undefined values are
 null, never NaN. The resolved config is written beside the table (scores.config.toml).
 
-With --supervised SUP.pt (a checkpoint of `attnimp train-scorer`) the scorer `supervised` is added
-(score_supervised: the predicted log10 of the simulated traj delta [m]; rank_supervised). It is refused
-for a CKPT other than the predictor it was trained with, and for a dataset without a feature it reads.
+With --supervised SUP.pt (a checkpoint of `attnimp train-scorer`, or the shipped name `supervised`;
+repeat it for several) its scorer is added: `supervised` for the MLP (OUT/supervised.pt; score_supervised:
+the predicted log10 of the simulated traj delta [m]; rank_supervised), refused for a CKPT other than the
+predictor it was trained with; `supervised_scene` for the scene scorer of `--kind scene`
+(OUT/scene_scorer.pt; it carries its own trunk, so any CKPT goes), refused for a dataset whose
+[horizon], [scene] radius (or another [scene] setting) or input features differ from its training
+data's. Either is refused for a dataset without a feature it reads.
 """
 
 
@@ -49,8 +53,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--threads", type=args_.non_negative_int, default=1, metavar="N",
                    help="torch CPU threads (default 1: these small tensors gain little from more, and on 2 "
                         "shared cores a second thread made scoring 5x slower)")
-    p.add_argument("--supervised", metavar="SUP_PT", help="a supervised scorer of `attnimp train-scorer` "
-                   "(OUT/supervised.pt) trained with CKPT: adds score_supervised / rank_supervised")
+    p.add_argument("--supervised", metavar="SUP_PT", action="append",
+                   help="a scorer checkpoint of `attnimp train-scorer` (OUT/supervised.pt, trained with CKPT, adds "
+                        "score_supervised; OUT/scene_scorer.pt adds score_supervised_scene), or `supervised` for the "
+                        "shipped one; repeat for several")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=main)
 
@@ -82,20 +88,24 @@ def main(args: argparse.Namespace) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     model = load_checkpoint(args.checkpoint)
-    supervised = None
+    supervised = []
     if args.supervised:
-        from attnimp_sumo.model.supervised import load_scorer
+        from attnimp_sumo.model.scene_scorer import load_any_scorer
 
-        supervised = load_scorer(args.supervised)
-        supervised.check_predictor(model, args.checkpoint)
-        supervised.check_dataset(args.dataset)
+        for path in args.supervised:
+            scorer = load_any_scorer(path)
+            scorer.check_predictor(model, args.checkpoint)
+            scorer.check_dataset(args.dataset)
+            if scorer.name in {s.name for s in supervised}:
+                raise ValueError(f"--supervised {path}: a second {scorer.name!r} scorer; give each kind once")
+            supervised.append(scorer)
     n = write_scores(model, args.dataset, out, cfg, args.split, args.batch_size, total=len(index),
                      progress=not args.quiet, supervised=supervised)
     write_config(config_path(out), {
         "importance": cfg,
         "score": {"checkpoint": str(Path(args.checkpoint).resolve()), "dataset": str(Path(args.dataset).resolve()),
                   "split": args.split or "", "batch_size": args.batch_size, "a2a_kind": model.cfg.a2a_kind,
-                  "supervised": str(Path(args.supervised).resolve()) if args.supervised else ""},
+                  "supervised": ",".join(s.path for s in supervised)},
         "model": model.cfg,
     })
     print(f"{out}: {n['scenes']} scenes, {n['agent_rows']} agent rows (+{n['scenes']} remove_all rows)",

@@ -46,23 +46,41 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, metavar="DIR", help="new (or empty) output folder; the same command "
                    "on it again resumes a killed run")
     p.add_argument("--threads", type=args_.positive_int, default=1, metavar="N", help="torch CPU threads (default 1)")
-    p.add_argument("--epochs", type=args_.positive_int, default=300, metavar="N", help="at most (default 300)")
-    p.add_argument("--patience", type=args_.positive_int, default=40, metavar="N",
-                   help="stop after N epochs without a better validation score (default 40)")
-    p.add_argument("--floor", default="auto", metavar="M|auto",
+    p.add_argument("--epochs", type=args_.positive_int, metavar="N", help="at most (default 300; scene: 60)")
+    p.add_argument("--patience", type=args_.positive_int, metavar="N",
+                   help="stop after N epochs without a better validation score (default 40; scene: 10)")
+    p.add_argument("--floor", metavar="M|auto",
                    help="sim traj delta [m] below which a deletion counts as no effect; auto (default): max(99th "
                         "percentile of the placebo branches, 1 mm), the report's noise floor")
-    p.add_argument("--tau", type=float, default=0.5, help="ListNet target temperature [log10 m] (default 0.5)")
-    p.add_argument("--reg-weight", type=float, default=0.1, help="weight of the squared-error term (default 0.1)")
-    p.add_argument("--val-share", type=args_.share, default=0.2, help="validation share of the train scenarios, "
+    p.add_argument("--tau", type=float, help="ListNet target temperature [log10 m] (default 0.5)")
+    p.add_argument("--reg-weight", type=float, help="weight of the squared-error term (default 0.1)")
+    p.add_argument("--val-share", type=args_.share, help="validation share of the train scenarios, "
                    "per family (default 0.2)")
-    p.add_argument("--seed", type=args_.seed, default=0, help="split, weights, batch order (default 0)")
+    p.add_argument("--seed", type=args_.seed, help="split, weights, batch order (default 0)")
     p.add_argument("--embeddings", action="store_true", help="also read the predictor's agent features of the "
                    "agent and the ego and the last A2A layer's attention vector (3 x hidden more inputs)")
     p.add_argument("--batch-size", type=args_.positive_int, default=8, metavar="N",
                    help="scenes per predictor pass while extracting features (default 8)")
+    p.add_argument("--kind", choices=("mlp", "scene"), default="mlp",
+                   help="mlp (default): the `supervised` MLP on per-agent features of the frozen predictor; scene: "
+                        "the `supervised_scene` scorer, a network on the scene tensors themselves (histories, "
+                        "lanes, lights, signals) with attention over agents and lanes (see below)")
+    p.add_argument("--config", metavar="FILE", help="--kind scene: TOML with [scene_scorer] (trunk, freeze_trunk, "
+                   "head_layers, epochs, lr, ...; model.scene_scorer.SceneScorerConfig) and, for trunk = \"own\", "
+                   "[model] (the trunk's architecture); the flags above override it")
+    p.add_argument("--trunk", choices=("predictor", "own"), help="--kind scene: start from --predictor's encoder "
+                   "(default) or train an own one ([model] of --config)")
+    p.add_argument("--freeze-trunk", action="store_true", help="--kind scene: keep the predictor trunk's weights "
+                   "fixed (only the head learns); default: fine-tune them")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.set_defaults(func=run)
+
+
+def _common(args: argparse.Namespace) -> dict:
+    """The options both kinds share, None where not given."""
+    return {"floor": None if args.floor is None else _floor(args.floor), "tau": args.tau,
+            "reg_weight": args.reg_weight, "epochs": args.epochs, "patience": args.patience,
+            "val_share": args.val_share, "seed": args.seed}
 
 
 def _floor(text: str) -> float | str:
@@ -84,10 +102,13 @@ def run(args: argparse.Namespace) -> int:
     from attnimp_sumo.model import supervised as sup
     from attnimp_sumo.model.checkpoints import load_checkpoint
 
+    if args.kind == "scene":
+        return run_scene(args)
+    if args.config or args.trunk or args.freeze_trunk:
+        raise ValueError("--config, --trunk and --freeze-trunk are options of --kind scene")
     try:
-        cfg = sup.SupervisedConfig(floor=_floor(args.floor), tau=args.tau, reg_weight=args.reg_weight,
-                                   epochs=args.epochs, patience=args.patience, val_share=args.val_share,
-                                   seed=args.seed, embeddings=args.embeddings)
+        cfg = sup.SupervisedConfig(**{k: v for k, v in _common(args).items() if v is not None},
+                                   embeddings=args.embeddings)
     except ValueError as e:
         raise ValueError(f"{e} (options of train-scorer)") from None
     out = Path(args.out)
@@ -153,4 +174,98 @@ def run(args: argparse.Namespace) -> int:
           f"{m['seconds']['fit']:.0f} s{resumed}), best epoch {m['best_epoch']} of {len(m['history'])}; validation "
           f"({m['scenes']['val']} scenes): supervised {fmt(v['supervised'])}, lane_relation "
           f"{fmt(v['lane_relation'])}; {out / 'supervised.pt'}", file=sys.stderr)
+    return 0
+
+
+SCENE_OWN = ("config.toml", "state.pt", "scene_scorer.pt", "metrics.json", "train.log", ".lock")
+
+
+def run_scene(args: argparse.Namespace) -> int:
+    """``--kind scene``: train ``model.scene_scorer`` (resumable; OUT/train.log)."""
+    import os
+
+    import torch
+
+    from attnimp_sumo.common import config as cfgmod
+    from attnimp_sumo.common.files import lock_folder, refuse_occupied, sha256_file
+    from attnimp_sumo.model import scene_scorer as ss
+    from attnimp_sumo.model import supervised as sup
+    from attnimp_sumo.model.checkpoints import load_checkpoint
+
+    if args.embeddings:
+        raise ValueError("--embeddings is an option of --kind mlp (the scene scorer reads the scene itself)")
+    data = cfgmod.read_config(args.config, ("scene_scorer", "model"))
+    over = {k: v for k, v in _common(args).items() if v is not None}
+    if args.trunk:
+        over["trunk"] = args.trunk
+    if args.freeze_trunk:
+        over["freeze_trunk"] = True
+    try:
+        cfg = cfgmod.from_dict(ss.SceneScorerConfig, {**data.get("scene_scorer", {}), **over}, "scene_scorer")
+    except ValueError as e:
+        raise ValueError(f"{args.config or 'train-scorer'}: {e}") from None
+    out = Path(args.out)
+    if out.exists():
+        refuse_occupied(out, SCENE_OWN, hint=" (not a train-scorer --kind scene folder)")
+    torch.set_num_threads(args.threads)
+    predictor = None
+    if cfg.trunk == "predictor":
+        if "model" in data:
+            raise ValueError(f"{args.config}: [model] is the architecture of an own trunk; with trunk = \"predictor\" "
+                             f"the trunk is --predictor's")
+        predictor = load_checkpoint(args.predictor)
+        model_cfg = predictor.cfg
+    else:
+        model_cfg = cfgmod.load_section(cfgmod.ModelConfig, data, "model")
+    planned = sup.plan(args.dataset, args.counterfactuals)
+    ss.check_scene_settings({"inputs": list(model_cfg.inputs)}, args.dataset, "the scene scorer")
+    cf_files = list(dict.fromkeys(planned["labels"]["folder"]))
+    resolved = {
+        "scene_scorer": cfgmod.to_dict(cfg),
+        "model": cfgmod.to_dict(model_cfg),
+        "train_scorer": {
+            "kind": "scene",
+            "dataset": str(Path(args.dataset).resolve()),
+            "dataset_index_sha256": sha256_file(Path(args.dataset) / "index.parquet"),
+            "counterfactuals": [str(Path(c).resolve()) for c in args.counterfactuals],
+            "counterfactuals_sha256": [sha256_file(c) for c in cf_files],
+            "predictor": str(Path(args.predictor).resolve()) if predictor is not None else "",
+            "predictor_digest": sup.predictor_digest(predictor) if predictor is not None else "",
+        },
+    }
+    if (out / "config.toml").is_file():
+        old = cfgmod.read_toml(out / "config.toml")
+        if old != resolved:
+            diff = next((f"[{s}] {k}" for s in resolved for k in resolved[s]
+                         if old.get(s, {}).get(k) != resolved[s][k]), "a section")
+            raise ValueError(f"{out}/config.toml: made with another {diff}; rerun with the same options and inputs to "
+                             f"resume, or give a new --out")
+        if (out / "scene_scorer.pt").is_file() and (out / "metrics.json").is_file():
+            print(f"train-scorer: {out} is complete ({out / 'scene_scorer.pt'}); nothing to do", file=sys.stderr)
+            return 0
+    elif out.is_dir() and any(q.name != ".lock" for q in out.iterdir()):
+        raise ValueError(f"{out}: holds train-scorer files but no config.toml; give a new or empty --out")
+    out.mkdir(parents=True, exist_ok=True)
+    fd = lock_folder(out)
+    try:
+        resumed = (out / "state.pt").is_file()
+        cfgmod.write_config(out / "config.toml", resolved)
+        if resumed:
+            ss.Log(out / "train.log", not args.quiet)(f"train-scorer: resuming from {out / 'state.pt'}")
+        m = ss.train_scene_scorer(predictor, args.predictor if predictor is not None else None, model_cfg,
+                                  args.dataset, args.counterfactuals, out, cfg, progress=not args.quiet,
+                                  planned=planned)
+    finally:
+        os.close(fd)
+        (out / ".lock").unlink(missing_ok=True)
+    v = m["val"]
+
+    def fmt(d: dict) -> str:
+        p1, rho = d["p_at_1"], d["spearman"]
+        return f"p@1 {'n/a' if p1 is None else f'{p1:.3f}'}, Spearman {'n/a' if rho is None else f'{rho:.3f}'}"
+
+    print(f"train-scorer: done in {m['seconds']['total']:.0f} s, best epoch {m['best_epoch']} of "
+          f"{len(m['history'])}; validation ({m['scenes']['val']} scenes): {ss.NAME} {fmt(v[ss.NAME])}, "
+          f"lane_relation {fmt(v['lane_relation'])}, distance {fmt(v['distance'])}; {out / 'scene_scorer.pt'}",
+          file=sys.stderr)
     return 0

@@ -848,6 +848,9 @@ SECTIONS: dict[str, type | None] = {
     "model": ModelConfig, "train": TrainConfig, "importance": ImportanceConfig, "cosim": CosimConfig,
     "study": StudyConfig, "evaluate": EvaluateConfig, "report": ReportConfig,
     "inputs": None, "dataset": None, "score": None,
+    # `attnimp train-scorer`: [supervised] (the MLP), [scene_scorer] (--kind scene; model.scene_scorer), and
+    # the [train_scorer] record of its inputs in OUT/config.toml
+    "supervised": None, "scene_scorer": None, "train_scorer": None,
 }
 
 

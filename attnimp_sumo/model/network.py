@@ -283,23 +283,18 @@ class Predictor(nn.Module):
         a2a = Edges(i, j, torch.cat([rel, torch.cos(dyaw)[:, None], torch.sin(dyaw)[:, None], *lane_feat], 1))
         return {"a2m": a2m, "m2a": m2a, "a2a": a2a}
 
-    def forward(self, batch: Batch, agent_mask: torch.Tensor | None = None,
-                return_attention: bool = False) -> ModelOutput:
-        """Predict K trajectories for every agent of the batch.
-
-        agent_mask (A,) bool, True = present. A masked agent is removed from the computation (see the
-        module docstring); the ego of a scene should never be masked.
-        """
-        cfg = self.cfg
-        if batch.actor_input.shape[2] != cfg.history_steps or batch.fut_xy.shape[1] != cfg.future_steps:
-            raise ValueError(
-                f"batch: {batch.actor_input.shape[2]} history / {batch.fut_xy.shape[1]} future steps, the model "
-                f"expects {cfg.history_steps} / {cfg.future_steps}"
-            )
+    def encode(self, batch: Batch, agent_mask: torch.Tensor | None = None, return_attention: bool = False
+               ) -> tuple[torch.Tensor, torch.Tensor, list[AttentionRecord], dict[str, Edges]]:
+        """The trunk (everything before the head): (agent features (A, n) after A2A, lane node features
+        (N, n) after M2M, one AttentionRecord per A2A layer if ``return_attention`` else [], the edges).
+        Reads the history length only (the future length is the head's); ``agent_mask`` as in forward."""
+        if batch.actor_input.shape[2] != self.cfg.history_steps:
+            raise ValueError(f"batch: {batch.actor_input.shape[2]} history steps, the model expects "
+                             f"{self.cfg.history_steps}")
         if agent_mask is not None and agent_mask.shape != (batch.num_agents,):
             raise ValueError(f"agent_mask: expected shape ({batch.num_agents},), got {tuple(agent_mask.shape)}")
         edges = self.edges(batch, agent_mask)
-        actors = self.actor_net(actor_input(batch, cfg), batch.agent_size, batch.agent_type)  # (A, n)
+        actors = self.actor_net(actor_input(batch, self.cfg), batch.agent_size, batch.agent_type)  # (A, n)
         nodes = self.map_net(batch)  # (N, n)
         for layer in self.a2m:
             nodes = layer(nodes, actors, edges["a2m"])[0]
@@ -316,6 +311,22 @@ class Predictor(nn.Module):
                 actors, g, w, agg = layer(actors, e)
             if return_attention:
                 records.append(AttentionRecord(e.dst, e.src, g, w, agg))
+        return actors, nodes, records, edges
+
+    def forward(self, batch: Batch, agent_mask: torch.Tensor | None = None,
+                return_attention: bool = False) -> ModelOutput:
+        """Predict K trajectories for every agent of the batch.
+
+        agent_mask (A,) bool, True = present. A masked agent is removed from the computation (see the
+        module docstring); the ego of a scene should never be masked.
+        """
+        cfg = self.cfg
+        if batch.actor_input.shape[2] != cfg.history_steps or batch.fut_xy.shape[1] != cfg.future_steps:
+            raise ValueError(
+                f"batch: {batch.actor_input.shape[2]} history / {batch.fut_xy.shape[1]} future steps, the model "
+                f"expects {cfg.history_steps} / {cfg.future_steps}"
+            )
+        actors, _, records, _ = self.encode(batch, agent_mask, return_attention)
         anchor = None
         if cfg.cv_anchor:  # constant velocity in the agent's own frame: (v t, 0)
             valid = batch.hist_valid

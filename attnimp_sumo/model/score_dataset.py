@@ -44,8 +44,9 @@ def _scene_groups(dataset: str | Path, split: str | None, size: int) -> Iterator
 def write_scores(model: Any, dataset: str | Path, out: Path, cfg: Any, split: str | None, batch_size: int,
                  total: int | None = None, progress: bool = True, supervised: Any = None) -> dict[str, int]:
     """Score the dataset into ``out`` (written to a temporary name, renamed when complete). ``supervised``: a
-    ``model.supervised.SupervisedScorer`` trained with ``model``; it adds the ``supervised`` scorer (the last
-    score column)."""
+    learned scorer or a list of them (``model.supervised.SupervisedScorer`` trained with ``model``,
+    ``model.scene_scorer.SceneScorer``); each adds its scorer (``.name``, default "supervised") as the last
+    score columns."""
     import pyarrow.parquet as pq
     from tqdm import tqdm
 
@@ -55,9 +56,10 @@ def write_scores(model: Any, dataset: str | Path, out: Path, cfg: Any, split: st
     check_inputs(model.cfg, dataset)
     kind = model.cfg.a2a_kind
     names = list(scorers(kind, cfg))
-    if supervised is not None:  # the supervised scorer (model/supervised.py): refused for another predictor
-        supervised.check_dataset(dataset)
-        names.append("supervised")
+    learned = [] if supervised is None else list(supervised) if isinstance(supervised, list | tuple) else [supervised]
+    for scorer in learned:  # model/supervised.py (refused for another predictor), model/scene_scorer.py
+        scorer.check_dataset(dataset)
+        names.append(getattr(scorer, "name", "supervised"))
     schema = schemas.scores(names, model.cfg.a2a_layers)
     out.parent.mkdir(parents=True, exist_ok=True)
     clean_stale(out.parent, out.name)  # what a killed earlier run left
@@ -68,10 +70,10 @@ def write_scores(model: Any, dataset: str | Path, out: Path, cfg: Any, split: st
                                                            disable=not progress, file=sys.stderr) as bar:
             for group in _scene_groups(dataset, split, batch_size):
                 results = score_scenes(model, group, cfg)
-                if supervised is not None:
-                    extra = supervised.score(model, group, [view for view, _ in results])
+                for scorer in learned:
+                    extra = scorer.score(model, group, [view for view, _ in results])
                     for (_, by_name), sc_sup in zip(results, extra, strict=True):
-                        by_name["supervised"] = sc_sup
+                        by_name[getattr(scorer, "name", "supervised")] = sc_sup
                 table = scores_table(group, results, kind, names, model.cfg.a2a_layers)
                 writer.write_table(table)
                 counts["scenes"] += len(group)
