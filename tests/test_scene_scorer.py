@@ -28,8 +28,8 @@ from tests.test_supervised_scorer import (  # noqa: E402
     write_dataset,
 )
 
-FAST = ["--epochs", "3", "--quiet"]
-TINY = ss.SceneScorerConfig(epochs=2, batch_scenes=4, head_hidden=16, save_every_steps=2, select_window=1)
+FAST = ["--epochs", "2", "--quiet"]
+TINY = ss.SceneScorerConfig(epochs=2, batch_scenes=8, head_hidden=16, save_every_steps=1, select_window=1)
 
 
 @pytest.fixture(autouse=True)
@@ -68,10 +68,10 @@ def test_training_writes_a_weights_only_checkpoint_metrics_and_a_log(trained) ->
     assert ck["format"] == ss.FORMAT and ck["scene"]["inputs"] == []
     m = json.loads((out / "metrics.json").read_text())
     assert m["kind"] == "scene" and m["trunk"] == "predictor" and not m["freeze_trunk"]
-    assert len(m["history"]) == 3 and set(m["val"]) == {ss.NAME, "lane_relation", "distance"}
+    assert len(m["history"]) == 2 and set(m["val"]) == {ss.NAME, "lane_relation", "distance"}
     assert m["val"]["lane_relation"]["p_at_1"] == 1.0  # the planted truth is the rule's leader
     log = (out / "train.log").read_text()
-    assert "epoch 3:" in log and "val p@1" in log
+    assert "epoch 2:" in log and "val p@1" in log
     assert main([*trained["args"], "--out", str(out)]) == 0  # complete: nothing to do
 
 
@@ -221,14 +221,14 @@ def test_a_killed_run_resumes_to_the_same_weights(trained, tmp_path) -> None:
         pass
 
     def kill(epoch, step):
-        if epoch == 1 and step == 2:
+        if epoch == 1 and step == 1:
             raise Killed
 
     with pytest.raises(Killed):
         run(tmp_path / "killed", kill)
     assert (tmp_path / "killed" / "state.pt").is_file()
     m = run(tmp_path / "killed")
-    assert m["resumed_at"] == {"epoch": 1, "step": 2}
+    assert m["resumed_at"] == {"epoch": 1, "step": 1}
     a = ss.load_scene_scorer(tmp_path / "whole" / "scene_scorer.pt").net.state_dict()
     b = ss.load_scene_scorer(tmp_path / "killed" / "scene_scorer.pt").net.state_dict()
     assert all(torch.equal(a[k], b[k]) for k in a)

@@ -32,6 +32,20 @@ validation numbers beside the lane-relation rule's and distance's) and OUT/confi
 cached per dataset shard in OUT/cache and the training state in OUT/state.pt: rerunning the same command
 after a kill continues where it stopped (both are removed when done). Score with
 `attnimp score --checkpoint PREDICTOR --supervised OUT/supervised.pt`.
+
+--kind scene trains the `supervised_scene` scorer instead (attnimp_sumo/model/scene_scorer.py): a network
+that reads the scene tensors the predictor reads (every agent's history, the lane graph, lights, signals;
+no hand-made features): a trunk (the predictor's encoder: --predictor's weights, fine-tuned or with
+--freeze-trunk kept fixed, or with --trunk own a fresh one of [model] in --config), then attention of every
+agent over the lanes and the agents, then per (ego, agent) an MLP predicting the log10 of the agent's
+deletion effect. Same labels, loss and early stopping as the MLP. Writes OUT/scene_scorer.pt (tensors and
+plain types: torch.load(weights_only=True) reads it; it records the dataset's [horizon], [scene] and
+input features, and scoring a dataset that differs is refused naming both), OUT/metrics.json,
+OUT/config.toml and OUT/train.log; the state is saved to OUT/state.pt every save_every_steps steps and
+every epoch, so the same command after a kill continues, to the same weights. Labels whose placebo branches
+moved the ego in more than max_placebo_rate (1 %) of cases are warned about, naming the folders and runs.
+Shipped configs: scene-scorer (fine-tuned), scene-scorer-frozen, scene-scorer-own. Score with
+`attnimp score --checkpoint CKPT --supervised OUT/scene_scorer.pt` (any CKPT: it carries its own trunk).
 """
 
 
@@ -65,7 +79,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="mlp (default): the `supervised` MLP on per-agent features of the frozen predictor; scene: "
                         "the `supervised_scene` scorer, a network on the scene tensors themselves (histories, "
                         "lanes, lights, signals) with attention over agents and lanes (see below)")
-    p.add_argument("--config", metavar="FILE", help="--kind scene: TOML with [scene_scorer] (trunk, freeze_trunk, "
+    p.add_argument("--config", metavar="FILE", help="--kind scene: a shipped name (scene-scorer, scene-scorer-frozen, "
+                   "scene-scorer-own) or a TOML with [scene_scorer] (trunk, freeze_trunk, "
                    "head_layers, epochs, lr, ...; model.scene_scorer.SceneScorerConfig) and, for trunk = \"own\", "
                    "[model] (the trunk's architecture); the flags above override it")
     p.add_argument("--trunk", choices=("predictor", "own"), help="--kind scene: start from --predictor's encoder "
@@ -194,7 +209,10 @@ def run_scene(args: argparse.Namespace) -> int:
 
     if args.embeddings:
         raise ValueError("--embeddings is an option of --kind mlp (the scene scorer reads the scene itself)")
-    data = cfgmod.read_config(args.config, ("scene_scorer", "model"))
+    from attnimp_sumo.cli.train import resolve_config
+
+    cfg_path = resolve_config(args.config) if args.config else None  # a path or a shipped name (scene-scorer)
+    data = cfgmod.read_config(cfg_path, ("scene_scorer", "model"))
     over = {k: v for k, v in _common(args).items() if v is not None}
     if args.trunk:
         over["trunk"] = args.trunk
