@@ -636,7 +636,8 @@ def fit(net: SceneScorerNet, lab: Labelled, fit_ks: np.ndarray, val_ks: np.ndarr
             best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
         log(f"train-scorer: epoch {epoch + 1}: loss {rec['loss']:.4f} (rank {rec['rank_loss']:.4f}, reg "
             f"{rec['reg_loss']:.4f}); val p@1 {val['p_at_1'] or math.nan:.3f}, Spearman "
-            f"{val['spearman'] or math.nan:.3f}; best epoch {best_epoch + 1} ({rec['seconds']:.0f} s)")
+            f"{val['spearman'] or math.nan:.3f}; best epoch {best_epoch + 1} ({rec['seconds']:.0f} s, "
+            f"{(n_fit - first * cfg.batch_scenes) / max(rec['seconds'], 1e-9):.2f} fit scenes/s with validation)")
         save(epoch + 1, 0, [0.0, 0.0, 0.0])
     if best_state is not None:
         net.load_state_dict(best_state)
