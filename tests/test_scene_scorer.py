@@ -215,7 +215,7 @@ def test_a_killed_run_resumes_to_the_same_weights(trained, tmp_path) -> None:
         return ss.train_scene_scorer(pred, root / "pred.pt", pred.cfg, root / "ds", [root / "cf"], out, TINY,
                                      progress=False, planned=pl, on_step=on_step)
 
-    run(tmp_path / "whole")
+    whole = run(tmp_path / "whole")
 
     class Killed(Exception):
         pass
@@ -229,6 +229,9 @@ def test_a_killed_run_resumes_to_the_same_weights(trained, tmp_path) -> None:
     assert (tmp_path / "killed" / "state.pt").is_file()
     m = run(tmp_path / "killed")
     assert m["resumed_at"] == {"epoch": 1, "step": 1}
+    # the interrupted epoch is continued, not replayed: its losses are those of the uninterrupted run
+    keys = ("epoch", "loss", "rank_loss", "reg_loss", "val_p_at_1", "val_spearman")
+    assert [[h[k] for k in keys] for h in m["history"]] == [[h[k] for k in keys] for h in whole["history"]]
     a = ss.load_scene_scorer(tmp_path / "whole" / "scene_scorer.pt").net.state_dict()
     b = ss.load_scene_scorer(tmp_path / "killed" / "scene_scorer.pt").net.state_dict()
     assert all(torch.equal(a[k], b[k]) for k in a)
