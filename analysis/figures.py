@@ -259,10 +259,10 @@ def headline(h) -> bytes:
             if not np.isfinite(v):
                 continue
             y = y_of[r["scorer"]] + offsets[r["population"]]
-            big = r["population"] == "all scenes"
+            big = r["population"] == getattr(h, "lead", "all scenes")
             _dot(ax, v, lo, hi, y, colours[r["population"]], 1.6 if big else 0.9, marker="D" if big else "o",
                  ms=5 if big else 3.5)
-        floor = h.get("all scenes", "random")
+        floor = h.get(getattr(h, "lead", "all scenes"), "random")
         if floor and floor[metric].ok:
             ax.axvline(floor[metric].value, color="0.4", ls=":", lw=1, zorder=1)
         ax.set_yticks(range(n_rows), [s + (" (floor)" if s == "random" else "") for s in h.scorers], fontsize=8)

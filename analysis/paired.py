@@ -48,7 +48,7 @@ def compare(cf_dirs: list[str], scores_a: str, scores_b: str, scorers: tuple[str
             va, vb = ma.loc[both, key].to_numpy(float), mb.loc[both, key].to_numpy(float)
             ok = np.isfinite(va) & np.isfinite(vb)
             ids = both.to_numpy()[ok]
-            rng = st.Resampler(cfg.seed, cfg.block_seconds)
+            rng = st.Resampler(cfg.seed, cfg.block_seconds, cfg.hierarchical)
             d = st.mean_over_scenes(vb[ok] - va[ok], cfg.bootstrap, rng, name, ids)
             rows.append({"scorer": col.removeprefix("score_"), "metric": name,
                          "A": float(va[ok].mean()) if ok.any() else np.nan,

@@ -25,6 +25,7 @@ import numpy as np
 import pandas as pd
 
 from analysis import animation, figures, paper, stats, truths
+from analysis import populations as pops_mod
 from analysis import mechanisms as mech
 from analysis import tables as T
 from analysis.load import Inputs, load_inputs
@@ -117,10 +118,12 @@ def _step_length(cf_dirs: tuple[str, ...]) -> float:
 
 
 def _blocks_text(cfg: ReportConfig) -> str:
+    runs = ("hierarchical: each resample draws the runs (scenario and seed) with replacement, then the blocks "
+            "within each drawn run; " if cfg.hierarchical else "")
     if cfg.block_seconds <= 0:
-        return "every scene its own block"
-    return (f"a block is the scenes of one run whose t0 falls in one {cfg.block_seconds:g} s window: several egos "
-            f"per branch time and horizons that overlap make them dependent")
+        return runs + "every scene its own block"
+    return (runs + f"a block is the scenes of one run whose t0 falls in one {cfg.block_seconds:g} s window: several "
+            f"egos per branch time and horizons that overlap make them dependent")
 
 
 def _short(s: stats.Stat) -> str:
@@ -288,7 +291,7 @@ def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | No
             second_truth: tuple[pd.DataFrame, pd.DataFrame, str] | None = None) -> tuple[list[Section], dict]:
     """Compute every section; figures are written as PNG files into ``out_figs``. ``second_truth``: another
     report's headline, sparsity and truth label (:func:`analysis.truths.read_second_truth`)."""
-    rng = stats.Resampler(cfg.seed, cfg.block_seconds)
+    rng = stats.Resampler(cfg.seed, cfg.block_seconds, cfg.hierarchical)
     floor, floor_text = noise_floor(inputs.placebo, cfg)
     ctx = T.Ctx(cfg.bootstrap, rng, cfg.attention, floor, cfg.relevant_attention)
     agents, ra = inputs.agents, inputs.remove_all
@@ -324,9 +327,20 @@ def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | No
         figs[f"model_vs_sim{sfx}.png"] = figures.model_vs_sim_scatter(a, floor)
 
     # the first screen: every scorer per population against the random floor, the paper's protocol beside it
-    hl = T.headline(agents, metrics_by_kind, ctx, cfg.bootstrap, cfg.seed)
+    split, split_text = pops_mod.leader_split(agents, floor)
+    hl = T.headline(agents, metrics_by_kind, ctx, cfg.bootstrap, cfg.seed, lead=split)
     figs["headline.png"] = figures.headline(hl)
-    answer = headline_sentences(hl, cfg.attention, floor)
+    head_att, secondary = _headline_attention(cfg, hl)
+    paired_pops = [*split, (T.ALL_SCENES, set(agents["scene_id"]))]
+    paired = pops_mod.paired_rows(metrics_by_kind, paired_pops, head_att, cfg.bootstrap, rng)
+    answer = (pops_mod.lead_sentences(hl, paired, head_att, split_text, secondary)
+              + headline_sentences(hl, head_att, floor))
+    detect = []
+    for kind in kinds:
+        a = agents[agents["a2a_kind"] == kind]
+        cols = [*T.scorer_columns(a), *(c for _, c in T.PRED_DELTAS[:1] if c in a and a[c].notna().any())]
+        detect += [{"A2A": kind, **r} for r in pops_mod.detection_rows(a, cols, paired_pops, floor, cfg.bootstrap,
+                                                                         rng, cfg.seed)]
 
     # why a vehicle matters: relation classes and the ego's state (older scores files: labels from the dataset)
     mech_agents, extra_notes = agents, []
@@ -371,10 +385,12 @@ def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | No
     att = cfg.attention
     sparsity_rows = T.sparsity(inputs.cf, floor)
     auroc_n = stats.auroc_resamples(cfg.bootstrap, int(np.isfinite(a0["sim_traj_delta"].to_numpy(float)).sum()))
-    pop_names = [f"{n} ({c} scenes)" if c else f"{n} (no scenes)" for n, c in hl.populations if n != T.ALL_SCENES]
+    pop_names = [f"{n} ({c} scenes)" if c else f"{n} (no scenes)" for n, c in hl.populations
+                 if n not in (T.ALL_SCENES, pops_mod.BEYOND, pops_mod.LEADER)]
     answer_section = Section(
         "The answer",
-        f"Populations: every generated family and every imported scenario, by the scenario name: {', '.join(pop_names)}. "
+        f"Populations: beyond the leader and the leader ({split_text}; on the leader the lane rule scores 1 by "
+        f"construction); every generated family and every imported scenario, by the scenario name: {', '.join(pop_names)}. "
         f"precision@1 and Spearman per scene as in section 7 (deltas at or below the noise floor, {floor:.3g} m, count as 0; "
         f"a scene with no delta above it is not judged); intervals: 95% bootstrap over the population's blocks of scenes "
         f"({_blocks_text(cfg)}). The random "
@@ -385,12 +401,17 @@ def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | No
         f"(Table 1, k = 1, section 1), beside the same attention against the sim traj delta (section 2).",
         [T.Table("headline", "The numbers of the figure", ["population", "scorer", "A2A", "scenes", "precision@1", "Spearman"],
                  hl.rows),
+         T.Table("paired", "The answer's comparisons as paired differences on the same scenes (B − A per scene, "
+                 "mean with its hierarchical 95% interval)", pops_mod.PAIRED_COLUMNS, paired,
+                 empty="the inputs lack the scorers compared"),
          T.Table("headline_protocol", "The paper's protocol per population",
                  ["population", "A2A", "scenes", "Pearson vs pred traj delta (the paper's protocol)",
                   "Pearson vs sim traj delta", "paper (Table 1, k = 1)"], hl.protocol)],
         [("headline.png", "Left and middle: every scorer's precision@1 and per-scene Spearman against the simulated truth, "
-                          "one marker per population (black diamond: all scenes) with its 95% interval; the last row is a "
-                          "random scorer, the floor (dotted line: its all-scenes expectation). Right: the paper's protocol "
+                          "one marker per population (the large diamond: beyond the leader, the scenes where the vehicle that "
+                          "mattered most is not the ego's leader, the population the answer leads with; black: all "
+                          "scenes) with its 95% interval; the last row is a "
+                          "random scorer, the floor (dotted line: its expectation beyond the leader). Right: the paper's protocol "
                           "(hollow: the most attended vehicle's attention against the model's own pred traj delta) beside "
                           "the same attention against the simulated delta (filled)."),
          ("mechanisms.png", "Why a vehicle matters (section 10): left, the share of all the simulated effect mass by the "
@@ -464,7 +485,10 @@ def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | No
                 f"from x and distance (the nearest vehicle ahead first); the others come from the scores file.",
                 [T.Table("sim_sparsity", "How sparse the simulated ground truth is", ["quantity", "value", "count"],
                          sparsity_rows),
-                 T.Table("scorers_vs_sim", "Scorers against the simulation", list(t7[0].keys()) if t7 else ["A2A", "scorer"], t7)],
+                 T.Table("scorers_vs_sim", "Scorers against the simulation", list(t7[0].keys()) if t7 else ["A2A", "scorer"], t7),
+                 T.Table("scorers_ap_f1", "Average precision and best-threshold F1 for 'this deletion moves the ego above "
+                         "the floor' (HOIST's metrics), beside the pooled AUROC, per population",
+                         pops_mod.AP_COLUMNS, detect)],
                 [(f, k + "precision@1 of every scorer (attention in orange).") for f, k in fk("scorers_precision_at_1")]
                 + [(f, k + "Spearman per scene of every scorer.") for f, k in fk("scorers_spearman")],
                 lead="Every scorer against the simulated truth over all scenes, with every ranking metric, and how sparse "
@@ -522,6 +546,20 @@ def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | No
             "extra_notes": extra_notes,
             "scenes": int(agents["scene_id"].nunique()), "agents": len(agents)}
     return sections, meta
+
+
+ATTENTION_FAMILY = ("attention_", "rollout", "softmax")
+
+
+def _headline_attention(cfg: ReportConfig, hl: T.Headline) -> tuple[str, list[str]]:
+    """The attention scorer the answer names (``[report] headline_attention``, else ``attention``) and the other
+    attention variants of the inputs (secondary); refused in one line when the inputs have no such scorer."""
+    names = list(dict.fromkeys(r["scorer"].split(" · ")[0] for r in hl.rows if r["role"] == "model"))
+    chosen = cfg.headline_attention or cfg.attention
+    if cfg.headline_attention and names and chosen not in names:
+        raise ValueError(f"report.headline_attention = {chosen!r}: no such scorer in the scores files "
+                         f"(they hold {', '.join(names)})")
+    return chosen, [n for n in names if n != chosen and n.startswith(ATTENTION_FAMILY)]
 
 
 def _prepare_out(out: Path) -> None:

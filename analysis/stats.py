@@ -7,7 +7,10 @@ run a few seconds apart share traffic (several egos per branch time, horizons th
 signal cycle), so none of them are independent draws. A :class:`Resampler` made with ``block_seconds``
 groups the scenes of one run (scenario and seed, from the scene id) into windows of that many seconds of
 t0 and resamples whole windows; without it (or for keys that are not scene ids) every scene is its own
-block.
+block. Hierarchical (the default, ``[report] hierarchical``): each resample first draws the runs with
+replacement (as many as there are), then, within each drawn copy of a run, that run's blocks with
+replacement, so an interval also carries the variance between runs (another map, another seed), not only
+the variance between 30 s windows of the runs at hand (:func:`hierarchical_counts`).
 
 The resampling is vectorised: one ``(B, S)`` matrix of multinomial scene counts is drawn per call and
 the statistic is computed from per-scene sufficient statistics (sums for Pearson, per-row weights for
@@ -59,6 +62,40 @@ class Stat:
 _SCENE_ID = re.compile(r"^(?P<run>.+/s-?\d+)/t(?P<t>\d+)/[^/]+$")
 
 
+def run_key(scene_id: str) -> str:
+    """The run of a scene (``<scenario>/s<seed>``); a key that is no scene id is its own run."""
+    m = _SCENE_ID.match(str(scene_id))
+    return f"scene:{scene_id}" if m is None else m["run"]
+
+
+def hierarchical_counts(block_run: np.ndarray, n_boot: int, rng: np.random.Generator) -> np.ndarray:
+    """(B, K) float64 counts of K blocks in B two-stage resamples: draw R runs with replacement among the R
+    runs of ``block_run`` (K,) (the run code 0..R-1 of each block), then, for each drawn copy of run r, its
+    K_r blocks with replacement. The blocks of run r drawn c_r times get Multinomial(c_r K_r, 1 / K_r)
+    counts (the sum of c_r independent one-copy draws)."""
+    block_run = np.asarray(block_run, dtype=np.int64)
+    k = block_run.size
+    if n_boot <= 0 or k == 0:
+        return np.zeros((max(n_boot, 0), k))
+    r_n = int(block_run.max()) + 1
+    run_counts = scene_counts(r_n, n_boot, rng).astype(np.int64)  # (B, R)
+    out = np.zeros((n_boot, k))
+    for r in range(r_n):
+        members = np.flatnonzero(block_run == r)
+        kr = members.size
+        if kr == 0:
+            continue
+        draws = run_counts[:, r] * kr  # (B,) blocks drawn from run r in each resample
+        width = int(draws.max())
+        if width == 0:
+            continue
+        pick = (rng.random((n_boot, width)) * kr).astype(np.int64)
+        valid = np.arange(width)[None, :] < draws[:, None]
+        flat = (pick + kr * np.arange(n_boot)[:, None])[valid]
+        out[:, members] = np.bincount(flat, minlength=n_boot * kr).reshape(n_boot, kr)
+    return out
+
+
 def block_key(scene_id: str, block_seconds: float) -> str:
     """The bootstrap block of a scene: ``<scenario>/s<seed>/b<k>`` with k = floor(t0 / block_seconds)
     (t0 from the id's ``t<deciseconds>`` part); a key that is no scene id is its own block."""
@@ -74,10 +111,42 @@ class Resampler:
     repeated). With ``block_seconds`` > 0 the units are blocks of scenes (:func:`block_key`): a scene's
     weight in a resample is the count of its block."""
 
-    def __init__(self, seed: int, block_seconds: float = 0.0) -> None:
+    def __init__(self, seed: int, block_seconds: float = 0.0, hierarchical: bool = False) -> None:
         self.rng = np.random.default_rng(seed)
         self.block_seconds = float(block_seconds)
+        self.hierarchical = bool(hierarchical)
         self._cache: dict[tuple[int, int], np.ndarray] = {}
+        self._hcache: dict[tuple[bytes, int], np.ndarray] = {}
+        self._keys: dict[str, tuple[str, str]] = {}
+
+    @property
+    def grouped(self) -> bool:
+        """Whether resamples are of groups of scenes (blocks, or runs then blocks), not of single scenes."""
+        return self.block_seconds > 0 or self.hierarchical
+
+    def weights(self, scene_ids: np.ndarray, n_boot: int) -> np.ndarray:
+        """(B, S) weight of each of these scenes in each resample: its block's count (hierarchical: runs, then
+        blocks within the drawn runs; blocks of 0 s are single scenes)."""
+        ids = np.asarray(scene_ids, dtype=object).astype(str)
+        keys = [self._key(s) for s in ids]
+        codes, uniq = pd.factorize(np.array([k[0] for k in keys], dtype=object), sort=True)
+        if not self.hierarchical:
+            return scene_counts(uniq.size, n_boot, self)[:, codes]
+        scene_run = pd.factorize(np.array([k[1] for k in keys], dtype=object), sort=True)[0].astype(np.int64)
+        runs = np.zeros(uniq.size, dtype=np.int64)
+        runs[codes] = scene_run  # a block lies in one run
+        key = (runs.tobytes(), n_boot)
+        if key not in self._hcache:
+            self._hcache[key] = hierarchical_counts(runs, n_boot, self.rng)
+        return self._hcache[key][:, codes]
+
+    def _key(self, scene_id: str) -> tuple[str, str]:
+        """(block, run) of a scene id, memoised (the same scenes are resampled by every statistic)."""
+        k = self._keys.get(scene_id)
+        if k is None:
+            k = self._keys[scene_id] = (block_key(scene_id, self.block_seconds) if self.block_seconds > 0
+                                        else f"scene:{scene_id}", run_key(scene_id))
+        return k
 
     def counts(self, n_scenes: int, n_boot: int) -> np.ndarray:
         key = (n_scenes, n_boot)
@@ -96,9 +165,8 @@ def scene_weights(scene_ids: np.ndarray | None, n_scenes: int, n_boot: int,
     """(B, S) float64: each scene's weight in each resample, for the S scenes ``scene_ids`` (sorted unique
     keys, or None when the values carry no key): its block's count under a blocked :class:`Resampler`, else
     its own count."""
-    if isinstance(rng, Resampler) and rng.block_seconds > 0 and scene_ids is not None and n_scenes:
-        codes = rng.blocks(scene_ids)
-        return scene_counts(int(codes.max()) + 1, n_boot, rng)[:, codes]
+    if isinstance(rng, Resampler) and rng.grouped and scene_ids is not None and n_scenes:
+        return rng.weights(scene_ids, n_boot)
     return scene_counts(n_scenes, n_boot, rng)
 
 
@@ -248,6 +316,57 @@ def auroc(score: np.ndarray, label: np.ndarray, scene: np.ndarray, n_boot: int,
     boot = np.concatenate([auc(c[i:i + chunk][:, cod]) for i in range(0, c.shape[0], chunk)])
     lo, hi, why = _interval(boot)
     return Stat(value, lo, hi, s, why)
+
+
+def ap_f1(score: np.ndarray, label: np.ndarray, scene: np.ndarray, n_boot: int,
+          rng: np.random.Generator | Resampler) -> tuple[Stat, Stat]:
+    """Pooled average precision and best-threshold F1 of ``score`` for the binary ``label`` (HOIST's
+    metrics, arXiv 2312.02467), bootstrapped by scene as :func:`auroc`.
+
+    AP = sum over the positives of the precision at their score's threshold / #positives, a threshold
+    taking every row with a score >= it (tied rows enter together, so a tie counts at the precision of the
+    whole tied group); best F1 = max over those thresholds of 2 TP / (2 TP + FP + FN)."""
+    score = np.asarray(score, dtype=np.float64)
+    label = np.asarray(label, dtype=bool)
+    keep = np.isfinite(score)
+    score, label, scene = score[keep], label[keep], np.asarray(scene)[keep]
+    codes, uniq = _codes(scene)
+    s = int(codes.max()) + 1 if codes.size else 0
+    if s == 0:
+        return Stat.na("no scored agents"), Stat.na("no scored agents")
+    if not label.any():
+        why = "no deletion moved the ego above the noise floor"
+        return Stat.na(why, s), Stat.na(why, s)
+    order = np.argsort(-score, kind="mergesort")
+    sc, cod = score[order], codes[order]
+    lab = label[order].astype(np.float32)
+    ends = np.r_[np.flatnonzero(sc[1:] != sc[:-1]), sc.size - 1]  # last row of each tied group
+    starts = np.r_[0, ends[:-1] + 1]
+
+    def both(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # w (B, N) row weights
+        pos = np.add.reduceat(w * lab, starts, axis=1)
+        alln = np.add.reduceat(w, starts, axis=1)
+        tp = np.cumsum(pos, axis=1, dtype=np.float64)
+        taken = np.cumsum(alln, axis=1, dtype=np.float64)
+        p_total = tp[:, -1:]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            prec = np.where(taken > 0, tp / np.where(taken > 0, taken, 1.0), 0.0)
+            ap = (pos * prec).sum(1) / p_total[:, 0]
+            f1 = np.nanmax(np.where(taken > 0, 2 * tp / (taken + p_total), np.nan), axis=1)
+        return ap, f1
+
+    ap0, f10 = (float(v[0]) for v in both(np.ones((1, sc.size), np.float32)))
+    c = scene_weights(uniq, s, auroc_resamples(n_boot, sc.size), rng).astype(np.float32)
+    if s < 2 or not c.shape[0]:
+        why = "1 scene" if s < 2 else "no bootstrap"
+        return Stat(ap0, None, None, s, why), Stat(f10, None, None, s, why)
+    chunk = max(1, 300_000 // sc.size)
+    parts = [both(c[i:i + chunk][:, cod]) for i in range(0, c.shape[0], chunk)]
+    out = []
+    for v0, boot in ((ap0, np.concatenate([p[0] for p in parts])), (f10, np.concatenate([p[1] for p in parts]))):
+        lo, hi, why = _interval(boot)
+        out.append(Stat(v0, lo, hi, s, why))
+    return out[0], out[1]
 
 
 # ------------------------------------------------------------------------------------- per-scene ranks

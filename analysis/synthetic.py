@@ -14,7 +14,10 @@ For tests of the report and for a demo fixture: the files follow the contracts o
   and 0.85 for the lane-relation baseline (the baseline is better, as docs/DESIGN.md says it is on Pasubio);
 - the other deletions are sparse and heavy-tailed: 80% exactly 0, the rest log-normal (median 1 cm);
 - placebo branches carry noise: 30% of them a half-normal delta of sd 3 mm, the rest 0;
-- a ``set:top2_attention_last`` branch removes the two most attended agents together.
+- a ``set:top2_attention_last`` branch removes the two most attended agents together;
+- relation classes: agent 0 is ``leader``, the others a uniform draw of the other classes, except in a share
+  ``p_beyond_leader`` (0.3) of the scenes, where agent 0 (whose deletion moves the ego most) is a junction
+  foe, an adjacent or a queued vehicle and another agent is the leader; ego state ``free``.
 
 All coordinates are in the scene's ego frame (+x = ego heading at t0); futures have F steps of 0.1 s.
 """
@@ -30,6 +33,7 @@ import pandas as pd
 
 from attnimp_sumo.common.scene import make_scene_id
 
+RELATIONS = ("leader", "queued_ahead", "junction_foe", "adjacent", "follower", "other")
 SCENARIOS = ("grid-s1", "grid-s2", "spider-s1", "rand-s1", "arterial-s1", "bologna-pasubio")
 SCORERS = ("attention_last", "attention_max", "attention_mean", "distance", "ttc", "closest_approach",
            "lane_relation", "rollout", "saliency", "model_loo")
@@ -64,7 +68,7 @@ def _push_back(x: np.ndarray, y: np.ndarray, mean_disp: float) -> tuple[np.ndarr
 def make_synthetic(n_scenes: int = 200, seed: int = 0, a2a_kinds: tuple[str, ...] = ("lanegcn",),
                    rho_sim: float = 0.5, rho_pred: float = 0.7, rho_err: float = 0.3,
                    p_attention_leader: float = 0.6, p_lane_leader: float = 0.85,
-                   agents: tuple[int, int] = (5, 16), future_steps: int = 80,
+                   agents: tuple[int, int] = (5, 16), future_steps: int = 80, p_beyond_leader: float = 0.3,
                    scenarios: tuple[str, ...] = SCENARIOS) -> tuple[pd.DataFrame, pd.DataFrame, SyntheticTruth]:
     """Build (scores, counterfactuals, truth); ``scores`` holds one block per A2A kind.
 
@@ -76,6 +80,7 @@ def make_synthetic(n_scenes: int = 200, seed: int = 0, a2a_kinds: tuple[str, ...
     # the latent factors of the built-in correlations have their own stream, so that a change elsewhere
     # in the generator does not redraw them
     latent = np.random.default_rng([seed, 7919])
+    labels = np.random.default_rng([seed, 104729])
     dt, F = 0.1, future_steps
     lam = np.array([1.0, rho_sim, rho_pred, rho_err])  # one-factor model: corr(z1, zi) = lam_i
     score_rows: list[dict] = []
@@ -129,6 +134,13 @@ def make_synthetic(n_scenes: int = 200, seed: int = 0, a2a_kinds: tuple[str, ...
         else:
             lane[int(rng.integers(1, n))] = 3.5
         ttc = -np.where(x > 0, dist / rng.uniform(1.0, 10.0, n), 99.0)
+        # relation classes (as attnimp_sumo.scoring.mechanisms writes them): agent 0 leads, the others by a
+        # stream of their own (so that adding them redrew nothing else)
+        relation = labels.choice(np.array(RELATIONS[1:]), size=n)
+        relation[0] = "leader"
+        if labels.random() < p_beyond_leader:  # the vehicle that matters most is not the leader
+            relation[0] = labels.choice(np.array(("junction_foe", "adjacent", "queued_ahead")))
+            relation[int(labels.integers(1, n))] = "leader"
         # futures in the ego frame
         speed, curve = rng.uniform(5.0, 13.0), rng.normal(0.0, 0.002)
         ex, ey = _ego_future(speed, F, dt, curve)
@@ -187,7 +199,8 @@ def make_synthetic(n_scenes: int = 200, seed: int = 0, a2a_kinds: tuple[str, ...
                            attention_mean=float((kg1[j] + kg2[j]) / 2),
                            pred_traj_delta=float(pred[j]), pred_error_delta=float(err[j]),
                            pred_angular_delta=float(min(np.pi, pred[j] * 0.02)),
-                           pred_after_x=ax.astype(np.float32).tolist(), pred_after_y=ay.astype(np.float32).tolist())
+                           pred_after_x=ax.astype(np.float32).tolist(), pred_after_y=ay.astype(np.float32).tolist(),
+                           relation=str(relation[j]), ego_state="free")
                 for k, v in scores.items():
                     row[f"score_{k}"] = float(v[j])
                     row[f"rank_{k}"] = int(ranks[k][j])

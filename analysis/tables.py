@@ -529,6 +529,7 @@ class Headline:
     rows: list[dict]
     scorers: list[str]
     protocol: list[dict]
+    lead: str = ALL_SCENES  # the population the figure and the answer lead with (big marker, scorer order)
 
     def get(self, population: str, scorer: str) -> dict | None:
         for r in self.rows:
@@ -546,7 +547,7 @@ def _same_metrics(a: pd.DataFrame, b: pd.DataFrame) -> bool:
 
 
 def headline(agents: pd.DataFrame, metrics: dict[str, dict[str, pd.DataFrame]], ctx: Ctx, n_draws: int,
-             seed: int) -> Headline:
+             seed: int, lead: list[tuple[str, set]] | None = None) -> Headline:
     """Every scorer's precision@1 and per-scene Spearman against the sim truth per population, with the
     random scorer's floor and the paper's protocol (see :class:`Headline`).
 
@@ -554,9 +555,12 @@ def headline(agents: pd.DataFrame, metrics: dict[str, dict[str, pd.DataFrame]], 
     that kind's rows with a sim delta}; means over a population's scenes of those per-scene values,
     bootstrapped by scene (``ctx``). The random floor: ``n_draws`` random scorers drawn with ``seed``
     (:func:`analysis.stats.random_scorer`) on the agents with a sim delta (one row per scene and agent).
+    ``lead``: populations (name, scene ids) put first (``analysis.populations.leader_split``); the first of
+    them orders the scorers and is the figure's lead.
     """
     kinds = list(metrics)
-    pops = populations(agents)
+    pops = [*(lead or []), *populations(agents)]
+    lead_name = lead[0][0] if lead else ALL_SCENES
     rules = set(rule_scorers())
     # scorer labels: a scorer whose per-scene results are the same for every kind (a rule) is shown once
     entries: list[tuple[str, str, str, pd.DataFrame]] = []  # (label, A2A, role, per-scene metrics)
@@ -604,7 +608,7 @@ def headline(agents: pd.DataFrame, metrics: dict[str, dict[str, pd.DataFrame]], 
             p1 = rho = Stat.na(NO_SCENES)
         rows.append({"population": pop, "scorer": RANDOM, "A2A": "any", "role": "random", "scenes": len(scenes),
                      "precision@1": p1, "Spearman": rho})
-    all_p1 = {r["scorer"]: r["precision@1"] for r in rows if r["population"] == ALL_SCENES}
+    all_p1 = {r["scorer"]: r["precision@1"] for r in rows if r["population"] == lead_name}
     order = sorted((e[0] for e in entries), key=lambda s: -(all_p1[s].value if all_p1[s].ok else -1.0))
     protocol = []
     for pop, scenes in pops:
@@ -619,4 +623,4 @@ def headline(agents: pd.DataFrame, metrics: dict[str, dict[str, pd.DataFrame]], 
                     _pair(top, ctx.attention, "pred_traj_delta", ctx) if scenes else empty,
                 "Pearson vs sim traj delta": _pair(sim_top, ctx.attention, "sim_traj_delta", ctx) if scenes else empty,
                 "paper (Table 1, k = 1)": paper.table1_cell(0, "traj_r")})
-    return Headline([(p, len(s)) for p, s in pops], judged, rows, [*order, RANDOM], protocol)
+    return Headline([(p, len(s)) for p, s in pops], judged, rows, [*order, RANDOM], protocol, lead_name)
