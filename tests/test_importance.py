@@ -678,3 +678,25 @@ def test_every_mode_of_every_removal_matches_the_masked_batch(kind: str) -> None
     # the top mode of the stored modes is the pred_after the top-mode delta uses
     top = slow.modes_after[np.arange(scene.num_agents), slow.probs_after.argmax(axis=1)]
     np.testing.assert_allclose(top, slow.pred_after)
+
+
+def test_attention_paper_is_the_last_layers_paper_norm_normalised_with_the_self_edge_both_removal_methods() -> None:
+    """score_attention_paper of score_scenes (the shared-prefix pass) and of the masked batch against the raw
+    records of the model's own forward pass: rec.paper into the ego, summed by source, over their total."""
+    import torch
+
+    from attnimp_sumo.model.batch import collate
+
+    model = small_model("transformer")
+    scene = make_scene([EGO, ("leader", 12.0, 0.0, 0.0, 8.0, "e_in_0"), ("beside", -4.0, 3.2, 0.0, 11.0, "e_in_1")])
+    with torch.no_grad():
+        rec = model(collate([scene]), return_attention=True).attention[-1]
+    into = rec.dst == 0
+    g = np.zeros(scene.num_agents)
+    np.add.at(g, rec.src[into].numpy(), rec.paper[into].double().numpy())
+    want = g[1:] / g.sum()
+    for method in ("shared", "masked"):
+        cfg = imp.ImportanceConfig(saliency_probes=1, removal_method=method)
+        ((_, scores),) = imp.score_scenes(model, [scene], cfg)
+        np.testing.assert_allclose(scores["attention_paper"], want, rtol=1e-5, atol=1e-8)
+    assert "attention_paper" not in imp.scorers("lanegcn")

@@ -230,3 +230,42 @@ def test_an_ego_alone_and_a_scene_without_lanes_still_predict(kind):
     assert out.traj.shape == (4, 6, 80, 2) and torch.isfinite(out.traj).all()
     rec = out.attention[0]
     assert rec.src[rec.dst == 0].tolist() == [0]  # the lone ego attends to itself only
+
+
+def test_the_paper_attention_vector_is_the_papers_equation_edge_by_edge():
+    """rec.paper = ||concat_h e^{q_h.k_h / sqrt(d) - m_i} v_h||, m_i the largest logit over all heads and edges
+    into i: computed here densely in float64 from the layer's own weights."""
+    model = small_model("transformer")
+    batch = collate(two_way_road_scenes(2))
+    seen, hooks = _capture_inputs(model, model.a2a)
+    out = model(batch, return_attention=True)
+    for h in hooks:
+        h.remove()
+    for li, rec in enumerate(out.attention):
+        layer: TransformerA2A = model.a2a[li]
+        hd, d = layer.heads, layer.d
+        x, _ = seen[li]
+        with torch.no_grad():
+            xn = layer.norm1(x)
+            for i in range(batch.num_agents):
+                nb = _neighbours(batch, i, model.cfg.a2a_dist)
+                r = layer.rel(torch.cat([_edge_feat(batch, i, j) for j in nb]))
+                q = layer.q(xn[i]).view(hd, d).double()
+                k = (layer.k(xn[nb]) + layer.rk(r)).view(len(nb), hd, d).double()
+                v = (layer.v(xn[nb]) + layer.rv(r)).view(len(nb), hd, d).double()
+                logit = (k * q).sum(-1) / math.sqrt(d)  # (nb, heads)
+                want = (torch.exp(logit - logit.max())[..., None] * v).reshape(len(nb), -1).norm(dim=1)
+                sel = rec.dst == i
+                got = dict(zip(rec.src[sel].tolist(), rec.paper[sel].double().tolist(), strict=True))
+                torch.testing.assert_close(torch.tensor([got[j] for j in nb], dtype=torch.float64), want,
+                                           atol=1e-5, rtol=1e-4)
+
+
+def test_the_paper_attention_vector_stays_finite_when_the_logits_are_huge():
+    model = small_model("transformer")
+    with torch.no_grad():
+        for layer in model.a2a:
+            layer.q.weight.mul_(300.0)  # logits of thousands: e^l overflows float32 without the shift
+    out = model(collate(two_way_road_scenes(1)), return_attention=True)
+    for rec in out.attention:
+        assert torch.isfinite(rec.paper).all() and (rec.paper > 0).any()

@@ -23,7 +23,8 @@ Scorers (:func:`scorers`, the column order of scores.parquet): ``attention_last|
 ``distance`` (-distance [m] at t0); ``ttc`` (-time to collision [s] of oriented boxes at constant velocity and
 heading over ``horizon``; never colliding: below every colliding agent, nearer misses first);
 ``closest_approach`` (-minimal centre distance [m] at constant velocity); ``lane_relation`` (below);
-``softmax`` (transformer only: the last A2A layer's softmax weight of j -> ego, mean over heads); ``rollout``
+``softmax`` (transformer only: the last A2A layer's softmax weight of j -> ego, mean over heads);
+``attention_paper`` (transformer only: the paper's e^{q.k/sqrt(d)} V vector, :func:`score_attention_paper`); ``rollout``
 (Abnar & Zuidema 2020, :func:`rollout`: per layer A = the head-mean softmax weights (transformer) or the
 row-normalised ||g(i, j)|| (lanegcn), A_hat = 0.5 A + 0.5 I with rows renormalised, R = A_hat_2 A_hat_1, the
 score is R[ego, j]); ``saliency`` (||d ego prediction / d agent j's input||_F, :func:`saliency`);
@@ -106,6 +107,7 @@ class ModelView:
     probs_after: np.ndarray | None = None
     traj_delta_matched: np.ndarray | None = None
     traj_delta_weighted: np.ndarray | None = None
+    gamma_paper: np.ndarray | None = None  # (L, A) ||paper's transformer attention vector||, column 0 the self-edge
 
 
 
@@ -142,12 +144,14 @@ def mode_deltas(modes_before: np.ndarray, probs_before: np.ndarray, modes_after:
     return matched, weighted
 
 
-def _layer_arrays(rec: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+def _layer_arrays(rec: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
     dst = rec.dst.detach().cpu().numpy()
     src = rec.src.detach().cpu().numpy()
     norm = rec.vectors.detach().norm(dim=1).cpu().numpy().astype(np.float64)
     w = None if rec.weights is None else rec.weights.detach().mean(dim=1).cpu().numpy().astype(np.float64)
-    return dst, src, norm, w
+    paper = getattr(rec, "paper", None)
+    paper = None if paper is None else paper.detach().cpu().numpy().astype(np.float64)
+    return dst, src, norm, w, paper
 
 
 REMOVAL_METHODS = ("shared", "masked")
@@ -180,7 +184,7 @@ def run_removals(model: Predictor, scenes: Sequence[Scene], max_copies: int = 25
         model.train(was_training)
     views = []
     for s, sc in enumerate(scenes):
-        gamma, mats, soft = attn[s]
+        gamma, mats, soft, gpaper = attn[s]
         hat, self_share = normalise_gamma(gamma)
         modes_b, probs_b = preds[(s, FACTUAL)]
         rows = [preds[(s, j)] for j in range(1, sc.num_agents)] + [preds[(s, ALL_REMOVED)]]
@@ -192,7 +196,8 @@ def run_removals(model: Predictor, scenes: Sequence[Scene], max_copies: int = 25
         matched, weighted = mode_deltas(modes_b, probs_b, modes_a, probs_a)
         views.append(ModelView(gamma, hat, self_share, mats, soft, before, after, traj, err, ang,
                                modes_before=modes_b, probs_before=probs_b, modes_after=modes_a,
-                               probs_after=probs_a, traj_delta_matched=matched, traj_delta_weighted=weighted))
+                               probs_after=probs_a, traj_delta_matched=matched, traj_delta_weighted=weighted,
+                               gamma_paper=gpaper))
     return views
 
 
@@ -252,24 +257,28 @@ def _shared_scene(model: Predictor, sc: Scene, s: int, max_copies: int,
         preds[(s, r)] = (modes[c], probs[c])
 
 
-def _factual_attention(layers: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]], lo: int,
-                       hi: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """gamma (L, A), rollout matrices (L, A, A) and the last layer's softmax into the ego of agents lo:hi."""
+def _factual_attention(layers: list[tuple[np.ndarray, ...]], lo: int, hi: int
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """gamma (L, A), rollout matrices (L, A, A), the last layer's softmax into the ego of agents lo:hi, and
+    the paper's transformer attention norms into the ego (L, A) (None for lanegcn)."""
     n = hi - lo
     gamma = np.zeros((len(layers), n))
     mats = np.zeros((len(layers), n, n))
     soft = None
-    for li, (dst, src, norm, w) in enumerate(layers):
+    gpaper = np.zeros((len(layers), n)) if layers and all(p is not None for *_, p in layers) else None
+    for li, (dst, src, norm, w, paper) in enumerate(layers):
         keep = (dst >= lo) & (dst < hi)
         d, s_, v = dst[keep] - lo, src[keep] - lo, norm[keep]
         into = d == 0
         gamma[li] = np.bincount(s_[into], weights=v[into], minlength=n)
+        if gpaper is not None:
+            gpaper[li] = np.bincount(s_[into], weights=paper[keep][into], minlength=n)
         if w is None:
             mats[li] = attention_matrix(d, s_, v, 0, n, normalise_rows=True)
         else:
             mats[li] = attention_matrix(d, s_, w[keep], 0, n, normalise_rows=False)
             soft = np.bincount(s_[into], weights=w[keep][into], minlength=n).astype(np.float64)
-    return gamma, mats, (None if soft is None else soft[1:])
+    return gamma, mats, (None if soft is None else soft[1:]), gpaper
 
 
 def saliency(model: Predictor, scenes: Sequence[Scene], probes: int = 8, seed: int = 0,
@@ -333,6 +342,15 @@ def score_softmax(scene: Scene, view: ModelView) -> np.ndarray:
     return view.softmax
 
 
+def score_attention_paper(scene: Scene, view: ModelView) -> np.ndarray:
+    """The last A2A layer's ||concat_h e^{q_h.k_h/sqrt(d)} v_h|| into the ego (the paper's transformer attention
+    vector, :func:`attnimp_sumo.model.layers.paper_vector_norms`), normalised over every edge into the ego,
+    the self-edge included, as gamma_hat (transformer only)."""
+    if view.gamma_paper is None:
+        raise ValueError("score_attention_paper: the lanegcn kind has no softmax attention (its g is the paper's)")
+    return normalise_gamma(view.gamma_paper)[0][-1]
+
+
 def score_rollout(scene: Scene, view: ModelView) -> np.ndarray:
     """Row 'ego' of the attention rollout over the A2A layers (:func:`rollout` of ``view.mats``)."""
     return rollout(view.mats)[0, 1:]
@@ -361,6 +379,7 @@ def scorers(a2a_kind: str, cfg: ImportanceConfig | None = None) -> dict[str, Cal
     out["lane_relation_mapped"] = lambda s, v=None: score_lane_relation_mapped(s, v, cfg.lane_lookahead)
     if a2a_kind == "transformer":
         out["softmax"] = score_softmax
+        out["attention_paper"] = score_attention_paper
     out["rollout"] = score_rollout
     out["saliency"] = score_saliency
     out["model_loo"] = score_model_loo

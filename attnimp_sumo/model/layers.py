@@ -145,6 +145,20 @@ def scatter_softmax(logits: torch.Tensor, index: torch.Tensor, n: int) -> torch.
     return e / total[index]
 
 
+def paper_vector_norms(logits: torch.Tensor, v: torch.Tensor, dst: torch.Tensor, n: int) -> torch.Tensor:
+    """(E,) ||concat_h e^{l_h(i, j) - m_i} v_h(i, j)||_2: the paper's transformer attention vector
+    g(x_i, x_j) = e^{Q(x_i) K(x_j)^T} V(x_j) per head, concatenated over the heads, scaled by e^{-m_i} with
+    m_i = the largest logit over *every head and every edge* into i (``logits`` (E, H) = q.k / sqrt(d),
+    ``v`` (E, H, d), ``dst`` (E,) the destination of each edge). One shift per destination for all heads
+    keeps the heads' relative scale (a per-head shift would be the softmax's per-head normaliser) and
+    cancels in the normalisation over the edges into i; no exponent exceeds 0, so nothing overflows."""
+    row_max = logits.detach().max(dim=1).values
+    peak = torch.full((n,), -math.inf, dtype=logits.dtype).scatter_reduce(0, dst, row_max, reduce="amax",
+                                                                           include_self=True)
+    w = torch.exp(logits - peak[dst][:, None])  # (E, H)
+    return (w[..., None] * v).flatten(1).norm(dim=1)
+
+
 class TransformerA2A(nn.Module):
     """Multi-head softmax attention over neighbours with relative position in keys and values (pre-norm).
 
@@ -163,17 +177,19 @@ class TransformerA2A(nn.Module):
         self.norm1, self.norm2 = nn.LayerNorm(n), nn.LayerNorm(n)
         self.ff = nn.Sequential(nn.Linear(n, 2 * n), nn.ReLU(), nn.Linear(2 * n, n))
 
-    def forward(self, x: torch.Tensor, edges: Edges) -> tuple[torch.Tensor, ...]:
-        """Returns (y (A, n), g (E, n), weights (E, heads), aggregate (A, n))."""
+    def forward(self, x: torch.Tensor, edges: Edges, paper: bool = False) -> tuple[torch.Tensor, ...]:
+        """Returns (y (A, n), g (E, n), weights (E, heads), aggregate (A, n), paper (E,) or None): ``paper``
+        asks for :func:`paper_vector_norms` of every edge (the ``attention_paper`` score)."""
         e, h, d = edges.dst.shape[0], self.heads, self.d
         xn = self.norm1(x)
         r = self.rel(edges.feat)  # (E, n)
         q = self.q(xn)[edges.dst].view(e, h, d)
         k = (self.k(xn)[edges.src] + self.rk(r)).view(e, h, d)
         v = (self.v(xn)[edges.src] + self.rv(r)).view(e, h, d)
-        a = scatter_softmax((q * k).sum(-1) / math.sqrt(d), edges.dst, x.shape[0])  # (E, heads)
+        logits = (q * k).sum(-1) / math.sqrt(d)
+        a = scatter_softmax(logits, edges.dst, x.shape[0])  # (E, heads)
         g = self.o((a[..., None] * v).reshape(e, h * d))  # (E, n): W_o is linear, so this is sum_h
         agg = torch.zeros_like(x).index_add(0, edges.dst, g)
         y = x + agg
         y = y + self.ff(self.norm2(y))
-        return y, g, a, agg
+        return y, g, a, agg, (paper_vector_norms(logits, v, edges.dst, x.shape[0]) if paper else None)

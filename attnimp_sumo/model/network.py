@@ -151,7 +151,8 @@ class AttentionRecord:
 
     dst, src (E,) long; vectors (E, hidden) = g(i, j) as docs/DESIGN.md defines it; weights (E, heads)
     softmax weights (transformer) or None (lanegcn); aggregate (A, hidden) = sum_j g(i, j), the layer's
-    aggregated message (lanegcn) / attention output before the residual (transformer).
+    aggregated message (lanegcn) / attention output before the residual (transformer); paper (E,) the norm
+    of the paper's transformer attention vector (``layers.paper_vector_norms``, transformer) or None.
     """
 
     dst: torch.Tensor
@@ -159,6 +160,7 @@ class AttentionRecord:
     vectors: torch.Tensor
     weights: torch.Tensor | None
     aggregate: torch.Tensor
+    paper: torch.Tensor | None = None
 
 
 @dataclasses.dataclass
@@ -312,10 +314,11 @@ class Predictor(nn.Module):
             if isinstance(layer, Att):
                 actors, g, agg = layer(actors, actors, e)
                 w = None
+                paper = None
             else:
-                actors, g, w, agg = layer(actors, e)
+                actors, g, w, agg, paper = layer(actors, e, paper=return_attention)
             if return_attention:
-                records.append(AttentionRecord(e.dst, e.src, g, w, agg))
+                records.append(AttentionRecord(e.dst, e.src, g, w, agg, paper))
         anchor = None
         if cfg.cv_anchor:  # constant velocity in the agent's own frame: (v t, 0)
             valid = batch.hist_valid

@@ -101,7 +101,7 @@ def _transformer_rows(layer: Any, x: _Overlay, e: Any, rk: torch.Tensor, rv: tor
                       affected: torch.Tensor, keep: torch.Tensor, record: list[Any] | None = None) -> _Overlay:
     """model.TransformerA2A on the affected (copy, agent) rows only (``record``: as :func:`_att_rows`, with
     g(i, j) = W_o (sum_h a_h v_h) per edge and the softmax weights)."""
-    from attnimp_sumo.model.layers import scatter_softmax
+    from attnimp_sumo.model.layers import paper_vector_norms, scatter_softmax
 
     h, d = layer.heads, layer.d
     c, i, rowid = _rows_of(affected)
@@ -112,11 +112,13 @@ def _transformer_rows(layer: Any, x: _Overlay, e: Any, rk: torch.Tensor, rv: tor
     row = rowid[ce, e.dst[ee]]
     k = xn.map(layer.k).gather(ce, e.src[ee]) + rk[ee]
     v = xn.map(layer.v).gather(ce, e.src[ee]) + rv[ee]
-    a = scatter_softmax((q[row].view(-1, h, d) * k.view(-1, h, d)).sum(-1) / math.sqrt(d), row, x_rows.shape[0])
+    logits = (q[row].view(-1, h, d) * k.view(-1, h, d)).sum(-1) / math.sqrt(d)
+    a = scatter_softmax(logits, row, x_rows.shape[0])
     av = (a[..., None] * v.view(-1, h, d)).reshape(-1, h * d)
     agg = layer.o(torch.zeros(x_rows.shape[0], h * d).index_add(0, row, av))  # o is linear: o(sum) = sum(o)
     if record is not None:
-        record.append(SimpleNamespace(dst=e.dst[ee], src=e.src[ee], vectors=layer.o(av), weights=a))
+        record.append(SimpleNamespace(dst=e.dst[ee], src=e.src[ee], vectors=layer.o(av), weights=a,
+                                      paper=paper_vector_norms(logits, v.view(-1, h, d), row, x_rows.shape[0])))
     y = x_rows + agg
     y = y + layer.ff(layer.norm2(y))
     return _Overlay(x.base, rowid, y)
