@@ -25,8 +25,8 @@ import numpy as np
 import pandas as pd
 
 from analysis import animation, figures, paper, stats, truths
-from analysis import populations as pops_mod
 from analysis import mechanisms as mech
+from analysis import populations as pops_mod
 from analysis import tables as T
 from analysis.load import Inputs, load_inputs
 from attnimp_sumo.common.config import ReportConfig, write_config
