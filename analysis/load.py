@@ -79,7 +79,32 @@ def read_counterfactuals(dirs: list[str | Path]) -> pd.DataFrame:
     return cf
 
 
+def scores_seed(path: Path) -> int | None:
+    """The training seed of the checkpoint behind a scores file: ``[score] train_seed`` of its
+    scores.config.toml (``attnimp score`` records it), else ``[train] seed`` of the config.toml beside the
+    checkpoint it names; None when neither records one (e.g. synthetic inputs)."""
+    own = read_toml_or_empty(path.with_name(f"{path.stem}.config.toml")).get("score", {})
+    seed = own.get("train_seed")
+    if isinstance(seed, int) and seed >= 0:
+        return seed
+    ck = own.get("checkpoint")
+    if ck:
+        seed = read_toml_or_empty(Path(ck).parent / "config.toml").get("train", {}).get("seed")
+        if isinstance(seed, int):
+            return seed
+    return None
+
+
+def seed_label(kind: str, seed: int) -> str:
+    """The A2A label of one seed of a kind given with several seeds: ``transformer-seed2``."""
+    return f"{kind}-seed{seed}"
+
+
 def read_scores(paths: list[str | Path], cf_scenes: set[str], cf_desc: str) -> pd.DataFrame:
+    """Every scores file, concatenated. Several files of one A2A kind trained with different seeds
+    (:func:`scores_seed`) are told apart: their ``a2a_kind`` becomes :func:`seed_label`, and ``a2a_base`` /
+    ``train_seed`` keep the kind and the seed (every table is then per seed, and ``analysis.seeds`` adds the
+    mean over seeds and the spread)."""
     frames = []
     for p in paths:
         p = Path(p)
@@ -98,7 +123,20 @@ def read_scores(paths: list[str | Path], cf_scenes: set[str], cf_desc: str) -> p
             ex_s, ex_c = sorted(ids)[0], (sorted(cf_scenes)[0] if cf_scenes else "none")
             raise ValueError(f"{p}: none of its {len(ids)} scene ids is in the counterfactuals ({cf_desc}); "
                              f"e.g. {ex_s!r} vs {ex_c!r}")
-        frames.append(df.assign(scores_source=str(p)))
+        frames.append(df.assign(scores_source=str(p), a2a_base=df["a2a_kind"].astype(str),
+                                train_seed=-1 if (sd := scores_seed(p)) is None else sd))
+    seeds: dict[str, set[int]] = {}
+    for f in frames:
+        for k in set(f["a2a_base"]):
+            seeds.setdefault(k, set()).add(int(f["train_seed"].iloc[0]))
+    for f in frames:
+        several = f["a2a_base"].map(lambda k: len(seeds[k]) > 1)
+        if several.any():
+            if (f["train_seed"] < 0).any():
+                raise ValueError(f"{f['scores_source'].iloc[0]}: records no training seed, but other scores files of "
+                                 f"its A2A kind do; rescore it with attnimp score")
+            f.loc[several, "a2a_kind"] = [seed_label(k, int(s)) for k, s in
+                                          zip(f.loc[several, "a2a_base"], f.loc[several, "train_seed"], strict=True)]
     sc = pd.concat(frames, ignore_index=True)
     dup = sc.duplicated(["a2a_kind", "scene_id", "row_kind", "agent_id"])
     if dup.any():

@@ -27,6 +27,8 @@ import pandas as pd
 from analysis import animation, figures, paper, stats, truths
 from analysis import mechanisms as mech
 from analysis import populations as pops_mod
+from analysis import seeds as seeds_mod
+from analysis import table1 as t1x_mod
 from analysis import tables as T
 from analysis.load import Inputs, load_inputs
 from attnimp_sumo.common.config import ReportConfig, write_config
@@ -297,12 +299,13 @@ def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | No
     agents, ra = inputs.agents, inputs.remove_all
     kinds = sorted(set(agents["a2a_kind"]) | set(ra["a2a_kind"])) or ["(none)"]
     figs: dict[str, bytes] = {}
-    t1m, t1r, t1s, t2, t3, t7, t8, t9, tj = [], [], [], [], [], [], [], [], []
+    t1m, t1r, t1s, t2, t3, t7, t8, t9, tj, t1x = [], [], [], [], [], [], [], [], [], []
     metrics_by_kind: dict[str, dict[str, pd.DataFrame]] = {}
     for kind in kinds:
         a, r = agents[agents["a2a_kind"] == kind], ra[ra["a2a_kind"] == kind]
         t1m += _with_kind(kind, T.table1_model(a, r, ctx))
         t1r += _with_kind(kind, T.table1_ranks(a, ctx))
+        t1x += t1x_mod.explain(a, cfg.attention, floor, cfg.relevant_attention, cfg.bootstrap, rng, kind)
         s1 = T.table1_sim(a, r, ctx)
         t1s += _with_kind(kind, s1)
         t2 += _with_kind(kind, T.table2(a, ctx))
@@ -341,6 +344,9 @@ def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | No
         cols = [*T.scorer_columns(a), *(c for _, c in T.PRED_DELTAS[:1] if c in a and a[c].notna().any())]
         detect += [{"A2A": kind, **r} for r in pops_mod.detection_rows(a, cols, paired_pops, floor, cfg.bootstrap,
                                                                          rng, cfg.seed)]
+    seed_tables = _seed_tables(agents, hl, t7, detect, t1x, head_att, secondary, paired_pops, cfg, rng)
+    if seed_tables:
+        answer[len(answer) - 3:len(answer) - 3] = seed_tables.pop()
 
     # why a vehicle matters: relation classes and the ego's state (older scores files: labels from the dataset)
     mech_agents, extra_notes = agents, []
@@ -404,6 +410,7 @@ def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | No
          T.Table("paired", "The answer's comparisons as paired differences on the same scenes (B − A per scene, "
                  "mean with its hierarchical 95% interval)", pops_mod.PAIRED_COLUMNS, paired,
                  empty="the inputs lack the scorers compared"),
+         *seed_tables,
          T.Table("headline_protocol", "The paper's protocol per population",
                  ["population", "A2A", "scenes", "Pearson vs pred traj delta (the paper's protocol)",
                   "Pearson vs sim traj delta", "paper (Table 1, k = 1)"], hl.protocol)],
@@ -438,6 +445,18 @@ def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | No
                  T.Table("table1_ranks", "Table 1 as ranks", list(t1r[0].keys()), t1r)],
                 lead="What the paper measured: how well the attention an agent gets predicts how much the model's own "
                      "prediction changes when that agent is deleted.", part="paper"),
+        Section("1b. Table 1 explained",
+                t1x_mod.conclusion(t1x) + " Each row changes one thing against ours (the k = 1 row of section 1: "
+                "the most attended agent's normalised attention against the model's own top-mode pred traj delta, "
+                "Pearson pooled over scenes) and measures it again; 'share of the gap closed' = (row − ours) / "
+                f"(paper {t1x_mod.paper_value():.3f} − ours). Per-scene normalisation: both sides divided by the mean "
+                "over the scene's agents; log scale: log10, deltas clipped at 0.1 mm; without the self-edge: γ̂ / (1 − "
+                "self share) per layer; density: other scored agents within 50 m at t0; relation: the removed agent's "
+                "class from the map; the last row combines the factors that raised the Pearson.",
+                [T.Table("table1_explained", "Table 1, k = 1: from ours towards the paper's, one factor at a time",
+                         t1x_mod.COLUMNS, t1x)],
+                lead="Why our Table 1 Pearson is weaker than the paper's: which differences of protocol account for the "
+                     "gap, each measured.", part="paper"),
         Section("2. The same removals against the simulation",
                 "Attention against the sim traj delta (mean L2 of the ego centre between the control branch and the branch with the agent "
                 "deleted, over the common steps). The counterfactual error delta is ADE(model prediction after the deletion, the simulated "
@@ -549,6 +568,37 @@ def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | No
 
 
 ATTENTION_FAMILY = ("attention_", "rollout", "softmax")
+
+
+def _seed_tables(agents: pd.DataFrame, hl: T.Headline, t7: list[dict], detect: list[dict], t1x: list[dict],
+                 head_att: str, secondary: list[str], pops: list[tuple[str, set]], cfg: ReportConfig, rng) -> list:
+    """When a kind comes with several training seeds: the tables of the mean over seeds and the spread, the
+    stability table, and (last, popped by the caller) the answer's sentences about them; [] otherwise."""
+    groups = seeds_mod.seed_groups(agents)
+    if not groups:
+        return []
+    att_cols = [f"score_{n}" for n in [head_att, *secondary] if f"score_{n}" in agents]
+    stab = seeds_mod.stability(agents, groups, att_cols, pops, cfg.bootstrap, rng)
+    specs = [("seeds_headline", "The headline over seeds: mean, sd, min and max of the seeds' values",
+              hl.rows, ["population", "scorer"], ["precision@1", "Spearman"]),
+             ("seeds_scorers_vs_sim", "Scorers against the simulation over seeds", t7, ["scorer"],
+              ["precision@1", "Spearman", "NDCG@3", "pooled AUROC (delta > floor)"]),
+             ("seeds_ap_f1", "Average precision and best-threshold F1 over seeds", detect, ["population", "scorer"],
+              ["average precision", "best-threshold F1"]),
+             ("seeds_table1_explained", "Table 1 explained, over seeds", t1x, ["factor"],
+              ["Pearson vs pred traj delta (top mode)"])]
+    tables: list = []
+    over_head = []
+    for name, title, rows, keys, metrics in specs:
+        over = seeds_mod.over_seeds(rows, groups, keys, metrics)
+        over_head = over if name == "seeds_headline" else over_head
+        tables.append(T.Table(name, title, seeds_mod.columns(keys, metrics), over))
+    seeds_text = ", ".join(f"{b} ({', '.join(k)})" for b, k in groups.items())
+    tables.append(T.Table("stability", f"Stability across training seeds ({seeds_text}): per pair of seeds, the "
+                          "per-scene Spearman between their scores of the same vehicles and the share of scenes whose "
+                          "top-scored vehicle is the same", seeds_mod.STABILITY_COLUMNS, stab))
+    tables.append(seeds_mod.sentences(over_head, stab, head_att, pops_mod.BEYOND))
+    return tables
 
 
 def _headline_attention(cfg: ReportConfig, hl: T.Headline) -> tuple[str, list[str]]:

@@ -248,6 +248,36 @@ def write_synthetic(out_dir: str | Path, **kwargs) -> tuple[Path, Path, Syntheti
     return sp, cdir, truth
 
 
+def write_synthetic_seeds(out_dir: str | Path, seeds: tuple[int, ...] = (0, 1, 2), noise: float = 0.03,
+                          **kwargs) -> tuple[list[Path], Path]:
+    """One synthetic counterfactuals folder and one scores file per training seed of the same scenes: seed k's
+    model scores are the base ones plus half-normal noise of sd ``noise`` (seeded by k; the rules unchanged),
+    each with a scores.config.toml recording ``[score] train_seed`` as ``attnimp score`` does. Returns (scores
+    paths, counterfactuals folder)."""
+    out = Path(out_dir)
+    base, cdir, _ = write_synthetic(out, **kwargs)
+    sc = pd.read_parquet(base)
+    model_cols = [c for c in sc.columns if c.startswith("score_") and c.removeprefix("score_") not in
+                  ("distance", "ttc", "closest_approach", "lane_relation")]
+    paths = []
+    for k in seeds:
+        g = np.random.default_rng([k, 4242])
+        df = sc.copy()
+        agent = df["row_kind"] == "agent"
+        for c in [*model_cols, "attention_last", "attention_max", "attention_mean", "gamma_l1", "gamma_l2"]:
+            v = df.loc[agent, c].to_numpy(float)
+            df.loc[agent, c] = v + np.abs(g.normal(0.0, noise, v.size)) * (k > 0)
+        for c in model_cols:  # ranks follow the scores
+            r = df.loc[agent].groupby("scene_id")[c].rank(method="first", ascending=False)
+            df.loc[agent, "rank_" + c.removeprefix("score_")] = r.astype("Int64")
+        p = out / f"scores-seed{k}.parquet"
+        df.to_parquet(p, index=False)
+        p.with_name(f"{p.stem}.config.toml").write_text(f'[score]\ntrain_seed = {k}\na2a_kind = "transformer"\n')
+        paths.append(p)
+    base.unlink()
+    return paths, cdir
+
+
 if __name__ == "__main__":  # python -m analysis.synthetic OUT_DIR [--scenes N] [--seed S] [--both-kinds]
     import argparse
 

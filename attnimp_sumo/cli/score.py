@@ -59,7 +59,7 @@ def main(args: argparse.Namespace) -> int:
     import torch
 
     from attnimp_sumo.common.config import ImportanceConfig
-    from attnimp_sumo.model.checkpoints import load_checkpoint
+    from attnimp_sumo.model.checkpoints import read_checkpoint
     from attnimp_sumo.model.score_dataset import config_path, write_scores
     from attnimp_sumo.scenes.shards import read_index
 
@@ -81,7 +81,8 @@ def main(args: argparse.Namespace) -> int:
                          + " (`attnimp dataset info` lists the splits)")
     if args.threads:
         torch.set_num_threads(args.threads)
-    model = load_checkpoint(args.checkpoint)
+    model, ck = read_checkpoint(args.checkpoint)
+    train_seed = (ck.get("train_config") or {}).get("seed")  # the report tells seeds of one kind apart by it
     supervised = None
     if args.supervised:
         from attnimp_sumo.model.supervised import load_scorer
@@ -95,6 +96,7 @@ def main(args: argparse.Namespace) -> int:
         "importance": cfg,
         "score": {"checkpoint": str(Path(args.checkpoint).resolve()), "dataset": str(Path(args.dataset).resolve()),
                   "split": args.split or "", "batch_size": args.batch_size, "a2a_kind": model.cfg.a2a_kind,
+                  "train_seed": train_seed if isinstance(train_seed, int) else -1,
                   "supervised": str(Path(args.supervised).resolve()) if args.supervised else ""},
         "model": model.cfg,
     })
