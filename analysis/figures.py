@@ -236,7 +236,7 @@ def headline(h) -> bytes:
     n_rows = len(h.scorers)
     height = max(3.4, 0.25 * n_rows + 1.5)
     fig = plt.figure(figsize=(HEADLINE_WIDTH, height))
-    top = 1 - 0.75 / height
+    top = 1 - (0.55 + 0.2 * -(-len(h.populations) // 5)) / height  # room for the population legend
     bottom = (0.5 if len({r["A2A"] for r in h.protocol}) < 2 else 0.68) / height  # room for the protocol legend
     gs = fig.add_gridspec(1, 3, width_ratios=[1, 1, 0.75], left=0.14, right=0.89, top=top, bottom=bottom, wspace=0.12)
     axes = [fig.add_subplot(gs[0, i]) for i in range(3)]
@@ -320,9 +320,9 @@ def headline(h) -> bytes:
     for p, n in h.populations:
         j = h.judged.get(p, 0)
         lab = f"{p} ({j} of {n} scenes)" if n else f"{p} (no scenes)"
-        pop_handles.append(Line2D([], [], ls="none", marker="D" if p == "all scenes" else "o",
+        pop_handles.append(Line2D([], [], ls="none", marker="D" if p == getattr(h, "lead", "all scenes") else "o",
                                   color=colours[p] if n and j else "0.75", label=lab))
-    fig.legend(handles=pop_handles, loc="upper center", ncols=min(len(pop_handles), 7), fontsize=8, frameon=False,
+    fig.legend(handles=pop_handles, loc="upper center", ncols=min(len(pop_handles), 5), fontsize=8, frameon=False,
                bbox_to_anchor=(0.5, 1.0), title="population (scenes with a deletion above the noise floor, of scored)",
                title_fontsize=8)
     return _png(fig)

@@ -75,12 +75,12 @@ def comparisons(attention: str) -> list[tuple[str, str]]:
 
 
 def paired_rows(metrics_by_kind: dict[str, dict[str, pd.DataFrame]], pops: list[tuple[str, set]],
-                attention: str, n_boot: int, rng) -> list[dict]:
+                attention: str, n_boot: int, rng, pairs: list[tuple[str, str]] | None = None) -> list[dict]:
     """One row per (population, A2A kind, comparison, metric) with B - A (module docstring); pairs whose
-    scorers the inputs lack are left out."""
+    scorers the inputs lack are left out. ``pairs``: (A, B) scorer names, default :func:`comparisons`."""
     rows = []
     for kind, metrics in metrics_by_kind.items():
-        for a_name, b_name in comparisons(attention):
+        for a_name, b_name in pairs or comparisons(attention):
             ca, cb = column_of(metrics, a_name), column_of(metrics, b_name)
             if ca is None or cb is None:
                 continue
@@ -116,24 +116,26 @@ def _v(s: Stat | None) -> str:
     return f"{s.value:.2f}" + (f" [{s.lo:.2f}, {s.hi:.2f}]" if s.lo is not None and s.hi is not None else "")
 
 
-def _diffs(paired: list[dict], pop: str, only: tuple[str, str] | None = None) -> str:
+def _diffs(paired: list[dict], pop: str, only: tuple[str, str] | None = None, kinds: list[str] | None = None) -> str:
     diffs = [r for r in paired if r["population"] == pop and r["metric"] == "precision@1" and r["B − A"].ok
-             and (only is None or (r["a"], r["b"]) == only)]
+             and (only is None or (r["a"], r["b"]) == only) and (kinds is None or r["A2A"] in kinds)]
     kinds = len({r["A2A"] for r in diffs}) > 1
     return "; ".join(f"{r['b']} − {r['a']}{' (' + r['A2A'] + ')' if kinds else ''} = {_d(r['B − A'])} over "
                      f"{r['scenes']} scenes" for r in diffs)
 
 
-def lead_sentences(h, paired: list[dict], attention: str, split_text: str, secondary: list[str]) -> list[str]:
+def lead_sentences(h, paired: list[dict], attention: str, split_text: str, secondary: list[str],
+                   only: list[str] | None = None) -> list[str]:
     """The first sentences of the answer, beyond the leader first: the best scorer there against its random
     floor and each comparison as a paired difference with its interval; then the leader population, where the
     lane rule is right by construction. Every number comes from ``h`` (:class:`analysis.tables.Headline`) and
-    ``paired`` (:func:`paired_rows`)."""
+    ``paired`` (:func:`paired_rows`). ``only``: the A2A kinds the model scorers are quoted for (the means over
+    seeds, when a kind comes with several seeds); None = every kind."""
     n = {p: c for p, c in h.populations}
 
     def pick(pop: str):
         rows = [r for r in h.rows if r["population"] == pop and r["role"] != "random" and r["precision@1"].ok]
-        att = [r for r in rows if r["scorer"].split(" · ")[0] == attention]
+        att = [r for r in rows if r["scorer"].split(" · ")[0] == attention and (only is None or r["A2A"] in only)]
         rule = next((r for r in rows if r["scorer"].split(" · ")[0] == RULE), None)
         return rows, att, rule
 
@@ -154,7 +156,7 @@ def lead_sentences(h, paired: list[dict], attention: str, split_text: str, secon
         if rule is not None:
             s += f"; the lane rule {_v(rule['precision@1'])}"
         s += "."
-        d = _diffs(paired, BEYOND)
+        d = _diffs(paired, BEYOND, kinds=only)
         if d:
             s += " Paired on the same scenes, the differences of precision@1 are " + d + "."
         out = [s]
@@ -164,7 +166,7 @@ def lead_sentences(h, paired: list[dict], attention: str, split_text: str, secon
         s += f", it reaches {_v(rule['precision@1'])}" if rule is not None else ""
         if att:
             s += f" and attention reaches {att_text(att)}"
-        d = _diffs(paired, LEADER, (RULE, attention))
+        d = _diffs(paired, LEADER, (RULE, attention), kinds=only)
         s += (f" (paired: {d})" if d else "") + "."
         out.append(s)
     if secondary:

@@ -150,10 +150,27 @@ def _versus(a: stats.Stat, b: stats.Stat) -> str:
     return "level with"
 
 
-def headline_sentences(h: T.Headline, attention: str, floor: float) -> list[str]:
+def _paired_versus(d: stats.Stat) -> str:
+    """'above' / 'below' when the paired difference's 95% interval excludes 0, else 'level with'."""
+    if d.ok and d.lo is not None and d.lo > 0:
+        return "above"
+    if d.ok and d.hi is not None and d.hi < 0:
+        return "below"
+    return "level with"
+
+
+def _signed(d: stats.Stat) -> str:
+    if not d.ok:
+        return "n/a"
+    return f"{d.value:+.2f}" + (f" [{d.lo:+.2f}, {d.hi:+.2f}]" if d.lo is not None and d.hi is not None else "")
+
+
+def headline_sentences(h: T.Headline, attention: str, floor: float, diff=None) -> list[str]:
     """The three sentences of the first screen, from the numbers of ``h``: which scorer finds the vehicle
     that matters best; how attention compares with the best rule and the random floor; how the populations
-    differ. No result is written in here: every name and number comes from ``h``."""
+    differ. No result is written in here: every name and number comes from ``h``. ``diff(a, b)``: the paired
+    difference b − a of precision@1 over all scenes of two scorer labels (a Stat); given, every comparison
+    between two scorers is that paired difference instead of whether two intervals overlap."""
     ALL = T.ALL_SCENES
     rows = [r for r in h.rows if r["population"] == ALL and r["role"] != "random"]
     ok = sorted((r for r in rows if r["precision@1"].ok), key=lambda r: -r["precision@1"].value)
@@ -185,9 +202,14 @@ def headline_sentences(h: T.Headline, attention: str, floor: float) -> list[str]
         s1 += f", tied with {_and(tied)}"
     elif len(ok) > 1:
         nxt = ok[1]
-        clear = _versus(best["precision@1"], nxt["precision@1"]) == "above"
-        s1 += (f", ahead of {nxt['scorer']} ({_short(nxt['precision@1'])})"
-               + ("; the intervals do not overlap" if clear else " though their intervals overlap"))
+        if diff is not None:
+            d = diff(nxt["scorer"], best["scorer"])
+            s1 += (f", ahead of {nxt['scorer']} ({_short(nxt['precision@1'])}) by a paired difference of {_signed(d)}"
+                   + ("" if _paired_versus(d) == "above" else ", an interval that includes 0"))
+        else:
+            clear = _versus(best["precision@1"], nxt["precision@1"]) == "above"
+            s1 += (f", ahead of {nxt['scorer']} ({_short(nxt['precision@1'])})"
+                   + ("; the intervals do not overlap" if clear else " though their intervals overlap"))
     sp = sorted((r for r in rows if r["Spearman"].ok), key=lambda r: -r["Spearman"].value)
     if sp:
         who = "it also ranks" if sp[0]["scorer"] == best["scorer"] else f"{sp[0]['scorer']} ranks"
@@ -203,7 +225,11 @@ def headline_sentences(h: T.Headline, attention: str, floor: float) -> list[str]
         if not r["precision@1"].ok:
             clauses.append(f"n/a{' with ' + who if who else ''} ({r['precision@1'].reason})")
             continue
-        v = [f"{_versus(r['precision@1'], rule['precision@1'])} the best rule"] if rule else []
+        if rule and diff is not None:
+            d = diff(rule["scorer"], r["scorer"])
+            v = [f"{_paired_versus(d)} the best rule (paired difference {_signed(d)})"]
+        else:
+            v = [f"{_versus(r['precision@1'], rule['precision@1'])} the best rule"] if rule else []
         fv = _versus(r["precision@1"], rnd["precision@1"])
         v.append({"above": "above the random floor", "below": "below the random floor"}.get(
             fv, "not distinguishable from the random floor"))
@@ -331,13 +357,15 @@ def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | No
 
     # the first screen: every scorer per population against the random floor, the paper's protocol beside it
     split, split_text = pops_mod.leader_split(agents, floor)
-    hl = T.headline(agents, metrics_by_kind, ctx, cfg.bootstrap, cfg.seed, lead=split)
+    seed_means = seeds_mod.mean_metrics(metrics_by_kind, seeds_mod.seed_groups(agents))
+    hl = T.headline(agents, {**metrics_by_kind, **seed_means}, ctx, cfg.bootstrap, cfg.seed, lead=split)
     figs["headline.png"] = figures.headline(hl)
     head_att, secondary = _headline_attention(cfg, hl)
     paired_pops = [*split, (T.ALL_SCENES, set(agents["scene_id"]))]
-    paired = pops_mod.paired_rows(metrics_by_kind, paired_pops, head_att, cfg.bootstrap, rng)
-    answer = (pops_mod.lead_sentences(hl, paired, head_att, split_text, secondary)
-              + headline_sentences(hl, head_att, floor))
+    paired = pops_mod.paired_rows({**metrics_by_kind, **seed_means}, paired_pops, head_att, cfg.bootstrap, rng)
+    answer = (pops_mod.lead_sentences(hl, paired, head_att, split_text, secondary, only=list(seed_means) or None)
+              + headline_sentences(hl, head_att, floor, _paired_p1(metrics_by_kind, set(agents["scene_id"]),
+                                                                   cfg.bootstrap, rng)))
     detect = []
     for kind in kinds:
         a = agents[agents["a2a_kind"] == kind]
@@ -568,6 +596,26 @@ def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | No
 
 
 ATTENTION_FAMILY = ("attention_", "rollout", "softmax")
+
+
+def _paired_p1(metrics_by_kind: dict[str, dict[str, pd.DataFrame]], scenes: set, n_boot: int, rng):
+    """diff(a, b) for :func:`headline_sentences`: the paired precision@1 difference b − a over ``scenes`` of two
+    headline labels (``name`` or ``name · kind``)."""
+    frames: dict[str, pd.DataFrame] = {}
+    for kind, metrics in metrics_by_kind.items():
+        for col, m in metrics.items():
+            name = col.removeprefix("score_")
+            frames.setdefault(name, m)
+            frames[f"{name} · {kind}"] = m
+
+    def diff(a: str, b: str) -> stats.Stat:
+        if a not in frames or b not in frames:
+            return stats.Stat.na(f"no per-scene values of {a if a not in frames else b}")
+        pop = [(T.ALL_SCENES, scenes)]
+        rows = pops_mod.paired_rows({"": {"score_a": frames[a], "score_b": frames[b]}}, pop, "b", n_boot, rng,
+                                    pairs=[("a", "b")])
+        return next(r["B − A"] for r in rows if r["metric"] == "precision@1")
+    return diff
 
 
 def _seed_tables(agents: pd.DataFrame, hl: T.Headline, t7: list[dict], detect: list[dict], t1x: list[dict],

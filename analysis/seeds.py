@@ -137,3 +137,29 @@ def sentences(over_headline: list[dict], stab: list[dict], attention: str, popul
                                        "scenes" if top else ""))
         out.append(s + ".")
     return out
+
+
+def mean_label(base: str, n: int) -> str:
+    return f"{base} (mean of {n} seeds)"
+
+
+def mean_metrics(metrics_by_kind: dict[str, dict[str, pd.DataFrame]], groups: dict[str, list[str]]
+                 ) -> dict[str, dict[str, pd.DataFrame]]:
+    """Per kind with seeds, a pseudo-kind :func:`mean_label` whose per-scene metrics are the mean over its seeds
+    of each seed's per-scene value (a scene counts where every seed defines it): its precision@1 is the
+    expected precision@1 of a seed drawn at random, and paired differences against it average the seeds'."""
+    out = {}
+    for base, kinds in groups.items():
+        have = [k for k in kinds if k in metrics_by_kind]
+        if len(have) < 2:
+            continue
+        cols = set.intersection(*(set(metrics_by_kind[k]) for k in have))
+        frames = {}
+        for col in sorted(cols):
+            parts = [metrics_by_kind[k][col] for k in have]
+            idx = parts[0].index
+            for p in parts[1:]:
+                idx = idx.intersection(p.index)
+            frames[col] = sum(p.loc[idx] for p in parts) / len(parts)
+        out[mean_label(base, len(have))] = frames
+    return out

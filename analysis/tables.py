@@ -613,6 +613,8 @@ def headline(agents: pd.DataFrame, metrics: dict[str, dict[str, pd.DataFrame]], 
     protocol = []
     for pop, scenes in pops:
         for kind in kinds:
+            if not (agents["a2a_kind"] == kind).any():  # a pseudo-kind (the mean over seeds) has no agent rows
+                continue
             a = agents[(agents["a2a_kind"] == kind) & agents["scene_id"].isin(scenes)]
             top = kth(a, ctx.attention, 1)
             sim_top = top[np.isfinite(top["sim_traj_delta"].to_numpy(float))]

@@ -136,6 +136,9 @@ def test_the_report_leads_with_beyond_the_leader_and_refuses_an_unknown_headline
     assert answer.startswith("Beyond the leader (") and "rollout − lane_relation = " in answer
     assert answer.index("Beyond the leader") < answer.index("On the leader") < answer.index("Over the ")
     assert "secondary" in answer and "attention_last" in answer.split("secondary")[1]
+    # the all-scenes sentences compare scorers by paired differences too, not by overlapping intervals
+    assert "by a paired difference of " in answer and "the best rule (paired difference " in answer
+    assert "intervals overlap" not in answer and "do not overlap" not in answer
     head = pd.read_csv(tmp_path / "rep" / "tables" / "headline.csv")
     pops = P.leader_split(inputs.agents, floor)[0]
     beyond = head[head["population"] == P.BEYOND]
@@ -245,3 +248,16 @@ def test_a_seedless_scores_file_beside_seeded_ones_of_its_kind_is_refused(seeded
     df.to_parquet(bare, index=False)
     with pytest.raises(ValueError, match="bare.parquet: records no training seed"):
         load_inputs([paths[1], bare], [cd])
+
+
+def test_the_mean_over_seeds_pseudo_kind_averages_each_scenes_metrics_where_every_seed_has_it():
+    idx = pd.Index(["s1", "s2", "s3"], name="scene_id")
+    m0 = pd.DataFrame({"p_at_1": [1.0, 0.0, np.nan], "spearman": [0.5, 0.1, 0.2]}, index=idx)
+    m1 = pd.DataFrame({"p_at_1": [0.0, 0.0, 1.0], "spearman": [0.3, 0.3, 0.4]}, index=idx[:3])
+    m2 = pd.DataFrame({"p_at_1": [1.0, 1.0], "spearman": [0.1, 0.2]}, index=idx[:2])
+    out = S.mean_metrics({"k-seed0": {"score_x": m0}, "k-seed1": {"score_x": m1}, "k-seed2": {"score_x": m2, "score_y": m2}},
+                         {"k": ["k-seed0", "k-seed1", "k-seed2"]})
+    (label, frames), = out.items()
+    assert label == "k (mean of 3 seeds)" and list(frames) == ["score_x"]
+    np.testing.assert_allclose(frames["score_x"]["p_at_1"], [2 / 3, 1 / 3])
+    np.testing.assert_allclose(frames["score_x"]["spearman"], [0.3, 0.2])

@@ -15,8 +15,12 @@ def register(sub: argparse._SubParsersAction) -> None:
             "Join the scores of `attnimp score` with the branches of `attnimp counterfactual` on the scene and the "
             "removed agent, and write REPORT_DIR/index.html (one self-contained page), report.md, figures/*.png and "
             "tables/*.csv: the paper's Table 1-3 model-side and against the simulation, every scorer against the "
-            "simulated ground truth, breakdowns and a gallery. Every correlation has a 95% bootstrap interval over "
-            "blocks of scenes ([report] block_seconds) and its number of scenes. --second-truth adds a section setting "
+            "simulated ground truth, breakdowns and a gallery. Every interval is a 95% hierarchical bootstrap (runs, "
+            "then blocks of scenes within them: [report] hierarchical, block_seconds) and says its number of scenes. "
+            "The answer leads with 'beyond the leader' (judged scenes whose most important vehicle is not the ego's "
+            "leader) and states its comparisons as paired differences. Scores files of one A2A kind from checkpoints "
+            "trained with different seeds are reported per seed, as the mean over seeds with the spread, and in a "
+            "stability table. --second-truth adds a section setting "
             "this report's headline beside another report's (e.g. deterministic drivers vs driver noise)."),
     )
     p.add_argument("--scores", action="append", required=True, metavar="SCORES_PARQUET",
@@ -26,6 +30,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, metavar="REPORT_DIR", help="the report folder (new, empty, or an old report)")
     p.add_argument("--bootstrap", type=int, default=None, help="bootstrap resamples of scenes (default 1000)")
     p.add_argument("--seed", type=args_.non_negative_int, default=None, help="seed of the bootstrap (default 0)")
+    p.add_argument("--headline-attention", default=None, metavar="SCORER",
+                   help="the attention scorer the answer names, chosen on the val tier (e.g. rollout); the other "
+                        "attention variants are reported as secondary ([report] headline_attention; default: "
+                        "[report] attention)")
     p.add_argument("--dataset", default=None, metavar="DATASET_DIR",
                    help="optional: a dataset folder (`attnimp dataset build`) to draw lanes in the gallery")
     p.add_argument("--second-truth", default=None, metavar="REPORT_DIR",
@@ -41,7 +49,8 @@ def run(args: argparse.Namespace) -> int:
 
     data = config.read_config(args.config, ("report",))
     cfg = config.load_section(ReportConfig, data, "report")
-    over = {k: v for k, v in (("bootstrap", args.bootstrap), ("seed", args.seed)) if v is not None}
+    over = {k: v for k, v in (("bootstrap", args.bootstrap), ("seed", args.seed),
+                              ("headline_attention", args.headline_attention)) if v is not None}
     if over:
         cfg = config.from_dict(ReportConfig, {**config.to_dict(cfg), **over}, "report")
     index = build_report(args.scores, args.counterfactuals, args.out, cfg, args.dataset, args.second_truth)
