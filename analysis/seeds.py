@@ -159,7 +159,10 @@ def mean_metrics(metrics_by_kind: dict[str, dict[str, pd.DataFrame]], groups: di
             parts = [metrics_by_kind[k][col] for k in have]
             idx = parts[0].index
             for p in parts[1:]:
-                idx = idx.intersection(p.index)
-            frames[col] = sum(p.loc[idx] for p in parts) / len(parts)
+                idx = idx[idx.isin(p.index)]  # the first seed's order (a rule's frames stay equal to the seeds')
+            if all(p.index.equals(parts[0].index) and p.equals(parts[0]) for p in parts[1:]):
+                frames[col] = parts[0]  # the same in every seed (a rule): exactly, not up to round-off
+            else:
+                frames[col] = sum(p.loc[idx] for p in parts) / len(parts)
         out[mean_label(base, len(have))] = frames
     return out
