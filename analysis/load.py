@@ -95,6 +95,26 @@ def scores_seed(path: Path) -> int | None:
     return None
 
 
+def scores_model(path: Path) -> dict:
+    """The ``[model]`` section of a scores file's scores.config.toml ({} when it records none)."""
+    return read_toml_or_empty(path.with_name(f"{path.stem}.config.toml")).get("model", {})
+
+
+def variant_tag(model: dict, others: list[dict]) -> str:
+    """How a model config differs from the other configs of its A2A kind, as a short tag: the inputs it lacks
+    that another has (``no-lanes``: the input ablation), then any other field that differs (``hidden=64``);
+    "" when it only has more inputs than the others (the full model keeps the kind's own name)."""
+    mine = set(model.get("inputs", []))
+    union = set().union(*(set(o.get("inputs", [])) for o in others))
+    parts = [f"no-{x}" for x in sorted(union - mine)]
+    for k in sorted(set(model) | {k for o in others for k in o}):
+        if k in ("inputs", "a2a_kind"):
+            continue
+        if any(o.get(k) != model.get(k) for o in others):
+            parts.append(f"{k}={model.get(k)}")
+    return "-".join(parts)
+
+
 def seed_label(kind: str, seed: int) -> str:
     """The A2A label of one seed of a kind given with several seeds: ``transformer-seed2``."""
     return f"{kind}-seed{seed}"
@@ -125,6 +145,22 @@ def read_scores(paths: list[str | Path], cf_scenes: set[str], cf_desc: str) -> p
                              f"e.g. {ex_s!r} vs {ex_c!r}")
         frames.append(df.assign(scores_source=str(p), a2a_base=df["a2a_kind"].astype(str),
                                 train_seed=-1 if (sd := scores_seed(p)) is None else sd))
+    # models of one kind that differ beyond the seed (e.g. the input ablation without lane flags) are kinds of
+    # their own: <kind>-<how it differs>
+    models = {str(f["scores_source"].iloc[0]): scores_model(Path(f["scores_source"].iloc[0])) for f in frames}
+    by_kind: dict[str, list[dict]] = {}
+    for f in frames:
+        for k in set(f["a2a_base"]):
+            m = models[str(f["scores_source"].iloc[0])]
+            if m not in by_kind.setdefault(k, []):
+                by_kind[k].append(m)
+    for f in frames:
+        m = models[str(f["scores_source"].iloc[0])]
+        for k in set(f["a2a_base"]):
+            if len(by_kind[k]) > 1:
+                tag = variant_tag(m, [o for o in by_kind[k] if o != m])
+                lab = f"{k}-{tag}" if tag else k
+                f.loc[f["a2a_base"] == k, ["a2a_kind", "a2a_base"]] = lab
     seeds: dict[str, set[int]] = {}
     for f in frames:
         for k in set(f["a2a_base"]):

@@ -261,3 +261,21 @@ def test_the_mean_over_seeds_pseudo_kind_averages_each_scenes_metrics_where_ever
     assert label == "k (mean of 3 seeds)" and list(frames) == ["score_x"]
     np.testing.assert_allclose(frames["score_x"]["p_at_1"], [2 / 3, 1 / 3])
     np.testing.assert_allclose(frames["score_x"]["spearman"], [0.3, 0.2])
+
+
+def test_an_input_ablation_of_a_kind_is_a_kind_of_its_own_with_its_seeds(seeded, tmp_path):
+    paths, cd = seeded
+    files = []
+    for i, (inputs, seed) in enumerate([(["signals", "lanes"], 0), (["signals", "lanes"], 1), (["signals"], 0),
+                                        (["signals"], 1)]):
+        p = tmp_path / f"s{i}.parquet"
+        pd.read_parquet(paths[seed]).to_parquet(p, index=False)
+        p.with_name(f"s{i}.config.toml").write_text(f"[score]\ntrain_seed = {seed}\n[model]\n"
+                                                    f"a2a_kind = \"transformer\"\ninputs = {inputs!r}\nhidden = 32\n"
+                                                    .replace("'", '"'))
+        files.append(p)
+    a = load_inputs(files, [cd]).agents
+    assert set(a["a2a_kind"]) == {"transformer-seed0", "transformer-seed1", "transformer-no-lanes-seed0",
+                                  "transformer-no-lanes-seed1"}
+    assert S.seed_groups(a) == {"transformer": ["transformer-seed0", "transformer-seed1"],
+                                "transformer-no-lanes": ["transformer-no-lanes-seed0", "transformer-no-lanes-seed1"]}
