@@ -18,7 +18,8 @@ against "ours" and measures the Pearson again, with the report's (hierarchical) 
 - ``relation``: per relation class of the removed agent (``relation``, from the map);
 - ``effect above the floor``: only scenes where the removed agent's own simulated deletion moved the ego
   above the noise floor;
-- ``all that moved it up``: the transforms and restrictions above that raised the Pearson, together.
+- ``all that moved it up``: the transforms and the relevant-scenes restriction that raised the Pearson,
+  together (the effect-above-the-floor restriction is a sim-side one, measured alone only).
 
 :func:`conclusion` writes the paragraph from these numbers: which factors close at least half the gap to
 the paper's .477, which move it by less, and which move it away.
@@ -40,6 +41,7 @@ DENSITY_RADIUS = 50.0  # [m]
 MIN_DELTA = 1e-4  # [m] log-scale clip
 TRANSFORMS = ("per-scene normalisation of both sides", "log scale", "without the self-edge in the normaliser")
 RESTRICTIONS = ("relevant scenes", "effect above the floor")
+MIN_NAMED = 20  # scenes: a row on fewer is in the table but not named in the conclusion
 
 
 def paper_value() -> float:
@@ -129,9 +131,9 @@ def explain(agents: pd.DataFrame, attention: str, floor: float, relevant: float,
             x, y = np.log10(np.maximum(x, MIN_DELTA)), np.log10(np.maximum(y, MIN_DELTA))
         if RESTRICTIONS[0] in up:
             keep &= rel_keep
-        if RESTRICTIONS[1] in up:
-            keep &= floor_keep
-        add("all that moved it up, together: " + ", ".join(up), x, y, keep)
+        up = [k for k in up if k != RESTRICTIONS[1]]  # a sim-side restriction, not a difference of the paper's protocol
+        if up:
+            add("all that moved it up, together: " + ", ".join(up), x, y, keep)
     return rows
 
 
@@ -148,7 +150,7 @@ def conclusion(rows: list[dict]) -> str:
             continue
         name = f"{kind}: " if kind else ""
         single = [r for r in rs[1:] if not r["factor"].startswith("all that") and r["share of the gap to the paper closed"]
-                  is not None and r["scenes"] >= st.MIN_SCENES]
+                  is not None and r["scenes"] >= MIN_NAMED]
         half = [r for r in single if r["share of the gap to the paper closed"] >= 0.5]
         some = [r for r in single if 0.1 <= r["share of the gap to the paper closed"] < 0.5]
 
@@ -166,13 +168,25 @@ def conclusion(rows: list[dict]) -> str:
             s += "Closing a tenth to a half: " + "; ".join(fmt(r) for r in some) + ". "
         if not half and not some:
             s += "No single factor closes a tenth of the gap. "
+        small = [r["factor"] for r in rs[1:] if r["scenes"] < MIN_NAMED]
+        if small:
+            s += f"({len(small)} row(s) rest on fewer than {MIN_NAMED} scenes and are not named here.) "
         together = [r for r in rs if r["factor"].startswith("all that")]
         if together and together[0]["Pearson vs pred traj delta (top mode)"].ok:
             t = together[0]
             v = t["Pearson vs pred traj delta (top mode)"]
-            reach = "reaches the paper's value" if v.hi is not None and v.hi >= target else "stays below the paper's value"
-            s += (f"Together, the factors that raised it ({t['factor'].split(': ', 1)[1]}) give {v.fmt()}: it {reach}, "
-                  f"so {'they account for the gap' if v.hi is not None and v.hi >= target else 'they do not account for all of the gap'}.")
+            what = t["factor"].split(": ", 1)[1]
+            if v.n < MIN_NAMED:
+                s += f"Together, the factors that raised it ({what}) leave {v.n} scenes, too few to say."
+            elif v.value >= target:
+                s += f"Together, the factors that raised it ({what}) give {v.fmt()}, the paper's value or more: they account for the gap."
+            elif v.hi is not None and v.hi >= target:
+                s += (f"Together, the factors that raised it ({what}) give {v.fmt()}: below the paper's value, though "
+                      "its interval reaches it, so they may account for the gap; this many scenes cannot tell.")
+            else:
+                s += (f"Together, the factors that raised it ({what}) give {v.fmt()}, below the paper's value and its "
+                      f"interval: they account for {max(0.0, (v.value - ours.value) / (target - ours.value)):.0%} of the gap, "
+                      "not all of it.")
         else:
             s += "No factor raised it, so none of these accounts for the gap."
         out.append(s)
