@@ -193,7 +193,7 @@ def robustness_section(ext: External, inputs, cfg):  # noqa: ANN001, ANN201 - an
     from analysis.report import Section, noise_floor
 
     floor, _ = noise_floor(inputs.placebo, cfg)
-    rng = st.Resampler(cfg.seed, cfg.block_seconds)
+    rng = st.Resampler(cfg.seed, cfg.block_seconds, cfg.hierarchical)
     tbls = tables(ext, floor, cfg.bootstrap, rng)
     preds = sorted(set(ext.predictions["predictor"])) if len(ext.predictions) else []
     scorers = [c[6:] for c in ext.scores.columns if c.startswith("score_")]
