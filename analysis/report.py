@@ -26,6 +26,9 @@ import pandas as pd
 
 from analysis import animation, figures, paper, stats, truths
 from analysis import mechanisms as mech
+from analysis import populations as pops_mod
+from analysis import seeds as seeds_mod
+from analysis import table1 as t1x_mod
 from analysis import tables as T
 from analysis.load import Inputs, load_inputs
 from analysis.page import PARTS, Section, noise_floor  # noqa: F401 - noise_floor: callers import it from here
@@ -85,10 +88,12 @@ def _step_length(cf_dirs: tuple[str, ...]) -> float:
 
 
 def _blocks_text(cfg: ReportConfig) -> str:
+    runs = ("hierarchical: each resample draws the runs (scenario and seed) with replacement, then the blocks "
+            "within each drawn run; " if cfg.hierarchical else "")
     if cfg.block_seconds <= 0:
-        return "every scene its own block"
-    return (f"a block is the scenes of one run whose t0 falls in one {cfg.block_seconds:g} s window: several egos "
-            f"per branch time and horizons that overlap make them dependent")
+        return runs + "every scene its own block"
+    return (runs + f"a block is the scenes of one run whose t0 falls in one {cfg.block_seconds:g} s window: several "
+            f"egos per branch time and horizons that overlap make them dependent")
 
 
 def _short(s: stats.Stat) -> str:
@@ -113,10 +118,27 @@ def _versus(a: stats.Stat, b: stats.Stat) -> str:
     return "level with"
 
 
-def headline_sentences(h: T.Headline, attention: str, floor: float) -> list[str]:
+def _paired_versus(d: stats.Stat) -> str:
+    """'above' / 'below' when the paired difference's 95% interval excludes 0, else 'level with'."""
+    if d.ok and d.lo is not None and d.lo > 0:
+        return "above"
+    if d.ok and d.hi is not None and d.hi < 0:
+        return "below"
+    return "level with"
+
+
+def _signed(d: stats.Stat) -> str:
+    if not d.ok:
+        return "n/a"
+    return f"{d.value:+.2f}" + (f" [{d.lo:+.2f}, {d.hi:+.2f}]" if d.lo is not None and d.hi is not None else "")
+
+
+def headline_sentences(h: T.Headline, attention: str, floor: float, diff=None) -> list[str]:
     """The three sentences of the first screen, from the numbers of ``h``: which scorer finds the vehicle
     that matters best; how attention compares with the best rule and the random floor; how the populations
-    differ. No result is written in here: every name and number comes from ``h``."""
+    differ. No result is written in here: every name and number comes from ``h``. ``diff(a, b)``: the paired
+    difference b − a of precision@1 over all scenes of two scorer labels (a Stat); given, every comparison
+    between two scorers is that paired difference instead of whether two intervals overlap."""
     ALL = T.ALL_SCENES
     rows = [r for r in h.rows if r["population"] == ALL and r["role"] != "random"]
     ok = sorted((r for r in rows if r["precision@1"].ok), key=lambda r: -r["precision@1"].value)
@@ -148,9 +170,14 @@ def headline_sentences(h: T.Headline, attention: str, floor: float) -> list[str]
         s1 += f", tied with {_and(tied)}"
     elif len(ok) > 1:
         nxt = ok[1]
-        clear = _versus(best["precision@1"], nxt["precision@1"]) == "above"
-        s1 += (f", ahead of {nxt['scorer']} ({_short(nxt['precision@1'])})"
-               + ("; the intervals do not overlap" if clear else " though their intervals overlap"))
+        if diff is not None:
+            d = diff(nxt["scorer"], best["scorer"])
+            s1 += (f", ahead of {nxt['scorer']} ({_short(nxt['precision@1'])}) by a paired difference of {_signed(d)}"
+                   + ("" if _paired_versus(d) == "above" else ", an interval that includes 0"))
+        else:
+            clear = _versus(best["precision@1"], nxt["precision@1"]) == "above"
+            s1 += (f", ahead of {nxt['scorer']} ({_short(nxt['precision@1'])})"
+                   + ("; the intervals do not overlap" if clear else " though their intervals overlap"))
     sp = sorted((r for r in rows if r["Spearman"].ok), key=lambda r: -r["Spearman"].value)
     if sp:
         who = "it also ranks" if sp[0]["scorer"] == best["scorer"] else f"{sp[0]['scorer']} ranks"
@@ -166,7 +193,11 @@ def headline_sentences(h: T.Headline, attention: str, floor: float) -> list[str]
         if not r["precision@1"].ok:
             clauses.append(f"n/a{' with ' + who if who else ''} ({r['precision@1'].reason})")
             continue
-        v = [f"{_versus(r['precision@1'], rule['precision@1'])} the best rule"] if rule else []
+        if rule and diff is not None:
+            d = diff(rule["scorer"], r["scorer"])
+            v = [f"{_paired_versus(d)} the best rule (paired difference {_signed(d)})"]
+        else:
+            v = [f"{_versus(r['precision@1'], rule['precision@1'])} the best rule"] if rule else []
         fv = _versus(r["precision@1"], rnd["precision@1"])
         v.append({"above": "above the random floor", "below": "below the random floor"}.get(
             fv, "not distinguishable from the random floor"))
@@ -256,18 +287,19 @@ def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | No
             second_truth: tuple[pd.DataFrame, pd.DataFrame, str] | None = None) -> tuple[list[Section], dict]:
     """Compute every section; figures are written as PNG files into ``out_figs``. ``second_truth``: another
     report's headline, sparsity and truth label (:func:`analysis.truths.read_second_truth`)."""
-    rng = stats.Resampler(cfg.seed, cfg.block_seconds)
+    rng = stats.Resampler(cfg.seed, cfg.block_seconds, cfg.hierarchical)
     floor, floor_text = noise_floor(inputs.placebo, cfg)
     ctx = T.Ctx(cfg.bootstrap, rng, cfg.attention, floor, cfg.relevant_attention)
     agents, ra = inputs.agents, inputs.remove_all
     kinds = sorted(set(agents["a2a_kind"]) | set(ra["a2a_kind"])) or ["(none)"]
     figs: dict[str, bytes] = {}
-    t1m, t1r, t1s, t2, t3, t7, t8, t9, tj = [], [], [], [], [], [], [], [], []
+    t1m, t1r, t1s, t2, t3, t7, t8, t9, tj, t1x = [], [], [], [], [], [], [], [], [], []
     metrics_by_kind: dict[str, dict[str, pd.DataFrame]] = {}
     for kind in kinds:
         a, r = agents[agents["a2a_kind"] == kind], ra[ra["a2a_kind"] == kind]
         t1m += _with_kind(kind, T.table1_model(a, r, ctx))
         t1r += _with_kind(kind, T.table1_ranks(a, ctx))
+        t1x += t1x_mod.explain(a, cfg.attention, floor, cfg.relevant_attention, cfg.bootstrap, rng, kind)
         s1 = T.table1_sim(a, r, ctx)
         t1s += _with_kind(kind, s1)
         t2 += _with_kind(kind, T.table2(a, ctx))
@@ -292,9 +324,25 @@ def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | No
         figs[f"model_vs_sim{sfx}.png"] = figures.model_vs_sim_scatter(a, floor)
 
     # the first screen: every scorer per population against the random floor, the paper's protocol beside it
-    hl = T.headline(agents, metrics_by_kind, ctx, cfg.bootstrap, cfg.seed)
+    split, split_text = pops_mod.leader_split(agents, floor)
+    seed_means = seeds_mod.mean_metrics(metrics_by_kind, seeds_mod.seed_groups(agents))
+    hl = T.headline(agents, {**metrics_by_kind, **seed_means}, ctx, cfg.bootstrap, cfg.seed, lead=split)
     figs["headline.png"] = figures.headline(hl)
-    answer = headline_sentences(hl, cfg.attention, floor)
+    head_att, secondary = _headline_attention(cfg, hl)
+    paired_pops = [*split, (T.ALL_SCENES, set(agents["scene_id"]))]
+    paired = pops_mod.paired_rows({**metrics_by_kind, **seed_means}, paired_pops, head_att, cfg.bootstrap, rng)
+    answer = (pops_mod.lead_sentences(hl, paired, head_att, split_text, secondary, only=list(seed_means) or None)
+              + headline_sentences(hl, head_att, floor, _paired_p1(metrics_by_kind, set(agents["scene_id"]),
+                                                                   cfg.bootstrap, rng)))
+    detect = []
+    for kind in kinds:
+        a = agents[agents["a2a_kind"] == kind]
+        cols = [*T.scorer_columns(a), *(c for _, c in T.PRED_DELTAS[:1] if c in a and a[c].notna().any())]
+        detect += [{"A2A": kind, **r} for r in pops_mod.detection_rows(a, cols, paired_pops, floor, cfg.bootstrap,
+                                                                         rng, cfg.seed)]
+    seed_tables = _seed_tables(agents, hl, t7, detect, t1x, head_att, secondary, paired_pops, cfg, rng)
+    if seed_tables:
+        answer[len(answer) - 3:len(answer) - 3] = seed_tables.pop()
 
     # why a vehicle matters: relation classes and the ego's state (older scores files: labels from the dataset)
     mech_agents, extra_notes = agents, []
@@ -339,10 +387,12 @@ def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | No
     att = cfg.attention
     sparsity_rows = T.sparsity(inputs.cf, floor)
     auroc_n = stats.auroc_resamples(cfg.bootstrap, int(np.isfinite(a0["sim_traj_delta"].to_numpy(float)).sum()))
-    pop_names = [f"{n} ({c} scenes)" if c else f"{n} (no scenes)" for n, c in hl.populations if n != T.ALL_SCENES]
+    pop_names = [f"{n} ({c} scenes)" if c else f"{n} (no scenes)" for n, c in hl.populations
+                 if n not in (T.ALL_SCENES, pops_mod.BEYOND, pops_mod.LEADER)]
     answer_section = Section(
         "The answer",
-        f"Populations: every generated family and every imported scenario, by the scenario name: {', '.join(pop_names)}. "
+        f"Populations: beyond the leader and the leader ({split_text}; on the leader the lane rule scores 1 by "
+        f"construction); every generated family and every imported scenario, by the scenario name: {', '.join(pop_names)}. "
         f"precision@1 and Spearman per scene as in section 7 (deltas at or below the noise floor, {floor:.3g} m, count as 0; "
         f"a scene with no delta above it is not judged); intervals: 95% bootstrap over the population's blocks of scenes "
         f"({_blocks_text(cfg)}). The random "
@@ -353,12 +403,18 @@ def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | No
         f"(Table 1, k = 1, section 1), beside the same attention against the sim traj delta (section 2).",
         [T.Table("headline", "The numbers of the figure", ["population", "scorer", "A2A", "scenes", "precision@1", "Spearman"],
                  hl.rows),
+         T.Table("paired", "The answer's comparisons as paired differences on the same scenes (B − A per scene, "
+                 "mean with its hierarchical 95% interval)", pops_mod.PAIRED_COLUMNS, paired,
+                 empty="the inputs lack the scorers compared"),
+         *seed_tables,
          T.Table("headline_protocol", "The paper's protocol per population",
                  ["population", "A2A", "scenes", "Pearson vs pred traj delta (the paper's protocol)",
                   "Pearson vs sim traj delta", "paper (Table 1, k = 1)"], hl.protocol)],
         [("headline.png", "Left and middle: every scorer's precision@1 and per-scene Spearman against the simulated truth, "
-                          "one marker per population (black diamond: all scenes) with its 95% interval; the last row is a "
-                          "random scorer, the floor (dotted line: its all-scenes expectation). Right: the paper's protocol "
+                          "one marker per population (the large diamond: beyond the leader, the scenes where the vehicle that "
+                          "mattered most is not the ego's leader, the population the answer leads with; black: all "
+                          "scenes) with its 95% interval; the last row is a "
+                          "random scorer, the floor (dotted line: its expectation beyond the leader). Right: the paper's protocol "
                           "(hollow: the most attended vehicle's attention against the model's own pred traj delta) beside "
                           "the same attention against the simulated delta (filled)."),
          ("mechanisms.png", "Why a vehicle matters (section 10): left, the share of all the simulated effect mass by the "
@@ -385,6 +441,18 @@ def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | No
                  T.Table("table1_ranks", "Table 1 as ranks", list(t1r[0].keys()), t1r)],
                 lead="What the paper measured: how well the attention an agent gets predicts how much the model's own "
                      "prediction changes when that agent is deleted.", part="paper"),
+        Section("1b. Table 1 explained",
+                t1x_mod.conclusion(t1x) + " Each row changes one thing against ours (the k = 1 row of section 1: "
+                "the most attended agent's normalised attention against the model's own top-mode pred traj delta, "
+                "Pearson pooled over scenes) and measures it again; 'share of the gap closed' = (row − ours) / "
+                f"(paper {t1x_mod.paper_value():.3f} − ours). Per-scene normalisation: both sides divided by the mean "
+                "over the scene's agents; log scale: log10, deltas clipped at 0.1 mm; without the self-edge: γ̂ / (1 − "
+                "self share) per layer; density: other scored agents within 50 m at t0; relation: the removed agent's "
+                "class from the map; the last row combines the factors that raised the Pearson.",
+                [T.Table("table1_explained", "Table 1, k = 1: from ours towards the paper's, one factor at a time",
+                         t1x_mod.COLUMNS, t1x)],
+                lead="Why our Table 1 Pearson is weaker than the paper's: which differences of protocol account for the "
+                     "gap, each measured.", part="paper"),
         Section("2. The same removals against the simulation",
                 "Attention against the sim traj delta (mean L2 of the ego centre between the control branch and the branch with the agent "
                 "deleted, over the common steps). The counterfactual error delta is ADE(model prediction after the deletion, the simulated "
@@ -432,7 +500,10 @@ def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | No
                 f"from x and distance (the nearest vehicle ahead first); the others come from the scores file.",
                 [T.Table("sim_sparsity", "How sparse the simulated ground truth is", ["quantity", "value", "count"],
                          sparsity_rows),
-                 T.Table("scorers_vs_sim", "Scorers against the simulation", list(t7[0].keys()) if t7 else ["A2A", "scorer"], t7)],
+                 T.Table("scorers_vs_sim", "Scorers against the simulation", list(t7[0].keys()) if t7 else ["A2A", "scorer"], t7),
+                 T.Table("scorers_ap_f1", "Average precision and best-threshold F1 for 'this deletion moves the ego above "
+                         "the floor' (HOIST's metrics), beside the pooled AUROC, per population",
+                         pops_mod.AP_COLUMNS, detect)],
                 [(f, k + "precision@1 of every scorer (attention in orange).") for f, k in fk("scorers_precision_at_1")]
                 + [(f, k + "Spearman per scene of every scorer.") for f, k in fk("scorers_spearman")],
                 lead="Every scorer against the simulated truth over all scenes, with every ranking metric, and how sparse "
@@ -490,6 +561,71 @@ def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | No
             "extra_notes": extra_notes,
             "scenes": int(agents["scene_id"].nunique()), "agents": len(agents)}
     return sections, meta
+
+
+ATTENTION_FAMILY = ("attention_", "rollout", "softmax")
+
+
+def _paired_p1(metrics_by_kind: dict[str, dict[str, pd.DataFrame]], scenes: set, n_boot: int, rng):
+    """diff(a, b) for :func:`headline_sentences`: the paired precision@1 difference b − a over ``scenes`` of two
+    headline labels (``name`` or ``name · kind``)."""
+    frames: dict[str, pd.DataFrame] = {}
+    for kind, metrics in metrics_by_kind.items():
+        for col, m in metrics.items():
+            name = col.removeprefix("score_")
+            frames.setdefault(name, m)
+            frames[f"{name} · {kind}"] = m
+
+    def diff(a: str, b: str) -> stats.Stat:
+        if a not in frames or b not in frames:
+            return stats.Stat.na(f"no per-scene values of {a if a not in frames else b}")
+        pop = [(T.ALL_SCENES, scenes)]
+        rows = pops_mod.paired_rows({"": {"score_a": frames[a], "score_b": frames[b]}}, pop, "b", n_boot, rng,
+                                    pairs=[("a", "b")])
+        return next(r["B − A"] for r in rows if r["metric"] == "precision@1")
+    return diff
+
+
+def _seed_tables(agents: pd.DataFrame, hl: T.Headline, t7: list[dict], detect: list[dict], t1x: list[dict],
+                 head_att: str, secondary: list[str], pops: list[tuple[str, set]], cfg: ReportConfig, rng) -> list:
+    """When a kind comes with several training seeds: the tables of the mean over seeds and the spread, the
+    stability table, and (last, popped by the caller) the answer's sentences about them; [] otherwise."""
+    groups = seeds_mod.seed_groups(agents)
+    if not groups:
+        return []
+    att_cols = [f"score_{n}" for n in [head_att, *secondary] if f"score_{n}" in agents]
+    stab = seeds_mod.stability(agents, groups, att_cols, pops, cfg.bootstrap, rng)
+    specs = [("seeds_headline", "The headline over seeds: mean, sd, min and max of the seeds' values",
+              hl.rows, ["population", "scorer"], ["precision@1", "Spearman"]),
+             ("seeds_scorers_vs_sim", "Scorers against the simulation over seeds", t7, ["scorer"],
+              ["precision@1", "Spearman", "NDCG@3", "pooled AUROC (delta > floor)"]),
+             ("seeds_ap_f1", "Average precision and best-threshold F1 over seeds", detect, ["population", "scorer"],
+              ["average precision", "best-threshold F1"]),
+             ("seeds_table1_explained", "Table 1 explained, over seeds", t1x, ["factor"],
+              ["Pearson vs pred traj delta (top mode)"])]
+    tables: list = []
+    over_head = []
+    for name, title, rows, keys, metrics in specs:
+        over = seeds_mod.over_seeds(rows, groups, keys, metrics)
+        over_head = over if name == "seeds_headline" else over_head
+        tables.append(T.Table(name, title, seeds_mod.columns(keys, metrics), over))
+    seeds_text = ", ".join(f"{b} ({', '.join(k)})" for b, k in groups.items())
+    tables.append(T.Table("stability", f"Stability across training seeds ({seeds_text}): per pair of seeds, the "
+                          "per-scene Spearman between their scores of the same vehicles and the share of scenes whose "
+                          "top-scored vehicle is the same", seeds_mod.STABILITY_COLUMNS, stab))
+    tables.append(seeds_mod.sentences(over_head, stab, head_att, pops_mod.BEYOND))
+    return tables
+
+
+def _headline_attention(cfg: ReportConfig, hl: T.Headline) -> tuple[str, list[str]]:
+    """The attention scorer the answer names (``[report] headline_attention``, else ``attention``) and the other
+    attention variants of the inputs (secondary); refused in one line when the inputs have no such scorer."""
+    names = list(dict.fromkeys(r["scorer"].split(" · ")[0] for r in hl.rows if r["role"] == "model"))
+    chosen = cfg.headline_attention or cfg.attention
+    if cfg.headline_attention and names and chosen not in names:
+        raise ValueError(f"report.headline_attention = {chosen!r}: no such scorer in the scores files "
+                         f"(they hold {', '.join(names)})")
+    return chosen, [n for n in names if n != chosen and n.startswith(ATTENTION_FAMILY)]
 
 
 def _prepare_out(out: Path) -> None:

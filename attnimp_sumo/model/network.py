@@ -151,7 +151,8 @@ class AttentionRecord:
 
     dst, src (E,) long; vectors (E, hidden) = g(i, j) as docs/DESIGN.md defines it; weights (E, heads)
     softmax weights (transformer) or None (lanegcn); aggregate (A, hidden) = sum_j g(i, j), the layer's
-    aggregated message (lanegcn) / attention output before the residual (transformer).
+    aggregated message (lanegcn) / attention output before the residual (transformer); paper (E,) the norm
+    of the paper's transformer attention vector (``layers.paper_vector_norms``, transformer) or None.
     """
 
     dst: torch.Tensor
@@ -159,6 +160,7 @@ class AttentionRecord:
     vectors: torch.Tensor
     weights: torch.Tensor | None
     aggregate: torch.Tensor
+    paper: torch.Tensor | None = None
 
 
 @dataclasses.dataclass
@@ -283,6 +285,37 @@ class Predictor(nn.Module):
         a2a = Edges(i, j, torch.cat([rel, torch.cos(dyaw)[:, None], torch.sin(dyaw)[:, None], *lane_feat], 1))
         return {"a2m": a2m, "m2a": m2a, "a2a": a2a}
 
+    def encode(self, batch: Batch, agent_mask: torch.Tensor | None = None, return_attention: bool = False
+               ) -> tuple[torch.Tensor, torch.Tensor, list[AttentionRecord], dict[str, Edges]]:
+        """The trunk (everything before the head): (agent features (A, n) after A2A, lane node features
+        (N, n) after M2M, one AttentionRecord per A2A layer if ``return_attention`` else [], the edges).
+        Reads the history length only (the future length is the head's); ``agent_mask`` as in forward."""
+        if batch.actor_input.shape[2] != self.cfg.history_steps:
+            raise ValueError(f"batch: {batch.actor_input.shape[2]} history steps, the model expects "
+                             f"{self.cfg.history_steps}")
+        if agent_mask is not None and agent_mask.shape != (batch.num_agents,):
+            raise ValueError(f"agent_mask: expected shape ({batch.num_agents},), got {tuple(agent_mask.shape)}")
+        edges = self.edges(batch, agent_mask)
+        actors = self.actor_net(actor_input(batch, self.cfg), batch.agent_size, batch.agent_type)  # (A, n)
+        nodes = self.map_net(batch)  # (N, n)
+        for layer in self.a2m:
+            nodes = layer(nodes, actors, edges["a2m"])[0]
+        nodes = self.m2m(nodes, batch)
+        for layer in self.m2a:
+            actors = layer(actors, nodes, edges["m2a"])[0]
+        records: list[AttentionRecord] = []
+        e = edges["a2a"]
+        for layer in self.a2a:
+            if isinstance(layer, Att):
+                actors, g, agg = layer(actors, actors, e)
+                w = None
+                paper = None
+            else:
+                actors, g, w, agg, paper = layer(actors, e, paper=return_attention)
+            if return_attention:
+                records.append(AttentionRecord(e.dst, e.src, g, w, agg, paper))
+        return actors, nodes, records, edges
+
     def forward(self, batch: Batch, agent_mask: torch.Tensor | None = None,
                 return_attention: bool = False) -> ModelOutput:
         """Predict K trajectories for every agent of the batch.
@@ -296,26 +329,7 @@ class Predictor(nn.Module):
                 f"batch: {batch.actor_input.shape[2]} history / {batch.fut_xy.shape[1]} future steps, the model "
                 f"expects {cfg.history_steps} / {cfg.future_steps}"
             )
-        if agent_mask is not None and agent_mask.shape != (batch.num_agents,):
-            raise ValueError(f"agent_mask: expected shape ({batch.num_agents},), got {tuple(agent_mask.shape)}")
-        edges = self.edges(batch, agent_mask)
-        actors = self.actor_net(actor_input(batch, cfg), batch.agent_size, batch.agent_type)  # (A, n)
-        nodes = self.map_net(batch)  # (N, n)
-        for layer in self.a2m:
-            nodes = layer(nodes, actors, edges["a2m"])[0]
-        nodes = self.m2m(nodes, batch)
-        for layer in self.m2a:
-            actors = layer(actors, nodes, edges["m2a"])[0]
-        records: list[AttentionRecord] = []
-        e = edges["a2a"]
-        for layer in self.a2a:
-            if isinstance(layer, Att):
-                actors, g, agg = layer(actors, actors, e)
-                w = None
-            else:
-                actors, g, w, agg = layer(actors, e)
-            if return_attention:
-                records.append(AttentionRecord(e.dst, e.src, g, w, agg))
+        actors, _, records, _ = self.encode(batch, agent_mask, return_attention)
         anchor = None
         if cfg.cv_anchor:  # constant velocity in the agent's own frame: (v t, 0)
             valid = batch.hist_valid
