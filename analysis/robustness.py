@@ -167,7 +167,7 @@ def model_vs_sim_rows(ps: pd.DataFrame, floor: float, n_boot: int, rng: st.Resam
             {"predictor": pred, "comparison": "Pearson of log10 deltas (clipped at 0.1 mm), every leave-one-out",
              "value": st.pearson(np.log10(np.maximum(p, 1e-4)), np.log10(np.maximum(sim, 1e-4)), sid, n_boot, rng)},
             {"predictor": pred, "comparison": "pooled Spearman, every leave-one-out",
-             "value": st.pearson(st._avg_rank(p), st._avg_rank(sim), sid, n_boot, rng)},
+             "value": st.pearson(st.avg_rank(p), st.avg_rank(sim), sid, n_boot, rng)},
             {"predictor": pred, "comparison": "pooled AUROC for sim delta > floor",
              "value": st.auroc(p, sim > floor, sid, n_boot, rng)},
             {"predictor": pred, "comparison": "precision@1: its largest removal effect is the sim's",
