@@ -219,7 +219,7 @@ class SceneScorerNet(nn.Module):
         e = edges["a2a"]
         for m2a, a2a in zip(self.head_m2a, self.head_a2a, strict=True):
             actors = m2a(actors, nodes, edges["m2a"])[0]
-            actors, g_last, w_last, _ = a2a(actors, e)
+            actors, g_last, w_last, _, _ = a2a(actors, e)
         ego = batch.agent_offset[batch.agent_scene]  # (A,) the ego of each agent's scene
         n = actors.shape[1]
         g = torch.zeros(actors.shape[0], n)
