@@ -8,6 +8,7 @@ from pathlib import Path
 
 from attnimp_sumo.cli import args as args_
 from attnimp_sumo.common.config import load_section, read_config, write_config
+from attnimp_sumo.scoring.readouts import READOUTS
 
 DESCRIPTION = """\
 Score every scene of DATASET_DIR with the predictor of CKPT and write one Parquet table
@@ -28,6 +29,14 @@ pred_error_delta [m] (ADE vs the factual future), pred_angular_delta [rad], pred
 top-mode prediction after the removal) and pred_before_x/_y (before). The remove_all row holds the deltas
 of removing every other agent and gamma_* = the attention removed (1 - self share). Undefined values are
 null, never NaN. The resolved config is written beside the table (scores.config.toml).
+
+Read-outs (--readouts; docs/DESIGN.md "Read-outs per scene"): "all" (default) computes everything on every
+scene; "report" leaves out saliency and the supervised scorer (null), which the report compares with the
+simulation only on judged scenes; "paper" also removes only the paper's top-k agents (ranked 1..3 by
+attention_last, _max or _mean) and every other agent at once, so the other agents' model-side columns and
+model_loo are null. --judged FILE names scenes that get every read-out whatever --readouts says (a study
+passes the scenes its counterfactual stage re-simulates). --scenes-file FILE scores only the scenes it names
+(every one must be in the dataset); --sample N scores N scenes spread evenly over the split.
 
 With --supervised SUP.pt (a checkpoint of `attnimp train-scorer`) the scorer `supervised` is added
 (score_supervised: the predicted log10 of the simulated traj delta [m]; rank_supervised). It is refused
@@ -51,6 +60,15 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "shared cores a second thread made scoring 5x slower)")
     p.add_argument("--supervised", metavar="SUP_PT", help="a supervised scorer of `attnimp train-scorer` "
                    "(OUT/supervised.pt) trained with CKPT: adds score_supervised / rank_supervised")
+    p.add_argument("--scenes-file", metavar="FILE", help="score only these scenes (parquet or csv with a scene_id "
+                   "column, e.g. a run's scenes.parquet); an id the dataset lacks is refused")
+    p.add_argument("--sample", type=args_.non_negative_int, default=0, metavar="N",
+                   help="score N scenes spread evenly over the split (every scenario represented; 0 = all)")
+    p.add_argument("--readouts", choices=READOUTS, default="all",
+                   help="what every scene gets (default all): paper = attention, baselines and the paper's top-k "
+                        "removals; report = + every single removal; all = + saliency and the supervised scorer")
+    p.add_argument("--judged", metavar="FILE", help="scenes (a scene_id column) that get every read-out whatever "
+                   "--readouts says: the scenes the counterfactual stage re-simulates")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=main)
 
@@ -61,6 +79,7 @@ def main(args: argparse.Namespace) -> int:
     from attnimp_sumo.common.config import ImportanceConfig
     from attnimp_sumo.model.checkpoints import load_checkpoint
     from attnimp_sumo.model.score_dataset import config_path, write_scores
+    from attnimp_sumo.scenes.selection import read_scene_ids, select_scenes
     from attnimp_sumo.scenes.shards import read_index
 
     data = read_config(args.config, ("importance", "score"))
@@ -73,9 +92,9 @@ def main(args: argparse.Namespace) -> int:
     if out.exists() and not config_path(out).is_file():  # only a scores file this command wrote is replaced
         raise ValueError(f"{out}: exists and was not written by `attnimp score` (no {config_path(out).name} "
                          f"beside it); choose a new --out")
-    index = read_index(args.dataset)
-    if args.split:
-        index = index[index["split"] == args.split]
+    index = select_scenes(read_index(args.dataset), split=args.split, scenes_file=args.scenes_file,
+                          sample=args.sample, dataset=args.dataset)
+    judged = set(read_scene_ids(args.judged)) if args.judged else None
     if index.empty:
         raise ValueError(f"{args.dataset}: no scenes to score" + (f" in split {args.split!r}" if args.split else "")
                          + " (`attnimp dataset info` lists the splits)")
@@ -89,17 +108,23 @@ def main(args: argparse.Namespace) -> int:
         supervised = load_scorer(args.supervised)
         supervised.check_predictor(model, args.checkpoint)
         supervised.check_dataset(args.dataset)
+    chosen = None if args.scenes_file is None and not args.sample else set(index["scene_id"].astype(str))
     n = write_scores(model, args.dataset, out, cfg, args.split, args.batch_size, total=len(index),
-                     progress=not args.quiet, supervised=supervised)
+                     progress=not args.quiet, supervised=supervised, scene_ids=chosen, readouts=args.readouts,
+                     judged=judged)
     write_config(config_path(out), {
         "importance": cfg,
         "score": {"checkpoint": str(Path(args.checkpoint).resolve()), "dataset": str(Path(args.dataset).resolve()),
                   "split": args.split or "", "batch_size": args.batch_size, "a2a_kind": model.cfg.a2a_kind,
-                  "supervised": str(Path(args.supervised).resolve()) if args.supervised else ""},
+                  "supervised": str(Path(args.supervised).resolve()) if args.supervised else "",
+                  "scenes_file": str(Path(args.scenes_file).resolve()) if args.scenes_file else "",
+                  "sample": args.sample, "readouts": args.readouts,
+                  "judged": str(Path(args.judged).resolve()) if args.judged else "",
+                  "full_scenes": n.get("full_scenes", n["scenes"])},
         "model": model.cfg,
     })
-    print(f"{out}: {n['scenes']} scenes, {n['agent_rows']} agent rows (+{n['scenes']} remove_all rows)",
-          file=sys.stderr)
+    print(f"{out}: {n['scenes']} scenes ({n.get('full_scenes', n['scenes'])} with every read-out, the others "
+          f"{args.readouts!r}), {n['agent_rows']} agent rows (+{n['scenes']} remove_all rows)", file=sys.stderr)
     return 0
 
 

@@ -49,7 +49,11 @@ from attnimp_sumo.common.scene import Scene
 from attnimp_sumo.common.schemas import AGGREGATIONS
 from attnimp_sumo.model.batch import Batch, collate
 from attnimp_sumo.model.network import ModelOutput, Predictor
-from attnimp_sumo.model.shared_removal import shared_removal_modes, shared_removals  # noqa: F401 (tests, bench)
+from attnimp_sumo.model.shared_removal import (  # noqa: F401 (shared_removals: tests, bench)
+    FactualCache,
+    shared_removal_modes,
+    shared_removals,
+)
 from attnimp_sumo.scoring.attention import (
     ALL_REMOVED,
     FACTUAL,
@@ -151,31 +155,44 @@ def _layer_arrays(rec: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndar
 
 
 REMOVAL_METHODS = ("shared", "masked")
+Preds = dict[tuple[int, int], tuple[np.ndarray, np.ndarray]]  # (scene, removal) -> (modes (K, F, 2), probs (K,))
 
 
 def run_removals(model: Predictor, scenes: Sequence[Scene], max_copies: int = 256,
-                 min_angle_displacement: float = 0.5, method: str = "shared") -> list[ModelView]:
-    """Attention and every model-side removal of ``scenes`` (each leave-one-out and the remove-all).
+                 min_angle_displacement: float = 0.5, method: str = "shared",
+                 every_removal: Sequence[bool] | None = None) -> list[ModelView]:
+    """Attention and the model-side removals of ``scenes`` (each leave-one-out and the remove-all).
 
     ``masked``: every removal is a masked copy of its scene (collate n copies, mask one agent each), all
     copies of all scenes in as few batched forward passes as ``max_copies`` per pass allows. ``shared``
     (default, same numbers): the factual pass once per scene, then all its removal copies batched by
     :func:`shared_removals`, which recomputes only what a removal can change; checked against the factual
     pass of the model itself (a mismatch > 1e-4 m falls back to ``masked`` for that scene, with a warning).
+
+    ``every_removal`` (per scene; default all True): False removes only the paper's top-k agents
+    (:func:`attnimp_sumo.scoring.readouts.paper_removals`, chosen on the factual attention) and every other
+    agent at once; the other agents' rows of pred_after, the deltas and the modes are NaN.
     """
     if method not in REMOVAL_METHODS:
         raise ValueError(f"removal method: expected one of {REMOVAL_METHODS}, got {method!r}")
-    preds: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}  # (modes (K, F, 2), probs (K,))
+    every = [True] * len(scenes) if every_removal is None else list(every_removal)
+    if len(every) != len(scenes):
+        raise ValueError(f"every_removal: {len(every)} flags for {len(scenes)} scenes")
+    preds: Preds = {}
     attn: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray | None]] = {}
     was_training = model.training
     model.eval()
     try:
         with torch.no_grad():
             if method == "masked":
-                _masked_passes(model, scenes, max_copies, preds, attn)
+                jobs = [(s, sc, removal_copies(sc.num_agents) if every[s] else removal_copies(sc.num_agents)[:1])
+                        for s, sc in enumerate(scenes)]
+                _masked_passes(model, jobs, max_copies, preds, attn)
+                _masked_passes(model, [(s, sc, _paper_copies(sc, attn[s][0])) for s, sc in enumerate(scenes)
+                                       if not every[s]], max_copies, preds, attn)
             else:
                 for s, sc in enumerate(scenes):
-                    _shared_scene(model, sc, s, max_copies, preds, attn)
+                    _shared_scene(model, sc, s, max_copies, preds, attn, every[s])
     finally:
         model.train(was_training)
     views = []
@@ -183,10 +200,13 @@ def run_removals(model: Predictor, scenes: Sequence[Scene], max_copies: int = 25
         gamma, mats, soft = attn[s]
         hat, self_share = normalise_gamma(gamma)
         modes_b, probs_b = preds[(s, FACTUAL)]
-        rows = [preds[(s, j)] for j in range(1, sc.num_agents)] + [preds[(s, ALL_REMOVED)]]
+        missing = (np.full_like(modes_b, np.nan), np.full_like(probs_b, np.nan))
+        rows = [preds.get((s, j), missing) for j in range(1, sc.num_agents)] + [preds[(s, ALL_REMOVED)]]
         modes_a, probs_a = np.stack([m for m, _ in rows]), np.stack([p for _, p in rows])
         before = modes_b[probs_b.argmax()]
-        after = modes_a[np.arange(len(modes_a)), probs_a.argmax(axis=1)]
+        done = np.isfinite(probs_a).all(axis=1)
+        best = np.where(done, np.nan_to_num(probs_a, nan=0.0).argmax(axis=1), 0)
+        after = modes_a[np.arange(len(modes_a)), best]
         traj, err, ang = removal_deltas(before, after, sc.fut_xy[0].astype(np.float64), sc.fut_valid[0],
                                         min_angle_displacement)
         matched, weighted = mode_deltas(modes_b, probs_b, modes_a, probs_a)
@@ -196,20 +216,29 @@ def run_removals(model: Predictor, scenes: Sequence[Scene], max_copies: int = 25
     return views
 
 
-def _masked_passes(model: Predictor, scenes: Sequence[Scene], max_copies: int,
-                   preds: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]], attn: dict[int, Any],
-                   first: int = 0) -> None:
-    """Fill preds[(scene index, removal)] and attn[scene index] (scene indices from ``first``) by masked copies."""
-    copies = [(first + s, r, m) for s, sc in enumerate(scenes) for r, m in removal_copies(sc.num_agents)]
+def _paper_copies(sc: Scene, gamma: np.ndarray) -> list[tuple[int, np.ndarray]]:
+    """The removal copies of the paper's top-k agents (by the factual ``gamma`` (L, A)) and the remove-all."""
+    from attnimp_sumo.scoring.readouts import paper_removals
+
+    xy = sc.hist_xy[1:, -1].astype(np.float64)
+    chosen = set(paper_removals(normalise_gamma(gamma)[0], np.hypot(xy[:, 0], xy[:, 1])))
+    return [(r, m) for r, m in removal_copies(sc.num_agents)[1:] if r in chosen or r == ALL_REMOVED]
+
+
+def _masked_passes(model: Predictor, jobs: Sequence[tuple[int, Scene, list[tuple[int, np.ndarray]]]],
+                   max_copies: int, preds: Preds, attn: dict[int, Any]) -> None:
+    """Fill preds[(scene index, removal)] and attn[scene index] by masked copies: ``jobs`` = (scene index,
+    scene, its copies (removal, keep mask))."""
+    copies = [(s, sc, r, m) for s, sc, cps in jobs for r, m in cps]
     for start in range(0, len(copies), max_copies):
         chunk = copies[start:start + max_copies]
-        batch = collate([scenes[s - first] for s, _, _ in chunk])
-        mask = torch.from_numpy(np.concatenate([m for _, _, m in chunk]))
+        batch = collate([sc for _, sc, _, _ in chunk])
+        mask = torch.from_numpy(np.concatenate([m for _, _, _, m in chunk]))
         out = model(batch, agent_mask=mask, return_attention=True)
         modes, probs = ego_modes(out, batch)
         off = batch.agent_offset.numpy()
         layers = [_layer_arrays(rec) for rec in out.attention or []]
-        for c, (s, r, _) in enumerate(chunk):
+        for c, (s, _, r, _) in enumerate(chunk):
             preds[(s, r)] = (modes[c], probs[c])
             if r == FACTUAL:
                 attn[s] = _factual_attention(layers, int(off[c]), int(off[c + 1]))
@@ -219,15 +248,24 @@ _VERIFIED: weakref.WeakSet[Any] = weakref.WeakSet()  # models whose shared-prefi
 _DISAGREES: weakref.WeakSet[Any] = weakref.WeakSet()
 
 
-def _shared_scene(model: Predictor, sc: Scene, s: int, max_copies: int,
-                  preds: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]], attn: dict[int, Any]) -> None:
+def _shared_scene(model: Predictor, sc: Scene, s: int, max_copies: int, preds: Preds, attn: dict[int, Any],
+                  every: bool = True) -> None:
+    def fallback() -> None:
+        _masked_passes(model, [(s, sc, removal_copies(sc.num_agents) if every else removal_copies(sc.num_agents)[:1])],
+                       max_copies, preds, attn)
+        if not every:
+            _masked_passes(model, [(s, sc, _paper_copies(sc, attn[s][0]))], max_copies, preds, attn)
+
     if model in _DISAGREES:
-        _masked_passes(model, [sc], max_copies, preds, attn, s)
+        fallback()
         return
     copies = removal_copies(sc.num_agents)  # the first is the factual copy
+    if not every:
+        copies = copies[:1]
     keep = np.stack([m for _, m in copies])
     records: list[Any] = []
-    parts = [shared_removal_modes(model, sc, keep[i:i + max_copies], records if i == 0 else None)
+    cache = FactualCache()  # the factual pass once, whatever the number of chunks
+    parts = [shared_removal_modes(model, sc, keep[i:i + max_copies], records if i == 0 else None, cache)
              for i in range(0, len(keep), max_copies)]
     modes, probs = np.concatenate([m for m, _ in parts]), np.concatenate([p for _, p in parts])
     got = modes[np.arange(len(modes)), probs.argmax(axis=1)]
@@ -243,11 +281,19 @@ def _shared_scene(model: Predictor, sc: Scene, s: int, max_copies: int,
             warnings.warn(f"scene {sc.scene_id}: the shared-prefix removal disagrees with the model's own pass "
                           "(has model.py changed?); using the masked batch", RuntimeWarning, stacklevel=3)
             _DISAGREES.add(model)
-            _masked_passes(model, [sc], max_copies, preds, attn, s)
+            fallback()
             return
         if sc.num_agents >= 3:
             _VERIFIED.add(model)
     attn[s] = fact
+    if not every:  # the paper's top-k removals, chosen on the factual attention, from the same factual pass
+        more = _paper_copies(sc, fact[0])
+        keep_more = np.stack([m for _, m in more])
+        parts = [shared_removal_modes(model, sc, keep_more[i:i + max_copies], None, cache)
+                 for i in range(0, len(keep_more), max_copies)]
+        copies = copies + more
+        modes = np.concatenate([modes, *[m for m, _ in parts]])
+        probs = np.concatenate([probs, *[p for _, p in parts]])
     for c, (r, _) in enumerate(copies):
         preds[(s, r)] = (modes[c], probs[c])
 
@@ -367,15 +413,31 @@ def scorers(a2a_kind: str, cfg: ImportanceConfig | None = None) -> dict[str, Cal
     return out
 
 
-def score_scenes(model: Predictor, scenes: Sequence[Scene], cfg: ImportanceConfig | None = None
-                 ) -> list[tuple[ModelView, dict[str, np.ndarray]]]:
-    """(view, {scorer name: (A-1,) scores}) of each scene: one batched removal pass + one saliency pass."""
+def score_scenes(model: Predictor, scenes: Sequence[Scene], cfg: ImportanceConfig | None = None,
+                 levels: Sequence[str] | None = None) -> list[tuple[ModelView, dict[str, np.ndarray]]]:
+    """(view, {scorer name: (A-1,) scores}) of each scene: one batched removal pass + one saliency pass.
+
+    ``levels`` (per scene, default all "all"): the read-outs of each scene
+    (:mod:`attnimp_sumo.scoring.readouts`): "paper" removes only the paper's top-k agents and the rest at once
+    (model_loo null), "report" every agent, "all" also saliency (else null)."""
+    from attnimp_sumo.scoring.readouts import gets_everything, removes_all
+
     cfg = cfg or ImportanceConfig()
-    views = run_removals(model, scenes, cfg.max_copies, cfg.min_angle_displacement, cfg.removal_method)
-    sal = saliency(model, scenes, cfg.saliency_probes, cfg.seed, cfg.max_copies)
+    levels = ["all"] * len(scenes) if levels is None else list(levels)
+    views = run_removals(model, scenes, cfg.max_copies, cfg.min_angle_displacement, cfg.removal_method,
+                         every_removal=[removes_all(lv) for lv in levels])
+    want = [i for i, lv in enumerate(levels) if gets_everything(lv)]
+    sal: list[np.ndarray | None] = [None] * len(scenes)
+    if want:
+        for i, v in zip(want, saliency(model, [scenes[i] for i in want], cfg.saliency_probes, cfg.seed,
+                                       cfg.max_copies), strict=True):
+            sal[i] = v
     table = scorers(model.cfg.a2a_kind, cfg)
     out = []
-    for sc, view, s in zip(scenes, views, sal, strict=True):
-        view = dataclasses.replace(view, saliency=s)
-        out.append((view, {name: np.asarray(fn(sc, view), dtype=np.float64) for name, fn in table.items()}))
+    for sc, view, s, lv in zip(scenes, views, sal, levels, strict=True):
+        view = dataclasses.replace(view, saliency=np.full(sc.num_agents - 1, np.nan) if s is None else s)
+        row = {name: np.asarray(fn(sc, view), dtype=np.float64) for name, fn in table.items()}
+        if not removes_all(lv):  # the model's own leave-one-out is known for the top-k agents only: not a scorer
+            row["model_loo"] = np.full(sc.num_agents - 1, np.nan)
+        out.append((view, row))
     return out

@@ -13,6 +13,8 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from attnimp_sumo.common import schemas
 from attnimp_sumo.common.files import clean_stale, tmp_prefix
 from attnimp_sumo.scoring.table import scores_table
@@ -23,11 +25,14 @@ def config_path(out: Path) -> Path:
     return out.with_name(f"{out.stem}.config.toml")
 
 
-def _scene_groups(dataset: str | Path, split: str | None, size: int) -> Iterator[list[Any]]:
+def _scene_groups(dataset: str | Path, split: str | None, size: int,
+                  scene_ids: set[str] | None = None) -> Iterator[list[Any]]:
     from attnimp_sumo.scenes.shards import iter_shards, read_index
 
     index = read_index(dataset)
     wanted = set(index["scene_id"][index["split"] == split]) if split else None
+    if scene_ids is not None:
+        wanted = set(scene_ids) if wanted is None else wanted & set(scene_ids)
     group: list[Any] = []
     for shard in iter_shards(dataset, split):
         for sc in shard:
@@ -42,10 +47,13 @@ def _scene_groups(dataset: str | Path, split: str | None, size: int) -> Iterator
 
 
 def write_scores(model: Any, dataset: str | Path, out: Path, cfg: Any, split: str | None, batch_size: int,
-                 total: int | None = None, progress: bool = True, supervised: Any = None) -> dict[str, int]:
+                 total: int | None = None, progress: bool = True, supervised: Any = None,
+                 scene_ids: set[str] | None = None, readouts: str = "all",
+                 judged: set[str] | None = None) -> dict[str, int]:
     """Score the dataset into ``out`` (written to a temporary name, renamed when complete). ``supervised``: a
     ``model.supervised.SupervisedScorer`` trained with ``model``; it adds the ``supervised`` scorer (the last
-    score column)."""
+    score column). ``scene_ids``: score only these scenes. ``readouts`` (:mod:`attnimp_sumo.scoring.readouts`):
+    what every scene gets, except the ``judged`` ones, which get everything (the supervised scorer only there)."""
     import pyarrow.parquet as pq
     from tqdm import tqdm
 
@@ -62,16 +70,22 @@ def write_scores(model: Any, dataset: str | Path, out: Path, cfg: Any, split: st
     out.parent.mkdir(parents=True, exist_ok=True)
     clean_stale(out.parent, out.name)  # what a killed earlier run left
     tmp = out.with_name(f"{tmp_prefix(out.name)}part.tmp")
-    counts = {"scenes": 0, "agent_rows": 0}
+    counts = {"scenes": 0, "agent_rows": 0, "full_scenes": 0}
     try:
         with open(tmp, "wb") as fh, pq.ParquetWriter(fh, schema) as writer, tqdm(total=total, unit="scene", desc="score",
                                                            disable=not progress, file=sys.stderr) as bar:
-            for group in _scene_groups(dataset, split, batch_size):
-                results = score_scenes(model, group, cfg)
+            for group in _scene_groups(dataset, split, batch_size, scene_ids):
+                levels = ["all" if judged is not None and sc.scene_id in judged else readouts for sc in group]
+                results = score_scenes(model, group, cfg, levels)
                 if supervised is not None:
-                    extra = supervised.score(model, group, [view for view, _ in results])
-                    for (_, by_name), sc_sup in zip(results, extra, strict=True):
-                        by_name["supervised"] = sc_sup
+                    full = [i for i, lv in enumerate(levels) if lv == "all"]
+                    extra = dict(zip(full, supervised.score(model, [group[i] for i in full],
+                                                            [results[i][0] for i in full]) if full else [],
+                                     strict=True))
+                    for i, (sc, (_, by_name)) in enumerate(zip(group, results, strict=True)):
+                        by_name["supervised"] = extra.get(i, np.full(sc.num_agents - 1, np.nan))
+                    counts["supervised_scenes"] = counts.get("supervised_scenes", 0) + len(full)
+                counts["full_scenes"] += levels.count("all")
                 table = scores_table(group, results, kind, names, model.cfg.a2a_layers)
                 writer.write_table(table)
                 counts["scenes"] += len(group)

@@ -151,14 +151,44 @@ def _linear_gn(m: Any, x: torch.Tensor) -> torch.Tensor:
     return torch.relu(x) if m.act else x
 
 
+class FactualCache:
+    """The factual pass of one scene's shared-prefix evaluation, kept so that later copies of the same scene
+    (:func:`shared_removal_modes` with ``cache``) skip it: the first call fills it, later calls replay the
+    same tensors (so their numbers are those of one call with every copy)."""
+
+    def __init__(self) -> None:
+        self.values: dict[str, Any] = {}
+        self.fulls: list[_Overlay] = []
+        self.filled = False
+        self._i = 0
+
+    def value(self, key: str, fn: Callable[[], Any]) -> Any:
+        if key not in self.values:
+            self.values[key] = fn()
+        return self.values[key]
+
+    def full(self, fn: Callable[[], _Overlay]) -> _Overlay:
+        if not self.filled:
+            self.fulls.append(fn())
+            return self.fulls[-1]
+        self._i += 1
+        return self.fulls[self._i - 1]
+
+    def rewind(self) -> None:
+        self.filled, self._i = True, 0
+
+
 def _step(stage: Callable[..., _Overlay], xd: _Overlay, xs: _Overlay | None, affected: torch.Tensor,
-          keep: torch.Tensor, record: list[Any] | None = None) -> _Overlay:
+          keep: torch.Tensor, record: list[Any] | None = None, cache: FactualCache | None = None) -> _Overlay:
     """Run a stage for the factual pass (one copy, every row, every edge; its attention into ``record``) and
     for the copies (the affected rows only, the edges of ``keep`` (C, E)); the factual output becomes the
-    base of the result."""
+    base of the result. With ``cache`` the factual pass of a former call is replayed (``record`` then unused)."""
     m = xd.base.shape[0]
-    full = stage(_Overlay.plain(xd.base, 1), None if xs is None else _Overlay.plain(xs.base, 1),
-                 torch.ones(1, m, dtype=torch.bool), torch.ones(1, keep.shape[1], dtype=torch.bool), record)
+
+    def factual() -> _Overlay:
+        return stage(_Overlay.plain(xd.base, 1), None if xs is None else _Overlay.plain(xs.base, 1),
+                     torch.ones(1, m, dtype=torch.bool), torch.ones(1, keep.shape[1], dtype=torch.bool), record)
+    full = factual() if cache is None else cache.full(factual)
     out = stage(xd, xs, affected, keep, None)
     return _Overlay(full.rows, out.rowid, out.rows)
 
@@ -174,25 +204,33 @@ def shared_removals(model: Predictor, scene: Scene, keep: np.ndarray, records: l
     return modes[np.arange(len(modes)), probs.argmax(axis=1)]
 
 
-def shared_removal_modes(model: Predictor, scene: Scene, keep: np.ndarray,
-                         records: list[Any] | None = None) -> tuple[np.ndarray, np.ndarray]:
+def shared_removal_modes(model: Predictor, scene: Scene, keep: np.ndarray, records: list[Any] | None = None,
+                         cache: FactualCache | None = None) -> tuple[np.ndarray, np.ndarray]:
     """As :func:`shared_removals`, every mode: the ego's K predicted modes (C, K, F, 2) [m], scene frame, and
-    their probabilities (C, K) (softmax of the mode scores)."""
+    their probabilities (C, K) (softmax of the mode scores).
+
+    ``cache`` (a :class:`FactualCache`, the same scene and model each call): the first call stores its factual
+    pass, later calls reuse it, so copies chosen after seeing the factual attention (the paper's top-k
+    removals) cost only their own rows; every call's numbers equal those of one call with all the copies."""
     cfg = model.cfg
-    b = collate([scene])
+    memo = cache.value if cache is not None else (lambda _key, fn: fn())
+    if cache is not None and cache.fulls:
+        cache.rewind()
+    b = memo("batch", lambda: collate([scene]))
     keep_t = torch.from_numpy(np.asarray(keep, dtype=bool))
     removed = ~keep_t
     n_c, a, n = keep_t.shape[0], b.num_agents, b.num_nodes
-    edges = model.edges(b)
-    actors = _Overlay.plain(model.actor_net(actor_input(b, cfg), b.agent_size, b.agent_type), n_c)  # (A, n)
-    nodes = _Overlay.plain(model.map_net(b), n_c)  # (N, n)
+    edges = memo("edges", lambda: model.edges(b))
+    actors = _Overlay.plain(memo("actors", lambda: model.actor_net(actor_input(b, cfg), b.agent_size, b.agent_type)),
+                            n_c)  # (A, n)
+    nodes = _Overlay.plain(memo("nodes", lambda: model.map_net(b)), n_c)  # (N, n)
 
     e = edges["a2m"]  # dst node <- src agent; the edge goes with its agent
     for layer in model.a2m:
-        pd = _att_pd(layer, e)
+        pd = memo(f"a2m{id(layer)}", lambda layer=layer, e=e: _att_pd(layer, e))
         aff = nodes.changed | _reaches(actors.changed[:, e.src] | removed[:, e.src], e.dst, e.src, n)
         nodes = _step(lambda xd, xs, af, kp, rec, layer=layer, pd=pd, e=e: _att_rows(layer, xd, xs, e, pd, af, kp),
-                      nodes, actors, aff, ~removed[:, e.src])
+                      nodes, actors, aff, ~removed[:, e.src], cache=cache)
     pairs = [("left", b.left), ("right", b.right)]
     for s in model.m2m.scales:
         if s in b.suc:
@@ -203,13 +241,13 @@ def shared_removal_modes(model: Predictor, scene: Scene, keep: np.ndarray,
         for _, p in pairs:
             aff |= _reaches(nodes.changed[:, p[1]], p[0], p[1], n)
         nodes = _step(lambda xd, xs, af, kp, rec, blk=blk: _lane_block(model.m2m, blk, xd, pairs, af),
-                      nodes, None, aff, torch.ones(n_c, 1, dtype=torch.bool))
+                      nodes, None, aff, torch.ones(n_c, 1, dtype=torch.bool), cache=cache)
     e = edges["m2a"]  # dst agent <- src node; a removed agent's own output is never used again
     for layer in model.m2a:
-        pd = _att_pd(layer, e)
+        pd = memo(f"m2a{id(layer)}", lambda layer=layer, e=e: _att_pd(layer, e))
         aff = (actors.changed | _reaches(nodes.changed[:, e.src], e.dst, e.src, a)) & keep_t
         actors = _step(lambda xd, xs, af, kp, rec, layer=layer, pd=pd, e=e: _att_rows(layer, xd, xs, e, pd, af, kp),
-                       actors, nodes, aff, torch.ones(n_c, e.dst.numel(), dtype=torch.bool))
+                       actors, nodes, aff, torch.ones(n_c, e.dst.numel(), dtype=torch.bool), cache=cache)
     e = edges["a2a"]
     keep_e = keep_t[:, e.src] & keep_t[:, e.dst]
     for li, layer in enumerate(model.a2a):
@@ -217,19 +255,18 @@ def shared_removal_modes(model: Predictor, scene: Scene, keep: np.ndarray,
         if li == len(model.a2a) - 1:
             aff[:, 1:] = False  # only the ego's output is needed from the last layer
         if cfg.a2a_kind == "lanegcn":
-            pd = _att_pd(layer, e)
+            pd = memo(f"a2a{li}", lambda layer=layer: _att_pd(layer, e))
 
             def stage(xd: _Overlay, xs: _Overlay, af: torch.Tensor, kp: torch.Tensor, rec: list[Any] | None,
                       layer: Any = layer, pd: torch.Tensor = pd) -> _Overlay:
                 return _att_rows(layer, xd, xd, e, pd, af, kp, rec)
         else:
-            r = layer.rel(e.feat)
-            rk, rv = layer.rk(r), layer.rv(r)
+            rk, rv = memo(f"a2a{li}", lambda layer=layer: (lambda r: (layer.rk(r), layer.rv(r)))(layer.rel(e.feat)))
 
             def stage(xd: _Overlay, xs: _Overlay, af: torch.Tensor, kp: torch.Tensor, rec: list[Any] | None,
                       layer: Any = layer, rk: torch.Tensor = rk, rv: torch.Tensor = rv) -> _Overlay:
                 return _transformer_rows(layer, xd, e, rk, rv, af, kp, rec)
-        actors = _step(stage, actors, actors, aff, keep_e, records)
+        actors = _step(stage, actors, actors, aff, keep_e, records, cache)
     idx = torch.arange(n_c)
     x_ego = actors.gather(idx, torch.zeros(n_c, dtype=torch.long))  # (C, n)
     anchor = None

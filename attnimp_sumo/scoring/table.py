@@ -67,8 +67,9 @@ def scores_table(scenes: Sequence[Any], results: Sequence[tuple[Any, dict[str, n
                          ("pred_traj_delta_weighted", view.traj_delta_weighted)):
                 cols[c].append(None if v is None else _num(v[j]))
             after = view.pred_after[j].astype(np.float32)
-            cols["pred_after_x"].append(after[:, 0].tolist())
-            cols["pred_after_y"].append(after[:, 1].tolist())
+            known = bool(np.isfinite(after).all())  # a removal not computed (read-outs "paper"): null
+            cols["pred_after_x"].append(after[:, 0].tolist() if known else None)
+            cols["pred_after_y"].append(after[:, 1].tolist() if known else None)
             cols["pred_before_x"].append(before[:, 0].tolist())
             cols["pred_before_y"].append(before[:, 1].tolist())
             cols["relation"].append(relation[j] if agent else "")
