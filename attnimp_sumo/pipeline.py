@@ -56,6 +56,7 @@ from attnimp_sumo.common.config import (
 )
 from attnimp_sumo.common.files import atomic_write_bytes, lock_folder, sha256_file
 from attnimp_sumo.common.processes import die_with_parent
+from attnimp_sumo.study_stages import JUDGED_FILE, StageTimes, readouts_plan, wait_rusage, write_judged
 
 SHIPPED_CHECKPOINTS = Path(__file__).parent / "checkpoints"
 
@@ -352,7 +353,9 @@ class Stage:
     and a finished one returns at once. ``group``: consecutive stages of one non-empty group are
     independent of each other and may run at the same time. ``action``: done in this process instead of
     an ``attnimp`` subprocess (``argv`` then only describes it, for the log). ``finish``: an idempotent step
-    run after the stage, whether it ran or was skipped. Stages with either are never grouped.
+    run after the stage, whether it ran or was skipped. Stages with either are never grouped. ``background``:
+    the stage starts when reached and the following stages run beside it (the counterfactual stage needs
+    the runs, not the scores); a stage with ``after_background`` (the report) waits for it.
     """
 
     name: str
@@ -362,6 +365,8 @@ class Stage:
     group: str = ""
     action: Callable[[], None] | None = None
     finish: Callable[[], None] | None = None
+    background: bool = False  # started when reached, runs while the next stages run (never grouped)
+    after_background: bool = False  # waits for every background stage before it starts
 
     def __post_init__(self) -> None:
         if self.group and (self.action or self.finish):
@@ -434,6 +439,18 @@ def later_stages(study: Study, work: Path, train: bool = False) -> list[Stage]:
         if end is not None:
             argv += ["--end", repr(float(end))]
         stages.append(Stage(f"simulate {name}", run, argv, group="simulate"))
+    judged = work / JUDGED_FILE
+    if s.readouts != "all":  # the scenes the counterfactual stage judges get every read-out, the rest s.readouts
+        stages.append(Stage("judged scenes", judged, ["(in process) write", str(judged)],
+                            action=lambda: write_judged(judged, run_dirs, s.scenes_per_run)))
+    cf = work / "counterfactuals"
+    cf_argv = ["counterfactual", *map(str, run_dirs), "--out", str(cf), "--config", str(cfgs["counterfactual"])]
+    if s.scenes_per_run:
+        cf_argv += ["--scenes", str(s.scenes_per_run)]
+    if s.workers:
+        cf_argv += ["--workers", str(s.workers)]
+    # It needs the runs only: it re-simulates while the dataset is built and the scenes are scored.
+    stages.append(Stage("counterfactual", cf, cf_argv, resumes_itself=True, background=True))
     dataset = work / "dataset"
     stages.append(Stage("dataset", dataset, ["dataset", "build", *map(str, run_dirs), "--out", str(dataset),
                                              "--config", str(cfgs["dataset"])]))
@@ -451,50 +468,57 @@ def later_stages(study: Study, work: Path, train: bool = False) -> list[Stage]:
         out = work / f"scores-{name}.parquet"
         scores.append(out)
         extra = ["--supervised", str(checkpoint_path(s.supervised))] if s.supervised and i == 0 and not train else []
+        if s.readouts != "all":
+            extra += ["--readouts", s.readouts, "--judged", str(judged)]
         stages.append(Stage(f"score {name}", out, ["score", "--checkpoint", str(ck), "--dataset", str(dataset),
                                                     "--out", str(out), "--threads", "1", *extra], group="score"))
-    cf = work / "counterfactuals"
-    cf_argv = ["counterfactual", *map(str, run_dirs), "--out", str(cf), "--config", str(cfgs["counterfactual"])]
-    if s.scenes_per_run:
-        cf_argv += ["--scenes", str(s.scenes_per_run)]
-    if s.workers:
-        cf_argv += ["--workers", str(s.workers)]
-    stages.append(Stage("counterfactual", cf, cf_argv, resumes_itself=True))
     report = work / "report"
     rep_argv = ["report", "--counterfactuals", str(cf), "--out", str(report), "--bootstrap", str(s.bootstrap),
                 "--dataset", str(dataset)]
     for sc in scores:
         rep_argv += ["--scores", str(sc)]
-    stages.append(Stage("report", report / "index.html", rep_argv))
+    stages.append(Stage("report", report / "index.html", rep_argv, after_background=True))
     return stages
 
 
-def _run(stage: Stage, log: Callable[[str], None]) -> None:
+def _run(stage: Stage, log: Callable[[str], None], times: StageTimes | None = None) -> None:
     if stage.output.exists() and not stage.resumes_itself:
         log(f"[skip] {stage.name}: {stage.output} exists")
     elif stage.action is not None:
         log(f"[run ] {stage.name}: {' '.join(stage.argv)}")
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         stage.action()
-        log(f"[done] {stage.name} in {time.perf_counter() - t:.1f} s")
+        _done(stage, time.process_time() - c, time.perf_counter() - t, log, times)
     else:
         log(f"[run ] {stage.name}: attnimp {' '.join(stage.argv)}")
         t = time.perf_counter()
-        proc = subprocess.run([sys.executable, "-m", "attnimp_sumo", *stage.argv], check=False,
-                              preexec_fn=die_with_parent)
+        proc = subprocess.Popen([sys.executable, "-m", "attnimp_sumo", *stage.argv], preexec_fn=die_with_parent)
+        try:
+            cpu = wait_rusage(proc)
+        except BaseException:
+            proc.terminate()
+            proc.wait()
+            raise
         if proc.returncode != 0:
             raise StageFailed(f"stage {stage.name!r} failed (exit {proc.returncode}; its own message is above); "
                               f"rerun the same command to resume after fixing it")
-        log(f"[done] {stage.name} in {time.perf_counter() - t:.1f} s")
+        _done(stage, cpu or 0.0, time.perf_counter() - t, log, times)
     if stage.finish is not None:
         stage.finish()
+
+
+def _done(stage: Stage, cpu: float, wall: float, log: Callable[[str], None], times: StageTimes | None) -> None:
+    log(f"[done] {stage.name} in {wall:.1f} s (CPU {cpu:.1f} s)")
+    if times is not None:
+        times.record(stage.name, cpu, wall)
 
 
 def _slug(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "-", name).strip("-")
 
 
-def _run_side_by_side(stages: list[Stage], at_once: int, logs: Path, log: Callable[[str], None]) -> None:
+def _run_side_by_side(stages: list[Stage], at_once: int, logs: Path, log: Callable[[str], None],
+                      times: StageTimes | None = None) -> None:
     """Run independent stages ``at_once`` at a time, each child's output to ``logs/<stage>.log``; when one
     fails the others still finish (their outputs stay valid), then StageFailed names it with its last words."""
     todo = []
@@ -505,14 +529,14 @@ def _run_side_by_side(stages: list[Stage], at_once: int, logs: Path, log: Callab
             todo.append(st)
     if len(todo) <= 1 or at_once <= 1:
         for st in todo:
-            _run(st, log)
+            _run(st, log, times)
         return
     logs.mkdir(parents=True, exist_ok=True)
     running: dict[subprocess.Popen, tuple[Stage, float, Path]] = {}
     failed: list[tuple[Stage, int, Path]] = []
     queue = list(todo)
     try:
-        _drive(queue, running, failed, at_once, logs, log)
+        _drive(queue, running, failed, at_once, logs, log, times)
     finally:  # interrupted: no orphaned stage keeps running
         for proc in running:
             proc.terminate()
@@ -526,39 +550,82 @@ def _run_side_by_side(stages: list[Stage], at_once: int, logs: Path, log: Callab
                           f"rerun the same command to resume after fixing it")
 
 
+def _start_logged(st: Stage, logs: Path, log: Callable[[str], None], how: str) -> tuple[subprocess.Popen, Path]:
+    path = logs / f"{_slug(st.name)}.log"
+    log(f"[run ] {st.name} ({how}; log {path}): attnimp {' '.join(st.argv)}")
+    with path.open("wb") as fh:
+        proc = subprocess.Popen([sys.executable, "-m", "attnimp_sumo", *st.argv], preexec_fn=die_with_parent, stdout=fh,
+                                stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+    return proc, path
+
+
 def _drive(queue: list[Stage], running: dict[subprocess.Popen, tuple[Stage, float, Path]],
-           failed: list[tuple[Stage, int, Path]], at_once: int, logs: Path, log: Callable[[str], None]) -> None:
+           failed: list[tuple[Stage, int, Path]], at_once: int, logs: Path, log: Callable[[str], None],
+           times: StageTimes | None = None) -> None:
     """Start queued stages while fewer than ``at_once`` run; collect finished ones until none is left."""
     while queue or running:
         while queue and len(running) < at_once:
             st = queue.pop(0)
-            path = logs / f"{_slug(st.name)}.log"
-            log(f"[run ] {st.name} (side by side; log {path}): attnimp {' '.join(st.argv)}")
-            with path.open("wb") as fh:
-                proc = subprocess.Popen([sys.executable, "-m", "attnimp_sumo", *st.argv], preexec_fn=die_with_parent, stdout=fh,
-                                        stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+            proc, path = _start_logged(st, logs, log, "side by side")
             running[proc] = (st, time.perf_counter(), path)
         time.sleep(0.2)
-        for proc in [p for p in running if p.poll() is not None]:
+        for proc in list(running):
+            cpu = wait_rusage(proc, block=False)
+            if cpu is None:
+                continue
             st, t0, path = running.pop(proc)
             if proc.returncode == 0:
-                log(f"[done] {st.name} in {time.perf_counter() - t0:.1f} s")
+                _done(st, cpu, time.perf_counter() - t0, log, times)
             else:
                 failed.append((st, proc.returncode, path))
 
 
-def _run_all(stages: list[Stage], at_once: int, logs: Path, log: Callable[[str], None]) -> None:
-    """Run stages in order; consecutive stages of one group side by side."""
-    i = 0
-    while i < len(stages):
-        j = i + 1
-        if stages[i].group:
-            while j < len(stages) and stages[j].group == stages[i].group:
-                j += 1
-            _run_side_by_side(stages[i:j], at_once, logs, log)
-        else:
-            _run(stages[i], log)
-        i = j
+def _run_all(stages: list[Stage], at_once: int, logs: Path, log: Callable[[str], None],
+             times: StageTimes | None = None) -> None:
+    """Run stages in order; consecutive stages of one group side by side; a background stage beside the
+    stages after it, until one that waits for it (or the end)."""
+    background: list[tuple[subprocess.Popen, Stage, float, Path]] = []
+    try:
+        i = 0
+        while i < len(stages):
+            j = i + 1
+            if stages[i].after_background:
+                _wait_background(background, log, times)
+            if stages[i].background:
+                st = stages[i]
+                if st.output.exists() and not st.resumes_itself:
+                    log(f"[skip] {st.name}: {st.output} exists")
+                else:
+                    logs.mkdir(parents=True, exist_ok=True)
+                    proc, path = _start_logged(st, logs, log, "in the background")
+                    background.append((proc, st, time.perf_counter(), path))
+            elif stages[i].group:
+                while j < len(stages) and stages[j].group == stages[i].group:
+                    j += 1
+                _run_side_by_side(stages[i:j], at_once, logs, log, times)
+            else:
+                _run(stages[i], log, times)
+            i = j
+        _wait_background(background, log, times)
+    finally:  # interrupted or a stage failed: no orphaned background stage keeps running
+        for proc, *_ in background:
+            proc.terminate()
+        for proc, *_ in background:
+            wait_rusage(proc)
+
+
+def _wait_background(background: list[tuple[subprocess.Popen, Stage, float, Path]], log: Callable[[str], None],
+                     times: StageTimes | None) -> None:
+    while background:
+        proc, st, t0, path = background[0]
+        cpu = wait_rusage(proc)
+        background.pop(0)
+        if proc.returncode != 0:
+            tail = path.read_text(errors="replace").replace("\r", "\n").strip().splitlines()[-1:] or [""]
+            print(tail[0], file=sys.stderr)
+            raise StageFailed(f"stage {st.name!r} failed (exit {proc.returncode}; its own message is above and in "
+                              f"{path}); rerun the same command to resume after fixing it")
+        _done(st, cpu or 0.0, time.perf_counter() - t0, log, times)
 
 
 def check_study(study: Study, train: bool = False) -> None:
@@ -595,10 +662,34 @@ def _run_study(study: Study, work: Path, train: bool, log: Callable[[str], None]
         write_config(work / "stage-configs" / f"{name}.toml", study.sections(*sections))
     t = time.perf_counter()
     at_once = study.study.workers or os.cpu_count() or 1
-    _run_all(plan(study, work), at_once, work / "logs", log)
-    _run_all(later_stages(study, work, train), at_once, work / "logs", log)
+    times = StageTimes(work)
+    log(stage_plan_text(study, train))
+    _run_all(plan(study, work), at_once, work / "logs", log, times)
+    _run_all(later_stages(study, work, train), at_once, work / "logs", log, times)
     atomic_write_bytes(work / "study-time.txt", f"{time.perf_counter() - t:.1f} s\n".encode())
+    log(f"[times] CPU time of each stage (also in {times.path}):\n{times.table()}")
     return work / "report" / "index.html"
+
+
+def stage_plan_text(study: Study, train: bool = False) -> str:
+    """The stage plan printed at the start of a study: what each stage processes, with which read-outs."""
+    s = study.study
+    entries = s.entries()
+    runs = sum(len(e.runs()) for e in entries)
+    where = (f"the {s.suite_preset!r} suite's scenarios of splits {list(s.splits)}" if s.suite_preset else "")
+    if entries:
+        where += (" and " if where else "") + f"{runs} run(s) of {len(entries)} scenario entr{'y' if len(entries) == 1 else 'ies'}"
+    per_run = f"{s.scenes_per_run} per run" if s.scenes_per_run else "every branch point"
+    ckpts = ["a model trained first"] if train else list(s.checkpoints)
+    return "\n".join([
+        "[plan] stages (scene counts are printed as each stage starts):",
+        f"[plan]   simulate: one run per scenario and seed ({where}), recording the branch points",
+        f"[plan]   counterfactual: re-simulates {per_run} ({'all' if not s.scenes_per_run else 'the judged'} "
+        f"scenes) as soon as the runs exist, beside the dataset and score stages",
+        "[plan]   dataset: one scene per branch point of every run",
+        f"[plan]   score ({', '.join(ckpts)}): {readouts_plan(s.readouts, per_run)}",
+        "[plan]   report: when the scores and the counterfactuals are both done",
+    ])
 
 
 def study_record(study: Study) -> dict[str, Any]:
@@ -616,5 +707,8 @@ def _without_empty_entries(data: dict[str, Any]) -> dict[str, Any]:
         sec = {k: v for k, v in sec.items() if k != "scenario"}
         data = {**data, "study": sec}
     if isinstance(sec, dict) and sec.get("supervised") == "":  # folders made before the option existed resume
-        data = {**data, "study": {k: v for k, v in sec.items() if k != "supervised"}}
+        sec = {k: v for k, v in sec.items() if k != "supervised"}
+        data = {**data, "study": sec}
+    if isinstance(sec, dict) and sec.get("readouts") == "report":  # the default: folders made before it resume
+        data = {**data, "study": {k: v for k, v in sec.items() if k != "readouts"}}
     return data

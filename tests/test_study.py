@@ -372,21 +372,33 @@ def test_the_smallest_preset_plans_the_stages_it_always_planned(tmp_path: Path) 
                                        "--out", str(art), "--end", "300.0"], False, "simulate"),
         ("simulate bologna-pasubio", pas, ["simulate", str(w / "scenarios" / "bologna-pasubio"), "--seed", "1", *sim,
                                            "--out", str(pas), "--end", "200.0"], False, "simulate"),
+        ("judged scenes", w / "judged-scenes.parquet", ["(in process) write", str(w / "judged-scenes.parquet")],
+         False, ""),
+        # the counterfactual stage needs the runs only: it starts in the background before the dataset
+        ("counterfactual", w / "counterfactuals", [
+            "counterfactual", str(art), str(pas), "--out", str(w / "counterfactuals"), "--config",
+            str(cfgs / "counterfactual.toml"), "--scenes", "2"], True, ""),
         ("dataset", w / "dataset", ["dataset", "build", str(art), str(pas), "--out", str(w / "dataset"), "--config",
                                     str(cfgs / "dataset.toml")], False, ""),
         ("score lanegcn", w / "scores-lanegcn.parquet", [
             "score", "--checkpoint", str(SHIPPED_CHECKPOINTS / "lanegcn.pt"), "--dataset", str(w / "dataset"), "--out",
-            str(w / "scores-lanegcn.parquet"), "--threads", "1"], False, "score"),
-        ("counterfactual", w / "counterfactuals", [
-            "counterfactual", str(art), str(pas), "--out", str(w / "counterfactuals"), "--config",
-            str(cfgs / "counterfactual.toml"), "--scenes", "2"], True, ""),
+            str(w / "scores-lanegcn.parquet"), "--threads", "1", "--readouts", "report", "--judged",
+            str(w / "judged-scenes.parquet")], False, "score"),
         ("report", w / "report" / "index.html", [
             "report", "--counterfactuals", str(w / "counterfactuals"), "--out", str(w / "report"), "--bootstrap", "50",
             "--dataset", str(w / "dataset"), "--scores", str(w / "scores-lanegcn.parquet")], False, ""),
     ]
+    stages = later_stages(study, w, train=False)
+    assert [st.name for st in stages if st.background] == ["counterfactual"]
+    assert [st.name for st in stages if st.after_background] == ["report"]
     trained = [st.name for st in later_stages(study, w, train=True)]
-    assert trained[:3] == ["simulate arterial-s1", "simulate bologna-pasubio", "dataset"]
-    assert trained[3:5] == ["train", "score trained"]
+    assert trained[:5] == ["simulate arterial-s1", "simulate bologna-pasubio", "judged scenes", "counterfactual",
+                           "dataset"]
+    assert trained[5:7] == ["train", "score trained"]
+    every = dataclasses.replace(study, study=dataclasses.replace(study.study, readouts="all"))
+    argv = {st.name: st.argv for st in later_stages(every, w, train=False)}  # as before the option existed
+    assert "judged scenes" not in argv and "--readouts" not in argv["score lanegcn"]
+    assert "readouts" not in study_record(study)["study"] and study_record(every)["study"]["readouts"] == "all"
 
 
 def test_a_supervised_scorer_is_scored_with_the_first_checkpoint_only(tmp_path: Path) -> None:
@@ -397,7 +409,7 @@ def test_a_supervised_scorer_is_scored_with_the_first_checkpoint_only(tmp_path: 
     _stub_scenarios(w, study)
     argv = {st.name: st.argv for st in later_stages(study, w, train=False)}
     sup = str(SHIPPED_CHECKPOINTS / "supervised.pt")
-    assert argv["score lanegcn"][-2:] == ["--supervised", sup]
+    assert argv["score lanegcn"][-6:-4] == ["--supervised", sup]
     assert "--supervised" not in argv["score transformer"]
     # the record of a study without one is the record written before the option existed
     assert "supervised" not in study_record(base)["study"] and study_record(study)["study"]["supervised"] == "supervised"

@@ -21,9 +21,15 @@ shared machine wall time measures the neighbours; the wall-clock ratio of the ma
       then for all copies at once only the rows a removal can change;
  2. a forward pass that returns the attention vectors, with gamma extracted (norms of the edges into the
     ego, normalised), against a plain forward pass, on the one-scene batch and on the masked LOO batch.
+ 3. what `attnimp score` costs on the scene, read-out by read-out (attention: the factual pass with gamma;
+    rollout; saliency probes; mode deltas; model leave-one-out: the batched removal pass; the paper's top-k
+    removals; baselines; mechanisms: the relation / ego-state labels; the table rows), each one's share of
+    the whole (`--readouts all`), and the whole against the model's floor: one factual forward pass plus one
+    batched removal pass (target <= 3x); the same for `--readouts report` and `--readouts paper`.
 The model is the --checkpoint's, or a randomly initialised one of --kind (same cost); the scene is the
-first of --dataset with at least --agents agents, or a synthetic 3+3-lane road with --agents agents.
-Targets: batched >= 10x the loop; extraction <= 1.1x a plain pass. Timings are printed, never asserted.
+first of --dataset with at least --agents agents (at --t0 when given), or a synthetic 3+3-lane road with
+--agents agents. Targets: batched >= 10x the loop; extraction <= 1.1x a plain pass; score <= 3x the floor.
+Timings are printed, never asserted.
 """
 
 
@@ -36,6 +42,8 @@ def register(bsub: argparse._SubParsersAction) -> None:
     p.add_argument("--dataset", metavar="DATASET_DIR", help="take the scene from this dataset")
     p.add_argument("--agents", type=int, default=40, help="agents of the scene, the ego included (default 40, "
                    "about a Bologna Pasubio scene)")
+    p.add_argument("--t0", type=float, metavar="S", help="with --dataset: a scene at this branch time [s] "
+                   "(e.g. 900 for Bologna Pasubio's busy hour)")
     p.add_argument("--repeats", type=int, default=5, help="timed repetitions (default 5)")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1: the CPU is shared)")
     p.set_defaults(func=main)
@@ -56,12 +64,15 @@ def _pick_scene(args: argparse.Namespace) -> Any:
         best = None
         for shard in iter_shards(args.dataset):
             for sc in shard:
+                if args.t0 is not None and abs(sc.t0 - args.t0) > 1e-6:
+                    continue
                 if sc.num_agents >= args.agents:
                     return sc
                 if best is None or sc.num_agents > best.num_agents:
                     best = sc
         if best is None:
-            raise ValueError(f"{args.dataset}: the dataset holds no scene")
+            raise ValueError(f"{args.dataset}: the dataset holds no scene"
+                             + (f" at t0 = {args.t0:g} s" if args.t0 is not None else ""))
         return best
     from attnimp_sumo.bench.model import synthetic_scene
 
@@ -90,6 +101,7 @@ def main(args: argparse.Namespace) -> int:
           f"median CPU time of {args.repeats}")
     for model in models:
         _bench_one(model, scene, args.repeats)
+        _bench_readouts(model, scene, args.repeats)
     sys.stdout.flush()
     return 0
 
@@ -158,4 +170,79 @@ def _bench_one(model: Any, scene: Any, repeats: int) -> dict[str, float]:
     print(f"[{kind}] attention extraction: 1 scene {ms['ext1']:.1f} vs plain {ms['plain1']:.1f} ms = "
           f"{m['ext1'] / m['plain1']:.3f}x | LOO batch {ms['extL']:.0f} vs plain {ms['plainL']:.0f} ms = "
           f"{m['extL'] / m['plainL']:.3f}x (target <= 1.1x)")
+    return m
+
+
+def _bench_readouts(model: Any, scene: Any, repeats: int) -> dict[str, float]:
+    """Time each read-out of `attnimp score` on one scene, interleaved; print the shares and the ratios."""
+    import contextlib
+
+    import numpy as np
+    import torch
+
+    from attnimp_sumo.common.config import ImportanceConfig
+    from attnimp_sumo.model.batch import collate
+    from attnimp_sumo.model.importance import mode_deltas, run_removals, saliency, score_scenes, scorers
+    from attnimp_sumo.scoring.attention import normalise_gamma, rollout
+    from attnimp_sumo.scoring.mechanisms import scene_labels
+    from attnimp_sumo.scoring.table import scores_table
+
+    cfg = ImportanceConfig()
+    kind = model.cfg.a2a_kind
+    one = collate([scene])
+    view = run_removals(model, [scene], cfg.max_copies, cfg.min_angle_displacement)[0]
+    names = list(scorers(kind, cfg))
+    baselines = {n: f for n, f in scorers(kind, cfg).items()
+                 if n in ("distance", "ttc", "closest_approach", "lane_relation", "lane_relation_mapped")}
+    result = score_scenes(model, [scene], cfg)
+
+    def attention() -> None:  # the factual pass with the attention vectors, gamma normalised
+        out = model(one, return_attention=True)
+        for rec in out.attention:
+            into = rec.dst == 0
+            g = np.bincount(rec.src[into].numpy(), weights=rec.vectors[into].norm(dim=1).numpy(),
+                            minlength=scene.num_agents)
+            normalise_gamma(g[None])
+
+    def table(levels: list[str]) -> None:
+        res = score_scenes(model, [scene], cfg, levels)
+        scores_table([scene], res, kind, names, model.cfg.a2a_layers)
+
+    parts: dict[str, Any] = {
+        "attention": attention,
+        "rollout": lambda: rollout(view.mats),
+        "saliency probes": lambda: saliency(model, [scene], cfg.saliency_probes, cfg.seed, cfg.max_copies),
+        "mode deltas": lambda: mode_deltas(view.modes_before, view.probs_before, view.modes_after, view.probs_after),
+        "model leave-one-out": lambda: run_removals(model, [scene], cfg.max_copies, cfg.min_angle_displacement),
+        "baselines": lambda: [f(scene, None) for f in baselines.values()],
+        "mechanisms": lambda: scene_labels(scene),
+        "table rows": lambda: scores_table([scene], result, kind, names, model.cfg.a2a_layers),
+    }
+    wholes = {"score (all)": lambda: table(["all"]), "score (report)": lambda: table(["report"]),
+              "score (paper)": lambda: table(["paper"]),
+              "paper top-k removals": lambda: run_removals(model, [scene], cfg.max_copies, cfg.min_angle_displacement,
+                                                           every_removal=[False]),
+              "forward": lambda: model(one)}
+    cases = {**parts, **wholes}
+    times: dict[str, list[float]] = {k: [] for k in cases}
+    with torch.no_grad():
+        for k, fn in cases.items():  # warm-up (saliency needs its gradients: enabled inside)
+            with torch.enable_grad() if k in ("saliency probes", "score (all)") else contextlib.nullcontext():
+                fn()
+        for _ in range(repeats):
+            for k, fn in cases.items():
+                with torch.enable_grad() if k in ("saliency probes", "score (all)") else contextlib.nullcontext():
+                    times[k].append(_cpu_time(fn)[0])
+    m = {k: statistics.median(v) for k, v in times.items()}
+    total = sum(m[k] for k in parts)
+    print(f"[{kind}] attnimp score on this scene, read-out by read-out (median CPU ms, share of their sum "
+          f"{total * 1e3:.0f} ms):")
+    print("    " + " | ".join(f"{k} {m[k] * 1e3:.1f} ({100 * m[k] / total:.0f}%)" for k in parts))
+    floor = m["forward"] + m["model leave-one-out"]
+    print(f"[{kind}] floor = one factual forward pass {m['forward'] * 1e3:.1f} ms + one batched removal pass "
+          f"{m['model leave-one-out'] * 1e3:.1f} ms = {floor * 1e3:.1f} ms; score --readouts all "
+          f"{m['score (all)'] * 1e3:.0f} ms = {m['score (all)'] / floor:.2f}x the floor (target <= 3x) | report "
+          f"{m['score (report)'] * 1e3:.0f} ms = {m['score (report)'] / floor:.2f}x | paper "
+          f"{m['score (paper)'] * 1e3:.0f} ms = {m['score (paper)'] / floor:.2f}x (its top-k removals "
+          f"{m['paper top-k removals'] * 1e3:.1f} ms)")
     return m

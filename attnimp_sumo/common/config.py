@@ -684,6 +684,11 @@ class StudyConfig:
     workers: counterfactual worker processes, and how many independent single-core stages run at once
         (0 = the number of cores).
     bootstrap: bootstrap resamples of the report.
+    readouts: what the score stages compute on the scenes the counterfactual stage does not judge (``attnimp
+        score --readouts``; the judged ones get every read-out): "report" (default: attention, baselines and
+        every single model-side removal, all the report reads of them), "paper" (attention, baselines and the
+        paper's top-k removals only: Table 1's pooled row and Table 1 as ranks then cover the judged scenes),
+        "all" (saliency and the supervised scorer on every scene too, as before the option existed).
     supervised: a supervised importance scorer (``attnimp train-scorer``: a shipped name such as
         "supervised", or a path; "" = none), added to the scores of the *first* checkpoint, the predictor it
         was trained with (``attnimp score --supervised``; another predictor is refused).
@@ -705,6 +710,7 @@ class StudyConfig:
     workers: int = 0
     bootstrap: int = 1000
     supervised: str = ""
+    readouts: str = "report"
     scenario: tuple[ScenarioEntry, ...] = ()
 
     def __post_init__(self) -> None:
@@ -714,6 +720,8 @@ class StudyConfig:
             raise ValueError("study: scenes_per_run and workers must be >= 0, bootstrap >= 10")
         if not self.checkpoints:
             raise ValueError("study.checkpoints: expected at least one checkpoint")
+        if self.readouts not in ("paper", "report", "all"):
+            raise ValueError(f"study.readouts: expected \"paper\", \"report\" or \"all\", got {self.readouts!r}")
         from sumo_scenarios.suites import PRESETS as SUITE_PRESETS
 
         if self.suite_preset and self.suite_preset not in SUITE_PRESETS:

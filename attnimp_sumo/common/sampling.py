@@ -17,10 +17,14 @@ from ``numpy.random.default_rng([seed, round(t0 * 10)])``; one is taken if it is
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
+from typing import TypeVar
 
 import numpy as np
 
 from attnimp_sumo.common.config import SamplingConfig
+
+T = TypeVar("T")
 
 
 def time_ms(t: float) -> int:
@@ -59,3 +63,13 @@ def pick_egos(seed: int, t0: float, xy: np.ndarray, sampling: SamplingConfig) ->
             if len(picked) >= sampling.egos_per_t0:
                 break
     return picked
+
+
+def spread(scenes: Sequence[T], n: int | None) -> list[T]:
+    """``n`` of ``scenes`` evenly spread over their order (all of them when ``n`` is None or larger): the
+    scenes the counterfactual stage re-simulates of a run folder (``--scenes N``), and the ones a study
+    scores with every read-out."""
+    if n is None or len(scenes) <= n:
+        return list(scenes)
+    idx = np.unique(np.round(np.linspace(0, len(scenes) - 1, n)).astype(int))
+    return [scenes[i] for i in idx]

@@ -10,13 +10,12 @@ there: see ``sim.recorder.sample_scenes``).
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
 from attnimp_sumo.common.config import HorizonConfig, SamplingConfig, SimConfig
-from attnimp_sumo.common.sampling import candidate_steps, pick_egos, step_time, time_ms
+from attnimp_sumo.common.sampling import candidate_steps, pick_egos, spread, step_time, time_ms  # noqa: F401 (spread: runner)
 from attnimp_sumo.sim import session as simmod
 from attnimp_sumo.sim.counterfactual import SceneSpec
 
@@ -66,9 +65,3 @@ def sample_live(sumocfg: str | Path, scenario: str, seed: int, end: float, *, si
     return spread(out, n)
 
 
-def spread(scenes: Sequence[SceneSpec], n: int | None) -> list[SceneSpec]:
-    """``n`` of ``scenes`` evenly spread over their order (all of them when ``n`` is None or larger)."""
-    if n is None or len(scenes) <= n:
-        return list(scenes)
-    idx = np.unique(np.round(np.linspace(0, len(scenes) - 1, n)).astype(int))
-    return [scenes[i] for i in idx]
