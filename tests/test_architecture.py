@@ -52,7 +52,7 @@ def side_of(module: str) -> str:
         return "sim"
     if sub == "model":
         return "model"
-    if sub in ("common", "scenes", "scoring", "pipeline") or module == "attnimp_sumo":
+    if sub in ("common", "scenes", "scoring", "pipeline", "study_stages") or module == "attnimp_sumo":
         return "neutral"
     return "any"  # cli/, bench/: a module of either side, never both
 
