@@ -510,7 +510,7 @@ def _run(stage: Stage, log: Callable[[str], None], times: StageTimes | None = No
 def _done(stage: Stage, cpu: float, wall: float, log: Callable[[str], None], times: StageTimes | None) -> None:
     log(f"[done] {stage.name} in {wall:.1f} s (CPU {cpu:.1f} s)")
     if times is not None:
-        times.record(stage.name, cpu, wall)
+        times.record(stage.name, cpu, wall, add=stage.resumes_itself)
 
 
 def _slug(name: str) -> str:

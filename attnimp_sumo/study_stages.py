@@ -94,8 +94,11 @@ class StageTimes:
             except (OSError, ValueError):
                 self.rows = {}
 
-    def record(self, stage: str, cpu: float, wall: float) -> None:
-        self.rows[stage] = {"cpu_s": round(float(cpu), 2), "wall_s": round(float(wall), 2)}
+    def record(self, stage: str, cpu: float, wall: float, add: bool = False) -> None:
+        """``add``: a stage that resumes itself (the counterfactual runner) adds each run to the former ones."""
+        old = self.rows.get(stage, {}) if add else {}
+        self.rows[stage] = {"cpu_s": round(float(cpu) + old.get("cpu_s", 0.0), 2),
+                            "wall_s": round(float(wall) + old.get("wall_s", 0.0), 2)}
         atomic_write_bytes(self.path, json.dumps(self.rows, indent=1).encode())
 
     def table(self) -> str:

@@ -48,11 +48,14 @@ def test_stage_times_keep_every_stage_and_state_the_simulation_share(tmp_path: P
     t.record("simulate a", 30.0, 31.0)
     t.record("score lanegcn", 50.0, 52.0)
     t.record("counterfactual", 20.0, 60.0)
+    t.record("counterfactual", 1.0, 2.0, add=True)  # the runner resumed: both runs count
+    t.record("counterfactual", 19.0, 58.0, add=True)
     again = StageTimes(tmp_path)  # a resumed study reads what the stages before it cost
+    assert again.rows["counterfactual"] == {"cpu_s": 40.0, "wall_s": 120.0}
     assert json.loads((tmp_path / "stage-times.json").read_text())["score lanegcn"]["cpu_s"] == 50.0
     table = again.table()
-    assert "score lanegcn" in table and "50.0%" in table
-    assert "simulation + re-simulation: 50.0%" in table
+    assert "score lanegcn" in table and "41.7%" in table  # 50 of 120 s
+    assert "simulation + re-simulation: 58.3%" in table
     assert kind_of("counterfactual") == "re-simulation" and kind_of("judged scenes") == "other"
 
 

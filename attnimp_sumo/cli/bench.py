@@ -8,7 +8,7 @@ from __future__ import annotations
 import argparse
 import importlib
 
-BENCH_MODULES = ("sim", "model", "importance", "counterfactual", "cosim")
+BENCH_MODULES = ("sim", "model", "importance", "counterfactual", "cosim", "study")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
