@@ -126,5 +126,5 @@ def readouts_plan(readouts: str, n_judged: str) -> str:
         return "every read-out on every scene ([study] readouts = \"all\")"
     what = {"paper": "attention, baselines and the paper's top-k removals",
             "report": "attention, baselines and every single model-side removal"}[readouts]
-    return (f"{what} on every scene; every read-out (+ saliency, mode deltas of every removal, supervised "
-            f"scorer) on the {n_judged} judged scenes")
+    extra = "saliency, supervised scorer" if readouts == "report" else "every single removal, saliency, supervised scorer"
+    return f"{what} on every scene; every read-out (+ {extra}) on the {n_judged} judged scenes"
