@@ -38,9 +38,13 @@ model_loo are null. --judged FILE names scenes that get every read-out whatever 
 passes the scenes its counterfactual stage re-simulates). --scenes-file FILE scores only the scenes it names
 (every one must be in the dataset); --sample N scores N scenes spread evenly over the split.
 
-With --supervised SUP.pt (a checkpoint of `attnimp train-scorer`) the scorer `supervised` is added
-(score_supervised: the predicted log10 of the simulated traj delta [m]; rank_supervised). It is refused
-for a CKPT other than the predictor it was trained with, and for a dataset without a feature it reads.
+With --supervised SUP.pt (a checkpoint of `attnimp train-scorer`, or the shipped name `supervised`;
+repeat it for several) its scorer is added: `supervised` for the MLP (OUT/supervised.pt; score_supervised:
+the predicted log10 of the simulated traj delta [m]; rank_supervised), refused for a CKPT other than the
+predictor it was trained with; `supervised_scene` for the scene scorer of `--kind scene`
+(OUT/scene_scorer.pt; it carries its own trunk, so any CKPT goes), refused for a dataset whose
+[horizon], [scene] radius (or another [scene] setting) or input features differ from its training
+data's. Either is refused for a dataset without a feature it reads.
 """
 
 
@@ -58,8 +62,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--threads", type=args_.non_negative_int, default=1, metavar="N",
                    help="torch CPU threads (default 1: these small tensors gain little from more, and on 2 "
                         "shared cores a second thread made scoring 5x slower)")
-    p.add_argument("--supervised", metavar="SUP_PT", help="a supervised scorer of `attnimp train-scorer` "
-                   "(OUT/supervised.pt) trained with CKPT: adds score_supervised / rank_supervised")
+    p.add_argument("--supervised", metavar="SUP_PT", action="append",
+                   help="a scorer checkpoint of `attnimp train-scorer` (OUT/supervised.pt, trained with CKPT, adds "
+                        "score_supervised; OUT/scene_scorer.pt adds score_supervised_scene), or `supervised` for the "
+                        "shipped one; repeat for several")
     p.add_argument("--scenes-file", metavar="FILE", help="score only these scenes (parquet or csv with a scene_id "
                    "column, e.g. a run's scenes.parquet); an id the dataset lacks is refused")
     p.add_argument("--sample", type=args_.non_negative_int, default=0, metavar="N",
@@ -101,13 +107,17 @@ def main(args: argparse.Namespace) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     model = load_checkpoint(args.checkpoint)
-    supervised = None
+    supervised = []
     if args.supervised:
-        from attnimp_sumo.model.supervised import load_scorer
+        from attnimp_sumo.model.scene_scorer import load_any_scorer
 
-        supervised = load_scorer(args.supervised)
-        supervised.check_predictor(model, args.checkpoint)
-        supervised.check_dataset(args.dataset)
+        for path in args.supervised:
+            scorer = load_any_scorer(path)
+            scorer.check_predictor(model, args.checkpoint)
+            scorer.check_dataset(args.dataset)
+            if scorer.name in {s.name for s in supervised}:
+                raise ValueError(f"--supervised {path}: a second {scorer.name!r} scorer; give each kind once")
+            supervised.append(scorer)
     chosen = None if args.scenes_file is None and not args.sample else set(index["scene_id"].astype(str))
     n = write_scores(model, args.dataset, out, cfg, args.split, args.batch_size, total=len(index),
                      progress=not args.quiet, supervised=supervised, scene_ids=chosen, readouts=args.readouts,
@@ -116,7 +126,7 @@ def main(args: argparse.Namespace) -> int:
         "importance": cfg,
         "score": {"checkpoint": str(Path(args.checkpoint).resolve()), "dataset": str(Path(args.dataset).resolve()),
                   "split": args.split or "", "batch_size": args.batch_size, "a2a_kind": model.cfg.a2a_kind,
-                  "supervised": str(Path(args.supervised).resolve()) if args.supervised else "",
+                  "supervised": ",".join(s.path for s in supervised),
                   "scenes_file": str(Path(args.scenes_file).resolve()) if args.scenes_file else "",
                   "sample": args.sample, "readouts": args.readouts,
                   "judged": str(Path(args.judged).resolve()) if args.judged else "",

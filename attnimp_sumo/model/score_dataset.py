@@ -51,9 +51,11 @@ def write_scores(model: Any, dataset: str | Path, out: Path, cfg: Any, split: st
                  scene_ids: set[str] | None = None, readouts: str = "all",
                  judged: set[str] | None = None) -> dict[str, int]:
     """Score the dataset into ``out`` (written to a temporary name, renamed when complete). ``supervised``: a
-    ``model.supervised.SupervisedScorer`` trained with ``model``; it adds the ``supervised`` scorer (the last
-    score column). ``scene_ids``: score only these scenes. ``readouts`` (:mod:`attnimp_sumo.scoring.readouts`):
-    what every scene gets, except the ``judged`` ones, which get everything (the supervised scorer only there)."""
+    learned scorer or a list of them (``model.supervised.SupervisedScorer`` trained with ``model``,
+    ``model.scene_scorer.SceneScorer``); each adds its scorer (``.name``, default "supervised") as the last
+    score columns, on the scenes that get every read-out only. ``scene_ids``: score only these scenes.
+    ``readouts`` (:mod:`attnimp_sumo.scoring.readouts`): what every scene gets, except the ``judged`` ones,
+    which get everything."""
     import pyarrow.parquet as pq
     from tqdm import tqdm
 
@@ -63,9 +65,10 @@ def write_scores(model: Any, dataset: str | Path, out: Path, cfg: Any, split: st
     check_inputs(model.cfg, dataset)
     kind = model.cfg.a2a_kind
     names = list(scorers(kind, cfg))
-    if supervised is not None:  # the supervised scorer (model/supervised.py): refused for another predictor
-        supervised.check_dataset(dataset)
-        names.append("supervised")
+    learned = [] if supervised is None else list(supervised) if isinstance(supervised, list | tuple) else [supervised]
+    for scorer in learned:  # model/supervised.py (refused for another predictor), model/scene_scorer.py
+        scorer.check_dataset(dataset)
+        names.append(getattr(scorer, "name", "supervised"))
     schema = schemas.scores(names, model.cfg.a2a_layers)
     out.parent.mkdir(parents=True, exist_ok=True)
     clean_stale(out.parent, out.name)  # what a killed earlier run left
@@ -77,15 +80,14 @@ def write_scores(model: Any, dataset: str | Path, out: Path, cfg: Any, split: st
             for group in _scene_groups(dataset, split, batch_size, scene_ids):
                 levels = ["all" if judged is not None and sc.scene_id in judged else readouts for sc in group]
                 results = score_scenes(model, group, cfg, levels)
-                if supervised is not None:
-                    full = [i for i, lv in enumerate(levels) if lv == "all"]
-                    extra = dict(zip(full, supervised.score(model, [group[i] for i in full],
-                                                            [results[i][0] for i in full]) if full else [],
+                full = [i for i, lv in enumerate(levels) if lv == "all"]
+                for scorer in learned:  # the learned scorers only where every read-out is computed
+                    extra = dict(zip(full, scorer.score(model, [group[i] for i in full],
+                                                        [results[i][0] for i in full]) if full else [],
                                      strict=True))
                     for i, (sc, (_, by_name)) in enumerate(zip(group, results, strict=True)):
-                        by_name["supervised"] = extra.get(i, np.full(sc.num_agents - 1, np.nan))
-                    counts["supervised_scenes"] = counts.get("supervised_scenes", 0) + len(full)
-                counts["full_scenes"] += levels.count("all")
+                        by_name[getattr(scorer, "name", "supervised")] = extra.get(i, np.full(sc.num_agents - 1, np.nan))
+                counts["full_scenes"] += len(full)
                 table = scores_table(group, results, kind, names, model.cfg.a2a_layers)
                 writer.write_table(table)
                 counts["scenes"] += len(group)
