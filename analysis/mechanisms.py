@@ -146,7 +146,7 @@ def _ranks(df: pd.DataFrame, col: str) -> np.ndarray:
 def _scorer_entries(agents: pd.DataFrame, scorers: list[str]) -> list[tuple[str, str, str]]:
     """(label, A2A kind, column): a rule (its scores do not depend on the model) once, from the first kind;
     a model scorer per kind, labelled ``name · kind`` when there are several kinds."""
-    from analysis.tables import rule_scorers
+    from analysis.headline import rule_scorers
 
     kinds = sorted(set(agents["a2a_kind"].astype(str))) if len(agents) else []
     rules = set(rule_scorers())

@@ -8,8 +8,7 @@ simulated truth per population, the random scorer as the floor, the paper's prot
 :func:`analysis.tables.headline`, :func:`analysis.figures.headline`) and three sentences generated from its
 numbers (:func:`headline_sentences`); then the paper's tables and figures; then the details, down to the
 gallery, whose scenes are also animated (:mod:`analysis.animation`). Every section opens with one sentence
-saying what it shows (``Section.lead``).
-"""
+saying what it shows (``Section.lead``)."""
 
 from __future__ import annotations
 
@@ -24,14 +23,17 @@ import jinja2
 import numpy as np
 import pandas as pd
 
-from analysis import animation, figures, paper, stats, truths
+from analysis import figures, paper, stats, truths
+from analysis import headline as H
 from analysis import mechanisms as mech
 from analysis import populations as pops_mod
 from analysis import seeds as seeds_mod
 from analysis import table1 as t1x_mod
 from analysis import tables as T
+from analysis.gallery import _gallery
 from analysis.load import Inputs, load_inputs
-from analysis.page import PARTS, Section, noise_floor  # noqa: F401 - noise_floor: callers import it from here
+from analysis.page import PARTS, Section, noise_floor
+from analysis.sentences import headline_sentences
 from attnimp_sumo.common.config import ReportConfig, write_config
 from attnimp_sumo.common.files import refuse_occupied, staging_dir
 
@@ -47,46 +49,6 @@ def _with_kind(kind: str, rows: list[dict]) -> list[dict]:
     return [{"A2A": kind, **r} for r in rows]
 
 
-def _scenes_for(dataset: str | None, scene_ids: list[str]) -> tuple[dict, dict[str, list[np.ndarray]], str]:
-    """The gallery scenes of the dataset (``attnimp_sumo.common.scene.Scene``) and their lanes as (2, 2)
-    segments in the ego frame, with a sentence for the caption; empty when there is no dataset."""
-    if not dataset:
-        return {}, {}, "Lanes are not in the scores or counterfactuals files; pass --dataset DIR to draw them."
-    try:
-        from attnimp_sumo.scenes.shards import load_shard, read_index
-    except ImportError as e:
-        return {}, {}, f"Lanes not drawn: attnimp_sumo.scenes.build is not available ({e})."
-    try:  # only the shards that hold gallery scenes are read
-        idx = read_index(dataset)
-        shards = list(dict.fromkeys(idx.loc[idx["scene_id"].isin(scene_ids), "shard"]))
-        scenes = {s.scene_id: s for sh in shards for s in load_shard(Path(dataset) / sh)}
-    except Exception as e:  # a broken optional input must not stop the report
-        return {}, {}, f"Lanes not drawn: {dataset} could not be read ({str(e).splitlines()[0] if str(e) else type(e).__name__})."
-    out, found = {}, {}
-    for sid in scene_ids:
-        s = scenes.get(sid)
-        if s is not None:
-            found[sid] = s
-            a, b = s.node_ctr - s.node_vec / 2, s.node_ctr + s.node_vec / 2
-            out[sid] = [np.stack([a[i], b[i]]) for i in range(s.num_nodes)]
-    return found, out, f"Lanes from {dataset} ({len(out)} of {len(scene_ids)} gallery scenes found there)."
-
-
-def _step_length(cf_dirs: tuple[str, ...]) -> float:
-    """[s] per simulated step, from the first counterfactuals folder's config.toml (0.1 when not recorded)."""
-    import tomllib
-
-    for d in cf_dirs:
-        try:
-            with (Path(d) / "config.toml").open("rb") as fh:
-                v = tomllib.load(fh).get("sim", {}).get("step_length")
-            if isinstance(v, int | float) and v > 0:
-                return float(v)
-        except (OSError, tomllib.TOMLDecodeError):
-            continue
-    return 0.1
-
-
 def _blocks_text(cfg: ReportConfig) -> str:
     runs = ("hierarchical: each resample draws the runs (scenario and seed) with replacement, then the blocks "
             "within each drawn run; " if cfg.hierarchical else "")
@@ -96,203 +58,8 @@ def _blocks_text(cfg: ReportConfig) -> str:
             f"egos per branch time and horizons that overlap make them dependent")
 
 
-def _short(s: stats.Stat) -> str:
-    """``0.28 [0.15, 0.44]`` (no scene count: the sentences give it), or ``n/a``."""
-    if not s.ok:
-        return "n/a"
-    if s.lo is not None and s.hi is not None:
-        return f"{s.value:.2f} [{s.lo:.2f}, {s.hi:.2f}]"
-    return f"{s.value:.2f}"
-
-
-def _and(items: list[str]) -> str:
-    return items[0] if len(items) == 1 else ", ".join(items[:-1]) + " and " + items[-1]
-
-
-def _versus(a: stats.Stat, b: stats.Stat) -> str:
-    """'above' / 'below' when the 95% intervals of a and b do not overlap, else 'level with'."""
-    if a.ok and b.ok and a.lo is not None and b.hi is not None and a.lo > b.hi:
-        return "above"
-    if a.ok and b.ok and a.hi is not None and b.lo is not None and a.hi < b.lo:
-        return "below"
-    return "level with"
-
-
-def _paired_versus(d: stats.Stat) -> str:
-    """'above' / 'below' when the paired difference's 95% interval excludes 0, else 'level with'."""
-    if d.ok and d.lo is not None and d.lo > 0:
-        return "above"
-    if d.ok and d.hi is not None and d.hi < 0:
-        return "below"
-    return "level with"
-
-
-def _signed(d: stats.Stat) -> str:
-    if not d.ok:
-        return "n/a"
-    return f"{d.value:+.2f}" + (f" [{d.lo:+.2f}, {d.hi:+.2f}]" if d.lo is not None and d.hi is not None else "")
-
-
-def headline_sentences(h: T.Headline, attention: str, floor: float, diff=None) -> list[str]:
-    """The three sentences of the first screen, from the numbers of ``h``: which scorer finds the vehicle
-    that matters best; how attention compares with the best rule and the random floor; how the populations
-    differ. No result is written in here: every name and number comes from ``h``. ``diff(a, b)``: the paired
-    difference b − a of precision@1 over all scenes of two scorer labels (a Stat); given, every comparison
-    between two scorers is that paired difference instead of whether two intervals overlap."""
-    ALL = T.ALL_SCENES
-    rows = [r for r in h.rows if r["population"] == ALL and r["role"] != "random"]
-    ok = sorted((r for r in rows if r["precision@1"].ok), key=lambda r: -r["precision@1"].value)
-    n_all = dict(h.populations)[ALL]
-    judged = h.judged.get(ALL, 0)
-    rnd = h.get(ALL, T.RANDOM)
-    pops = [(p, n) for p, n in h.populations if p != ALL]
-    empty = [p for p, n in pops if n == 0]
-    unjudged = [p for p, n in pops if n > 0 and h.judged.get(p, 0) == 0]
-    tail = []
-    if empty:
-        tail.append(f"{_and(empty)} {'has' if len(empty) == 1 else 'have'} no scenes in these inputs")
-    if unjudged:
-        tail.append(f"{_and(unjudged)} {'has' if len(unjudged) == 1 else 'have'} no scene where a deletion moved the "
-                    "ego above the noise floor")
-    if not ok:
-        why = (f"none of the {n_all} scenes has a deletion that moved the ego by more than the noise floor ({floor:.3g} m)"
-               if n_all else "the inputs hold no scene with scored agents")
-        return [f"No scorer can be judged against the simulation yet: {why}.",
-                f"So attention ({attention}), the rules and the random floor have no precision@1 here.",
-                ("Per population: " + "; ".join(tail) + ".") if tail else "No population has a scene to judge."]
-
-    best = ok[0]
-    s1 = (f"Over the {judged} scenes (of {n_all}) where some deletion moved the ego by more than the noise floor "
-          f"({floor:.3g} m), {best['scorer']} is best at finding the vehicle that matters, the one whose deletion moved "
-          f"the ego most: precision@1 {_short(best['precision@1'])}")
-    tied = [r["scorer"] for r in ok[1:] if r["precision@1"].value == best["precision@1"].value]
-    if tied:
-        s1 += f", tied with {_and(tied)}"
-    elif len(ok) > 1:
-        nxt = ok[1]
-        if diff is not None:
-            d = diff(nxt["scorer"], best["scorer"])
-            s1 += (f", ahead of {nxt['scorer']} ({_short(nxt['precision@1'])}) by a paired difference of {_signed(d)}"
-                   + ("" if _paired_versus(d) == "above" else ", an interval that includes 0"))
-        else:
-            clear = _versus(best["precision@1"], nxt["precision@1"]) == "above"
-            s1 += (f", ahead of {nxt['scorer']} ({_short(nxt['precision@1'])})"
-                   + ("; the intervals do not overlap" if clear else " though their intervals overlap"))
-    sp = sorted((r for r in rows if r["Spearman"].ok), key=lambda r: -r["Spearman"].value)
-    if sp:
-        who = "it also ranks" if sp[0]["scorer"] == best["scorer"] else f"{sp[0]['scorer']} ranks"
-        s1 += f"; {who} all the vehicles best (Spearman {_short(sp[0]['Spearman'])})"
-    s1 += "."
-
-    att = [r for r in rows if r["scorer"].split(" · ")[0] == attention]
-    rules = [r for r in ok if r["role"] == "rule"]
-    rule = rules[0] if rules else None
-    clauses = []
-    for r in att:
-        who = r["scorer"].split(" · ")[1] if " · " in r["scorer"] else ""
-        if not r["precision@1"].ok:
-            clauses.append(f"n/a{' with ' + who if who else ''} ({r['precision@1'].reason})")
-            continue
-        if rule and diff is not None:
-            d = diff(rule["scorer"], r["scorer"])
-            v = [f"{_paired_versus(d)} the best rule (paired difference {_signed(d)})"]
-        else:
-            v = [f"{_versus(r['precision@1'], rule['precision@1'])} the best rule"] if rule else []
-        fv = _versus(r["precision@1"], rnd["precision@1"])
-        v.append({"above": "above the random floor", "below": "below the random floor"}.get(
-            fv, "not distinguishable from the random floor"))
-        clauses.append(f"{_short(r['precision@1'])}{' with ' + who if who else ''}, {_and(v)}")
-    s2 = f"Attention ({attention}) reaches precision@1 " + ("; and ".join(clauses) if clauses else "n/a (no attention scorer)")
-    if rule:
-        s2 += f"; the best rule is {rule['scorer']} at {_short(rule['precision@1'])}"
-    s2 += f", and a random scorer gets {_short(rnd['precision@1'])} (Spearman 0 by construction)."
-
-    judged_pops = [p for p, n in pops if h.judged.get(p, 0) > 0]
-    parts = []
-    if judged_pops:
-        wins = []  # (population, its best scorer: the overall best where it ties for first)
-        for p in judged_pops:
-            c = [r for r in h.rows if r["population"] == p and r["role"] != "random" and r["precision@1"].ok]
-            if c:
-                top = max(r["precision@1"].value for r in c)
-                first = [r["scorer"] for r in c if r["precision@1"].value == top]
-                wins.append((p, best["scorer"] if best["scorer"] in first else first[0]))
-        same = [p for p, w in wins if w == best["scorer"]]
-        others = {}
-        for p, w in wins:
-            if w != best["scorer"]:
-                others.setdefault(w, []).append(p)
-        other = [f"{w} in {_and(ps)}" for w, ps in others.items()]
-        parts.append(f"{best['scorer']} is also best in {len(same)} of {len(wins)} populations"
-                     + (f" ({_and(other)} otherwise)" if other else ""))
-        if att:
-            a0 = att[0]["scorer"]
-            vals = [(h.get(p, a0)["precision@1"], p) for p in judged_pops if h.get(p, a0)["precision@1"].ok]
-            if len(vals) > 1 and len({v.value for v, _ in vals}) == 1:
-                parts.append(f"{a0}'s precision@1 is {vals[0][0].value:.2f} in each of them")
-            elif len(vals) > 1:
-                lo, hi = min(vals, key=lambda t: t[0].value), max(vals, key=lambda t: t[0].value)
-                parts.append(f"{a0}'s precision@1 runs from {lo[0].value:.2f} in {lo[1]} ({lo[0].n} scenes) to "
-                             f"{hi[0].value:.2f} in {hi[1]} ({hi[0].n} scenes)")
-        ns = [h.judged[p] for p in judged_pops]
-        rests = f"{min(ns)}" + (f" to {max(ns)}" if max(ns) != min(ns) else "")
-        parts.append(f"each population rests on {rests} judged scenes" + (", so its intervals are wide" if min(ns) < 30 else ""))
-    if parts:
-        s3 = "Across populations, " + "; ".join(parts + tail) + "."
-    else:
-        s3 = ("Per population: " + "; ".join(tail) + ".") if tail else "No single population has a scene to judge."
-    return [s1, s2, s3]
-
-ANIMATION_BUDGET = 2_000_000  # [bytes] all the animations of one report together
-
-
-def _animations(a0: pd.DataFrame, inputs: Inputs, chosen: list[str], cf_by: dict, ds_scenes: dict, lanes: dict,
-                attention: str, out_figs: Path) -> tuple[list[tuple[str, tuple[str, str]]], str]:
-    """One animation per gallery scene (figures/gallery_NN_animation.png, APNG), within ANIMATION_BUDGET
-    (an animation that would pass it is drawn again at a lower resolution, else left out and said so);
-    returns [(scene id, (file name, caption))] and a sentence for the gallery's text."""
-    step = _step_length(inputs.cf_dirs)
-    total, out, left_out = 0, [], []
-    for i, sid in enumerate(chosen):
-        name = f"gallery_{i:02d}_animation.png"
-        g, cf = a0[a0["scene_id"] == sid], cf_by.get(sid, inputs.cf.iloc[:0])
-        res = None
-        for dpi in (animation.DPI, animation.DPI * 2 // 3):
-            res = animation.write_scene_animation(out_figs / name, g, cf, attention, sid, lanes.get(sid),
-                                                  ds_scenes.get(sid), step, dpi=dpi)
-            if res is None or total + res.size <= ANIMATION_BUDGET:
-                break
-        if res is None:
-            left_out.append(f"{sid} (no control or leave-one-out branch)")
-            continue
-        if total + res.size > ANIMATION_BUDGET:
-            (out_figs / name).unlink()
-            left_out.append(f"{sid} (the animations of a report are capped at {ANIMATION_BUDGET / 1e6:g} MB)")
-            continue
-        total += res.size
-        out.append((sid, (name, (
-            f"{sid}, {res.horizon:g} s in {res.frames} frames {res.interval:.2g} s apart: left the control branch, right "
-            f"the branch with {res.removed} deleted (the deletion that moved the ego most, sim traj delta {res.delta:.3g} m; "
-            f"red circle: that vehicle, red cross: where it was at t0). Red square: the ego on its simulated track (grey on "
-            f"the right: the control ego); blue: the model's predicted ego trajectory ({a0['a2a_kind'].iloc[0]}), before "
-            f"the deletion on the left and after it on the right, the hollow marker where it puts the ego at that time; "
-            f"{res.agents_source}."))))
-    text = (f" Each scene is also animated ({len(out)} animation(s), {total / 1e3:.0f} kB)." if out else "")
-    if left_out:
-        text += " No animation for " + "; ".join(left_out) + "."
-    return out, text
-
-
-def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | None = None,
-            second_truth: tuple[pd.DataFrame, pd.DataFrame, str] | None = None) -> tuple[list[Section], dict]:
-    """Compute every section; figures are written as PNG files into ``out_figs``. ``second_truth``: another
-    report's headline, sparsity and truth label (:func:`analysis.truths.read_second_truth`)."""
-    rng = stats.Resampler(cfg.seed, cfg.block_seconds, cfg.hierarchical)
-    floor, floor_text = noise_floor(inputs.placebo, cfg)
-    ctx = T.Ctx(cfg.bootstrap, rng, cfg.attention, floor, cfg.relevant_attention)
-    agents, ra = inputs.agents, inputs.remove_all
-    kinds = sorted(set(agents["a2a_kind"]) | set(ra["a2a_kind"])) or ["(none)"]
-    figs: dict[str, bytes] = {}
+def _kind_tables(agents, cfg, ctx, figs, floor, inputs, kinds, ra, rng):  # noqa: ANN001, ANN202 - a step of compute
+    """The tables of sections 1-9 and the figures of every A2A kind, and each kind's per-scene metrics."""
     t1m, t1r, t1s, t2, t3, t7, t8, t9, tj, t1x = [], [], [], [], [], [], [], [], [], []
     metrics_by_kind: dict[str, dict[str, pd.DataFrame]] = {}
     for kind in kinds:
@@ -322,14 +89,19 @@ def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | No
         figs[f"scorers_precision_at_1{sfx}.png"] = figures.scorer_bars(sv, "precision@1")
         figs[f"scorers_spearman{sfx}.png"] = figures.scorer_bars(sv, "Spearman")
         figs[f"model_vs_sim{sfx}.png"] = figures.model_vs_sim_scatter(a, floor)
+    return metrics_by_kind, t1m, t1r, t1s, t1x, t2, t3, t7, t8, t9, tj
 
+
+def _first_screen(agents, cfg, ctx, figs, floor, kinds, metrics_by_kind, rng, t1x, t7):  # noqa: ANN001, ANN202 - a step of compute
+    """The first screen: every scorer per population against the random floor, the paired comparisons,
+    the answer's sentences and the seed tables."""
     # the first screen: every scorer per population against the random floor, the paper's protocol beside it
     split, split_text = pops_mod.leader_split(agents, floor)
     seed_means = seeds_mod.mean_metrics(metrics_by_kind, seeds_mod.seed_groups(agents))
-    hl = T.headline(agents, {**metrics_by_kind, **seed_means}, ctx, cfg.bootstrap, cfg.seed, lead=split)
+    hl = H.headline(agents, {**metrics_by_kind, **seed_means}, ctx, cfg.bootstrap, cfg.seed, lead=split)
     figs["headline.png"] = figures.headline(hl)
     head_att, secondary = _headline_attention(cfg, hl)
-    paired_pops = [*split, (T.ALL_SCENES, set(agents["scene_id"]))]
+    paired_pops = [*split, (H.ALL_SCENES, set(agents["scene_id"]))]
     paired = pops_mod.paired_rows({**metrics_by_kind, **seed_means}, paired_pops, head_att, cfg.bootstrap, rng)
     answer = (pops_mod.lead_sentences(hl, paired, head_att, split_text, secondary, only=list(seed_means) or None)
               + headline_sentences(hl, head_att, floor, _paired_p1(metrics_by_kind, set(agents["scene_id"]),
@@ -343,7 +115,12 @@ def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | No
     seed_tables = _seed_tables(agents, hl, t7, detect, t1x, head_att, secondary, paired_pops, cfg, rng)
     if seed_tables:
         answer[len(answer) - 3:len(answer) - 3] = seed_tables.pop()
+    return answer, detect, hl, paired, seed_tables, split_text
 
+
+def _mechanisms(agents, cfg, dataset, figs, floor, metrics_by_kind, rng):  # noqa: ANN001, ANN202 - a step of compute
+    """Why a vehicle matters (section 10): relation classes and the ego's state (older scores files:
+    labels recomputed from the dataset), its tables and figure."""
     # why a vehicle matters: relation classes and the ego's state (older scores files: labels from the dataset)
     mech_agents, extra_notes = agents, []
     if dataset and (agents.get("relation", pd.Series(dtype=str)).astype(str) == "unknown").any():
@@ -354,30 +131,11 @@ def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | No
     mm = mech.mechanism_tables(mech_agents, [*T.scorer_columns(agents), "pred_traj_delta"], floor, cfg.bootstrap, rng,
                                metrics_by_kind)
     figs["mechanisms.png"] = mech.mechanism_figure(mm)
+    return extra_notes, mm
 
-    # gallery (first A2A kind): the scenes with the largest and the smallest largest-sim-delta
-    a0 = agents[agents["a2a_kind"] == kinds[0]]
-    per = a0.groupby("scene_id")["sim_traj_delta"].max().dropna().sort_values()
-    n_big = (cfg.gallery + 1) // 2
-    chosen = list(per.index[::-1][:n_big]) + [s for s in per.index[: cfg.gallery - n_big] if s not in per.index[::-1][:n_big]]
-    ds_scenes, lanes, lanes_text = _scenes_for(dataset, chosen) if chosen else ({}, {}, "")
-    gallery = []
-    cf_by = dict(tuple(inputs.cf[inputs.cf["scene_id"].isin(chosen)].groupby("scene_id")))
-    for i, sid in enumerate(chosen):
-        g = a0[a0["scene_id"] == sid]
-        kind = "large" if i < n_big else "small"
-        name = f"gallery_{i:02d}.png"
-        figs[name] = figures.gallery_scene(g, cf_by.get(sid, inputs.cf.iloc[:0]), cfg.attention,
-                                           f"{sid}\n{kind} effect: largest sim delta {per[sid]:.3g} m", lanes.get(sid))
-        gallery.append((name, f"{sid}: {kind} effect, the largest sim traj delta of its deletions is {per[sid]:.3g} m"))
-    for name, png in figs.items():
-        (out_figs / name).write_bytes(png)
-    anims, anim_text = _animations(a0, inputs, chosen, cf_by, ds_scenes, lanes, cfg.attention, out_figs)
-    by_scene = {sid: [] for sid in chosen}
-    for sid, item in anims:
-        by_scene[sid].append(item)
-    gallery = [x for (name, cap), sid in zip(gallery, chosen, strict=True) for x in [(name, cap), *by_scene[sid]]]
 
+def _sections(a0, anim_text, answer, cfg, detect, floor, floor_text, gallery, hl, inputs, kinds, lanes_text, mm, paired, seed_tables, split_text, t1m, t1r, t1s, t1x, t2, t3, t7, t8, t9, tj):  # noqa: ANN001, ANN202 - a step of compute
+    """The report's sections in order: the answer, the paper's tables and figures, the details."""
     def fk(stem: str) -> list[tuple[str, str]]:
         """(figure file, caption prefix) per A2A kind."""
         if len(kinds) == 1:
@@ -388,7 +146,7 @@ def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | No
     sparsity_rows = T.sparsity(inputs.cf, floor)
     auroc_n = stats.auroc_resamples(cfg.bootstrap, int(np.isfinite(a0["sim_traj_delta"].to_numpy(float)).sum()))
     pop_names = [f"{n} ({c} scenes)" if c else f"{n} (no scenes)" for n, c in hl.populations
-                 if n not in (T.ALL_SCENES, pops_mod.BEYOND, pops_mod.LEADER)]
+                 if n not in (H.ALL_SCENES, pops_mod.BEYOND, pops_mod.LEADER)]
     answer_section = Section(
         "The answer",
         f"Populations: beyond the leader and the leader ({split_text}; on the leader the lane rule scores 1 by "
@@ -541,6 +299,24 @@ def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | No
                 lead="Single scenes, the largest and the smallest simulated effects, drawn and animated: watch the "
                      "counterfactual.", layout="gallery"),
     ]
+    return sections, sparsity_rows
+
+
+def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | None = None,
+            second_truth: tuple[pd.DataFrame, pd.DataFrame, str] | None = None) -> tuple[list[Section], dict]:
+    """Compute every section; figures are written as PNG files into ``out_figs``. ``second_truth``: another
+    report's headline, sparsity and truth label (:func:`analysis.truths.read_second_truth`)."""
+    rng = stats.Resampler(cfg.seed, cfg.block_seconds, cfg.hierarchical)
+    floor, floor_text = noise_floor(inputs.placebo, cfg)
+    ctx = T.Ctx(cfg.bootstrap, rng, cfg.attention, floor, cfg.relevant_attention)
+    agents, ra = inputs.agents, inputs.remove_all
+    kinds = sorted(set(agents["a2a_kind"]) | set(ra["a2a_kind"])) or ["(none)"]
+    figs: dict[str, bytes] = {}
+    metrics_by_kind, t1m, t1r, t1s, t1x, t2, t3, t7, t8, t9, tj = _kind_tables(agents, cfg, ctx, figs, floor, inputs, kinds, ra, rng)
+    answer, detect, hl, paired, seed_tables, split_text = _first_screen(agents, cfg, ctx, figs, floor, kinds, metrics_by_kind, rng, t1x, t7)
+    extra_notes, mm = _mechanisms(agents, cfg, dataset, figs, floor, metrics_by_kind, rng)
+    a0, anim_text, gallery, lanes_text = _gallery(agents, cfg, dataset, figs, inputs, kinds, out_figs)
+    sections, sparsity_rows = _sections(a0, anim_text, answer, cfg, detect, floor, floor_text, gallery, hl, inputs, kinds, lanes_text, mm, paired, seed_tables, split_text, t1m, t1r, t1s, t1x, t2, t3, t7, t8, t9, tj)
     label = truths.truth_label(inputs.cf_dirs)
     if second_truth is not None:
         rows2, spars2, said = truths.compare(hl.rows, sparsity_rows, label, second_truth)
@@ -579,14 +355,14 @@ def _paired_p1(metrics_by_kind: dict[str, dict[str, pd.DataFrame]], scenes: set,
     def diff(a: str, b: str) -> stats.Stat:
         if a not in frames or b not in frames:
             return stats.Stat.na(f"no per-scene values of {a if a not in frames else b}")
-        pop = [(T.ALL_SCENES, scenes)]
+        pop = [(H.ALL_SCENES, scenes)]
         rows = pops_mod.paired_rows({"": {"score_a": frames[a], "score_b": frames[b]}}, pop, "b", n_boot, rng,
                                     pairs=[("a", "b")])
         return next(r["B − A"] for r in rows if r["metric"] == "precision@1")
     return diff
 
 
-def _seed_tables(agents: pd.DataFrame, hl: T.Headline, t7: list[dict], detect: list[dict], t1x: list[dict],
+def _seed_tables(agents: pd.DataFrame, hl: H.Headline, t7: list[dict], detect: list[dict], t1x: list[dict],
                  head_att: str, secondary: list[str], pops: list[tuple[str, set]], cfg: ReportConfig, rng) -> list:
     """When a kind comes with several training seeds: the tables of the mean over seeds and the spread, the
     stability table, and (last, popped by the caller) the answer's sentences about them; [] otherwise."""
@@ -617,7 +393,7 @@ def _seed_tables(agents: pd.DataFrame, hl: T.Headline, t7: list[dict], detect: l
     return tables
 
 
-def _headline_attention(cfg: ReportConfig, hl: T.Headline) -> tuple[str, list[str]]:
+def _headline_attention(cfg: ReportConfig, hl: H.Headline) -> tuple[str, list[str]]:
     """The attention scorer the answer names (``[report] headline_attention``, else ``attention``) and the other
     attention variants of the inputs (secondary); refused in one line when the inputs have no such scorer."""
     names = list(dict.fromkeys(r["scorer"].split(" · ")[0] for r in hl.rows if r["role"] == "model"))

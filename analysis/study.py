@@ -29,8 +29,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from analysis.headline import population_of
 from analysis.load import load_inputs, read_toml_or_empty
-from analysis.tables import population_of
 from attnimp_sumo.common import schemas
 
 

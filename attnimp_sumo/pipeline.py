@@ -16,24 +16,16 @@ and split in its ``scenario.toml``; each of its seeds is one run (``runs/<name>`
 with several), and the runs flow through the same later stages as the suite's. Every entry is checked
 before anything is written (:func:`check_scenarios`): the files its config names exist, the net is a
 ``<net>``, its route and additional files hold vehicles; each problem is one line naming the entry and
-the file.
-"""
+the file."""
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import functools
-import gzip
 import os
-import re
-import shutil
 import subprocess
-import sys
 import time
 import tomllib
-import xml.etree.ElementTree as ET
-import xml.parsers.expat
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -54,15 +46,20 @@ from attnimp_sumo.common.config import (
     to_dict,
     write_config,
 )
-from attnimp_sumo.common.files import atomic_write_bytes, lock_folder, sha256_file
-from attnimp_sumo.common.processes import die_with_parent
+from attnimp_sumo.common.files import atomic_write_bytes, lock_folder
 from attnimp_sumo.common.resume import check_same_config
-from attnimp_sumo.study_stages import JUDGED_FILE, StageTimes, readouts_plan, wait_rusage, write_judged
+from attnimp_sumo.entries import (
+    BUILTIN,
+    _sumocfg_inputs,
+    check_entry,
+    copy_scenario_folder,
+    entry_source,
+    set_split,
+)
+from attnimp_sumo.stages import Stage, _run_all, _slug
+from attnimp_sumo.study_stages import JUDGED_FILE, StageTimes, readouts_plan, write_judged
 
 SHIPPED_CHECKPOINTS = Path(__file__).parent / "checkpoints"
-
-#: An entry path ``builtin:<name>`` is a scenario shipped in ``sumo_scenarios/data/`` (``builtin:bologna-pasubio``).
-BUILTIN = "builtin:"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -140,194 +137,10 @@ def _entry_path(base: Path, path: str) -> str | Path:
     return Path(os.path.normpath(p if p.is_absolute() else base / p))
 
 
-# ------------------------------------------------------------------------------------- scenario entries
-
-
-def entry_source(entry: ScenarioEntry) -> tuple[str, Path]:
-    """("sumocfg", the config) or ("folder", the scenario folder) an entry's path names; one ValueError
-    line naming the entry and the path when it names neither."""
-    where = f"study.scenario {entry.name!r}"
-    if entry.path.startswith(BUILTIN):
-        from sumo_scenarios import builtin_scenario_cfg
-
-        try:
-            return "sumocfg", builtin_scenario_cfg(entry.path[len(BUILTIN):])
-        except ValueError as e:
-            raise ValueError(f"{where}: path {entry.path!r}: {e}") from None
-    p = Path(entry.path)
-    if p.is_dir():
-        if not (p / "scenario.toml").is_file():
-            cfgs = sorted(p.glob("*.sumocfg"))
-            hint = f"; to import its SUMO config give path = {str(cfgs[0])!r}" if cfgs else ""
-            raise ValueError(f"{where}: {p}: not a scenario folder (no scenario.toml){hint}")
-        return "folder", p
-    if not p.is_file():
-        raise ValueError(f"{where}: {p}: not found (expected a .sumocfg, a scenario folder or builtin:<name>)")
-    return "sumocfg", p
-
-
-class _Found(Exception):
-    pass
-
-
-def _scan_xml(path: Path, wanted: frozenset[str]) -> tuple[str | None, bool]:
-    """(root element, whether an element named in ``wanted`` occurs) of an XML file (gzip allowed),
-    reading only as far as needed (up to the root when ``wanted`` is empty)."""
-    parser = xml.parsers.expat.ParserCreate()
-    root: list[str] = []
-
-    def start(tag: str, _attrs: dict[str, str]) -> None:
-        if not root:
-            root.append(tag)
-        if not wanted or tag in wanted:
-            raise _Found
-
-    parser.StartElementHandler = start
-    opener: Any = gzip.open if path.suffix == ".gz" else open
-    try:
-        with opener(path, "rb") as fh:
-            for chunk in iter(lambda: fh.read(1 << 16), b""):
-                parser.Parse(chunk, False)
-            parser.Parse(b"", True)
-    except _Found:
-        return root[0], True
-    return (root[0] if root else None), False
-
-
-#: The elements that put a vehicle into a simulation (a route file with none drives nothing); an
-#: ``<include>`` may bring some, so a file with one is never called empty.
-VEHICLE_ELEMENTS = frozenset({"vehicle", "trip", "flow", "include"})
-
-
-def check_entry(entry: ScenarioEntry) -> None:
-    """Check one entry before anything runs: its .sumocfg or scenario folder exists, every file the config
-    names (net-file, route-files, additional-files) exists, the net is a ``<net>``, the route and
-    additional files are XML and hold at least one ``<vehicle>``, ``<trip>`` or ``<flow>``, and the time
-    window is not empty. Raises one ValueError line naming the entry and the file."""
-    where = f"study.scenario {entry.name!r}"
-    kind, src = entry_source(entry)
-    window: dict[str, Any] = {}
-    if kind == "folder":
-        from sumo_scenarios.folder import SUMOCFG, read_manifest
-
-        try:
-            window = dict(read_manifest(src)["scenario"])
-        except ValueError as e:
-            raise ValueError(f"{where}: {e}") from None
-        cfg = src / SUMOCFG
-        if not cfg.is_file():
-            raise ValueError(f"{where}: {cfg}: not found (a scenario folder holds {SUMOCFG} and scenario.toml)")
-    else:
-        cfg = src
-    try:
-        inputs, cfg_time = _sumocfg_inputs(cfg)
-    except ValueError as e:
-        raise ValueError(f"{where}: {e}") from None
-    files: list[tuple[str, Path]] = []
-    for field in ("net-file", "route-files", "additional-files"):
-        for rel, f in inputs[field]:
-            if not f.is_file():
-                raise ValueError(f"{where}: {cfg}: {field} {rel!r} does not exist ({f})")
-            if kind == "folder" and not f.resolve().is_relative_to(src.resolve()):
-                raise ValueError(f"{where}: {cfg}: {field} {rel!r} lies outside the scenario folder ({f}); give "
-                                 f"path = {str(cfg)!r} to import the config with its files")
-            files.append((field, f))
-    found = False
-    for field, f in files:  # the net's root element; the route and additional files up to a first vehicle
-        try:
-            root, found = _scan_xml(f, frozenset() if field == "net-file" else VEHICLE_ELEMENTS)
-        except (xml.parsers.expat.ExpatError, OSError, EOFError) as e:
-            raise ValueError(f"{where}: {f}: {field} of {cfg.name} is not valid XML ({e})") from None
-        if field == "net-file":
-            if root != "net":
-                raise ValueError(f"{where}: {f}: net-file of {cfg.name}: root element <{root}> is not a SUMO net "
-                                 f"(expected <net>)")
-            found = False
-        elif found:
-            break
-    if not found:
-        names = ", ".join(f.name for field, f in files if field != "net-file") or "none"
-        raise ValueError(f"{where}: {cfg}: no <vehicle>, <trip> or <flow> in its route-files or additional-files "
-                         f"({names}): nothing would drive")
-    if kind == "sumocfg":  # plain seconds only; other forms (h:m:s, end -1) are the importer's to read
-        for key in ("begin", "end"):
-            with contextlib.suppress(KeyError, TypeError, ValueError):
-                t = float(cfg_time[key])
-                if t >= 0:
-                    window[key] = t
-    begin = entry.begin if entry.begin is not None else window.get("begin", 0.0)
-    end = entry.end if entry.end is not None else window.get("end")
-    if end is not None and not float(end) > float(begin):
-        raise ValueError(f"{where}: {cfg}: end {end} s is not after begin {begin} s")
-
-
-def _sumocfg_inputs(cfg: Path) -> tuple[dict[str, list[tuple[str, Path]]], dict[str, str]]:
-    """{net-file, route-files, additional-files: [(entry as written, resolved path)]} and the <time> options
-    of a .sumocfg, read by the importer's own parser (so what is checked here is what it will copy)."""
-    from sumo_scenarios.importer import parse_sumocfg
-
-    parsed = parse_sumocfg(cfg)
-    return ({k: list(parsed.files.get(k, [])) for k in ("net-file", "route-files", "additional-files")},
-            dict(parsed.time))
-
-
 def check_scenarios(study: Study) -> None:
     """Check every scenario entry of the study (:func:`check_entry`), the Pasubio shorthand's included."""
     for e in study.study.entries():
         check_entry(e)
-
-
-def set_split(folder: Path, split: str) -> None:
-    """Record ``split`` in a scenario folder's ``scenario.toml`` (idempotent; ``attnimp scenarios import``
-    writes "test"). The file holds no hash of itself, so the folder's [files] stay valid."""
-    p = folder / "scenario.toml"
-    data = tomllib.loads(p.read_text(encoding="utf-8"))
-    if data.get("scenario", {}).get("split") != split:
-        data["scenario"]["split"] = split
-        atomic_write_bytes(p, tomli_w.dumps(data).encode())
-
-
-def _set_time(cfg: Path, begin: float | None, end: float | None) -> None:
-    """Set ``<time><begin>``/``<end>`` of a .sumocfg (only the given ones)."""
-    root = ET.parse(cfg).getroot()
-    t = root.find("time")
-    if t is None:
-        t = ET.SubElement(root, "time")
-    for key, short, value in (("begin", "b", begin), ("end", "e", end)):
-        if value is None:
-            continue
-        for old in t.findall(short):
-            t.remove(old)
-        el = t.find(key)
-        if el is None:
-            el = ET.SubElement(t, key)
-        el.text = None
-        el.set("value", repr(float(value)))
-    ET.ElementTree(root).write(cfg, encoding="UTF-8", xml_declaration=True)
-
-
-def copy_scenario_folder(src: Path, out: Path, entry: ScenarioEntry) -> None:
-    """A scenario folder entry into ``out`` as it is: its scenario.toml, its scenario.sumocfg, the files that
-    names and the files its [files] lists, byte for byte; then the entry's name and split (and begin / end
-    when the entry gives them, in scenario.toml and scenario.sumocfg) are set. ``out`` appears complete."""
-    from sumo_scenarios.folder import MANIFEST, SUMOCFG, StagingDir
-
-    data = tomllib.loads((src / MANIFEST).read_text(encoding="utf-8"))
-    inputs, _ = _sumocfg_inputs(src / SUMOCFG)
-    names = {MANIFEST, SUMOCFG, *data.get("files", {})}
-    names |= {str(p.resolve().relative_to(src.resolve())) for field in inputs.values() for _, p in field}
-    with StagingDir(out) as tmp:
-        for name in sorted(names):
-            if (src / name).is_file():
-                (tmp / name).parent.mkdir(parents=True, exist_ok=True)
-                shutil.copyfile(src / name, tmp / name)
-        sc = data["scenario"]
-        sc["name"], sc["split"] = entry.name, entry.split
-        if entry.begin is not None or entry.end is not None:
-            _set_time(tmp / SUMOCFG, entry.begin, entry.end)
-            sc.update({k: float(v) for k, v in (("begin", entry.begin), ("end", entry.end)) if v is not None})
-            data.setdefault("files", {})[SUMOCFG] = sha256_file(tmp / SUMOCFG)
-        (tmp / MANIFEST).write_bytes(tomli_w.dumps(data).encode())
 
 
 def entry_stage(entry: ScenarioEntry, out: Path, label: str = "") -> Stage:
@@ -344,41 +157,6 @@ def entry_stage(entry: ScenarioEntry, out: Path, label: str = "") -> Stage:
     if entry.end is not None:
         argv += ["--end", repr(entry.end)]
     return Stage(f"import {label}", out, argv, finish=functools.partial(set_split, out, entry.split))
-
-
-# ------------------------------------------------------------------------------------------------ stages
-
-
-class StageFailed(RuntimeError):
-    """A stage's ``attnimp`` process exited with an error (it printed its own one-line message)."""
-
-
-@dataclasses.dataclass
-class Stage:
-    """One step of the chain: a name, the folder or file whose existence means it is done, its argv.
-
-    ``resumes_itself``: the stage resumes inside itself (the counterfactual runner), so it always runs
-    and a finished one returns at once. ``group``: consecutive stages of one non-empty group are
-    independent of each other and may run at the same time. ``action``: done in this process instead of
-    an ``attnimp`` subprocess (``argv`` then only describes it, for the log). ``finish``: an idempotent step
-    run after the stage, whether it ran or was skipped. Stages with either are never grouped. ``background``:
-    the stage starts when reached and the following stages run beside it (the counterfactual stage needs
-    the runs, not the scores); a stage with ``after_background`` (the report) waits for it.
-    """
-
-    name: str
-    output: Path
-    argv: list[str]
-    resumes_itself: bool = False
-    group: str = ""
-    action: Callable[[], None] | None = None
-    finish: Callable[[], None] | None = None
-    background: bool = False  # started when reached, runs while the next stages run (never grouped)
-    after_background: bool = False  # waits for every background stage before it starts
-
-    def __post_init__(self) -> None:
-        if self.group and (self.action or self.finish):
-            raise ValueError(f"stage {self.name!r}: a stage with an action or a finish step cannot be grouped")
 
 
 def checkpoint_path(name: str) -> Path:
@@ -499,153 +277,6 @@ def later_stages(study: Study, work: Path, train: bool = False) -> list[Stage]:
         rep_argv += ["--export", str(export)] + [a for f in files for a in ("--external", str(f))]
     stages.append(Stage("report", report / "index.html", rep_argv, after_background=True))
     return stages
-
-
-def _run(stage: Stage, log: Callable[[str], None], times: StageTimes | None = None) -> None:
-    if stage.output.exists() and not stage.resumes_itself:
-        log(f"[skip] {stage.name}: {stage.output} exists")
-    elif stage.action is not None:
-        log(f"[run ] {stage.name}: {' '.join(stage.argv)}")
-        t, c = time.perf_counter(), time.process_time()
-        stage.action()
-        _done(stage, time.process_time() - c, time.perf_counter() - t, log, times)
-    else:
-        log(f"[run ] {stage.name}: attnimp {' '.join(stage.argv)}")
-        t = time.perf_counter()
-        proc = subprocess.Popen([sys.executable, "-m", "attnimp_sumo", *stage.argv], preexec_fn=die_with_parent)
-        try:
-            cpu = wait_rusage(proc)
-        except BaseException:
-            proc.terminate()
-            proc.wait()
-            raise
-        if proc.returncode != 0:
-            raise StageFailed(f"stage {stage.name!r} failed (exit {proc.returncode}; its own message is above); "
-                              f"rerun the same command to resume after fixing it")
-        _done(stage, cpu or 0.0, time.perf_counter() - t, log, times)
-    if stage.finish is not None:
-        stage.finish()
-
-
-def _done(stage: Stage, cpu: float, wall: float, log: Callable[[str], None], times: StageTimes | None) -> None:
-    log(f"[done] {stage.name} in {wall:.1f} s (CPU {cpu:.1f} s)")
-    if times is not None:
-        times.record(stage.name, cpu, wall, add=stage.resumes_itself)
-
-
-def _slug(name: str) -> str:
-    return re.sub(r"[^A-Za-z0-9_.-]+", "-", name).strip("-")
-
-
-def _run_side_by_side(stages: list[Stage], at_once: int, logs: Path, log: Callable[[str], None],
-                      times: StageTimes | None = None) -> None:
-    """Run independent stages ``at_once`` at a time, each child's output to ``logs/<stage>.log``; when one
-    fails the others still finish (their outputs stay valid), then StageFailed names it with its last words."""
-    todo = []
-    for st in stages:
-        if st.output.exists() and not st.resumes_itself:
-            log(f"[skip] {st.name}: {st.output} exists")
-        else:
-            todo.append(st)
-    if len(todo) <= 1 or at_once <= 1:
-        for st in todo:
-            _run(st, log, times)
-        return
-    logs.mkdir(parents=True, exist_ok=True)
-    running: dict[subprocess.Popen, tuple[Stage, float, Path]] = {}
-    failed: list[tuple[Stage, int, Path]] = []
-    queue = list(todo)
-    try:
-        _drive(queue, running, failed, at_once, logs, log, times)
-    finally:  # interrupted: no orphaned stage keeps running
-        for proc in running:
-            proc.terminate()
-        for proc in running:
-            proc.wait()
-    if failed:
-        st, rc, path = failed[0]
-        tail = path.read_text(errors="replace").replace("\r", "\n").strip().splitlines()[-1:] or [""]
-        print(tail[0], file=sys.stderr)
-        raise StageFailed(f"stage {st.name!r} failed (exit {rc}; its own message is above and in {path}); "
-                          f"rerun the same command to resume after fixing it")
-
-
-def _start_logged(st: Stage, logs: Path, log: Callable[[str], None], how: str) -> tuple[subprocess.Popen, Path]:
-    path = logs / f"{_slug(st.name)}.log"
-    log(f"[run ] {st.name} ({how}; log {path}): attnimp {' '.join(st.argv)}")
-    with path.open("wb") as fh:
-        proc = subprocess.Popen([sys.executable, "-m", "attnimp_sumo", *st.argv], preexec_fn=die_with_parent, stdout=fh,
-                                stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
-    return proc, path
-
-
-def _drive(queue: list[Stage], running: dict[subprocess.Popen, tuple[Stage, float, Path]],
-           failed: list[tuple[Stage, int, Path]], at_once: int, logs: Path, log: Callable[[str], None],
-           times: StageTimes | None = None) -> None:
-    """Start queued stages while fewer than ``at_once`` run; collect finished ones until none is left."""
-    while queue or running:
-        while queue and len(running) < at_once:
-            st = queue.pop(0)
-            proc, path = _start_logged(st, logs, log, "side by side")
-            running[proc] = (st, time.perf_counter(), path)
-        time.sleep(0.2)
-        for proc in list(running):
-            cpu = wait_rusage(proc, block=False)
-            if cpu is None:
-                continue
-            st, t0, path = running.pop(proc)
-            if proc.returncode == 0:
-                _done(st, cpu, time.perf_counter() - t0, log, times)
-            else:
-                failed.append((st, proc.returncode, path))
-
-
-def _run_all(stages: list[Stage], at_once: int, logs: Path, log: Callable[[str], None],
-             times: StageTimes | None = None) -> None:
-    """Run stages in order; consecutive stages of one group side by side; a background stage beside the
-    stages after it, until one that waits for it (or the end)."""
-    background: list[tuple[subprocess.Popen, Stage, float, Path]] = []
-    try:
-        i = 0
-        while i < len(stages):
-            j = i + 1
-            if stages[i].after_background:
-                _wait_background(background, log, times)
-            if stages[i].background:
-                st = stages[i]
-                if st.output.exists() and not st.resumes_itself:
-                    log(f"[skip] {st.name}: {st.output} exists")
-                else:
-                    logs.mkdir(parents=True, exist_ok=True)
-                    proc, path = _start_logged(st, logs, log, "in the background")
-                    background.append((proc, st, time.perf_counter(), path))
-            elif stages[i].group:
-                while j < len(stages) and stages[j].group == stages[i].group:
-                    j += 1
-                _run_side_by_side(stages[i:j], at_once, logs, log, times)
-            else:
-                _run(stages[i], log, times)
-            i = j
-        _wait_background(background, log, times)
-    finally:  # interrupted or a stage failed: no orphaned background stage keeps running
-        for proc, *_ in background:
-            proc.terminate()
-        for proc, *_ in background:
-            wait_rusage(proc)
-
-
-def _wait_background(background: list[tuple[subprocess.Popen, Stage, float, Path]], log: Callable[[str], None],
-                     times: StageTimes | None) -> None:
-    while background:
-        proc, st, t0, path = background[0]
-        cpu = wait_rusage(proc)
-        background.pop(0)
-        if proc.returncode != 0:
-            tail = path.read_text(errors="replace").replace("\r", "\n").strip().splitlines()[-1:] or [""]
-            print(tail[0], file=sys.stderr)
-            raise StageFailed(f"stage {st.name!r} failed (exit {proc.returncode}; its own message is above and in "
-                              f"{path}); rerun the same command to resume after fixing it")
-        _done(st, cpu or 0.0, time.perf_counter() - t0, log, times)
 
 
 def check_study(study: Study, train: bool = False) -> None:

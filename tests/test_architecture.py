@@ -43,7 +43,8 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("attnimp_sumo.scoring",),
     ("attnimp_sumo.scenes",),
     ("attnimp_sumo.sim", "attnimp_sumo.model", "attnimp_sumo.av2", "attnimp_sumo.api"),
-    ("attnimp_sumo.pipeline", "attnimp_sumo.study_stages", "attnimp_sumo.bench"),
+    ("attnimp_sumo.pipeline", "attnimp_sumo.study_stages", "attnimp_sumo.entries", "attnimp_sumo.stages",
+     "attnimp_sumo.bench"),
     ("analysis",),
     ("attnimp_sumo.cli", "attnimp_sumo.__main__"),
 )
@@ -72,7 +73,7 @@ def side_of(module: str) -> str:
         return "sim"
     if sub == "model":
         return "model"
-    if sub in ("common", "scenes", "scoring", "pipeline", "study_stages") or module == "attnimp_sumo":
+    if sub in ("common", "scenes", "scoring", "pipeline", "study_stages", "entries", "stages") or module == "attnimp_sumo":
         return "neutral"
     return "any"  # cli/, bench/: a module of either side, never both
 

@@ -95,3 +95,11 @@ MACHINE_PATH = re.compile(r"(?<![\w$])/(?:work|tmp|home|root|mnt|scratch|data)/[
 def test_study_readmes_name_commands_not_a_machines_folders(readme: Path) -> None:
     found = sorted(set(MACHINE_PATH.findall(readme.read_text(encoding="utf-8"))))
     assert not found, f"{readme.relative_to(ROOT)} names folders of the machine it was made on: {found}"
+
+
+def test_tests_sit_in_one_folder_per_package() -> None:
+    """A change to one room shows its tests: no test module at the top of tests/ but the two about the tree."""
+    top = sorted(p.name for p in (ROOT / "tests").glob("test_*.py"))
+    assert top == ["test_architecture.py", "test_docs.py"], top
+    folders = sorted(d.name for d in (ROOT / "tests").iterdir() if d.is_dir() and (d / "__init__.py").is_file())
+    assert folders and all(list((ROOT / "tests" / d).glob("test_*.py")) for d in folders), folders

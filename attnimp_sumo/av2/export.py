@@ -16,7 +16,7 @@ tracks recorded: ``[counterfactual] record_agents = true``):
 The floor is the report's (``ReportConfig.noise_floor`` over the study's placebo branches); the effect is the
 leave-one-out branch's ``sim_traj_delta`` [m]. The sets are re-simulated into ``STUDY_DIR/counterfactuals-sets``
 (control and the two sets per scene, resumable: a rerun picks up where a killed one stopped). Branch scenes are
-built by :func:`attnimp_sumo.scenes.branches.build_branch_dataset` (the anchoring rule and the skips of
+built by :func:`attnimp_sumo.scenes.branch_dataset.build_branch_dataset` (the anchoring rule and the skips of
 ``attnimp dataset branches``) into ``DIR/attnimp/branches`` (a dataset the shipped predictors read: ``attnimp
 predict-av2``).
 
@@ -202,7 +202,7 @@ def export_study(study: str | Path, out: str | Path, *, map_radius: float = 150.
     """Export a study folder into ``out`` (see the module docstring); returns the export report."""
     from tqdm import tqdm
 
-    from attnimp_sumo.scenes.branches import build_branch_dataset
+    from attnimp_sumo.scenes.branch_dataset import build_branch_dataset
     from attnimp_sumo.scenes.lanegraph import read_lanes_table
     from attnimp_sumo.scenes.shards import load_dataset, read_index
     from attnimp_sumo.scoring.mechanisms import scene_labels

@@ -103,7 +103,7 @@ _BRANCH_RECORD = ("kind", "factual_dataset", "counterfactuals", "branches")
 
 
 def _branches(args: argparse.Namespace) -> int:
-    from attnimp_sumo.scenes.branches import build_branch_dataset
+    from attnimp_sumo.scenes.branch_dataset import build_branch_dataset
 
     report = build_branch_dataset(args.cf_dirs, args.dataset, args.out, branches=args.branches,
                                   shard_size=args.shard_size, progress=not args.quiet)

@@ -33,7 +33,7 @@ cached per dataset shard in OUT/cache and the training state in OUT/state.pt: re
 after a kill continues where it stopped (both are removed when done). Score with
 `attnimp score --checkpoint PREDICTOR --supervised OUT/supervised.pt`.
 
---kind scene trains the `supervised_scene` scorer instead (attnimp_sumo/model/scene_scorer.py): a network
+--kind scene trains the `supervised_scene` scorer instead (attnimp_sumo/model/scene_scorer/): a network
 that reads the scene tensors the predictor reads (every agent's history, the lane graph, lights, signals;
 no hand-made features): a trunk (the predictor's encoder: --predictor's weights, fine-tuned or with
 --freeze-trunk kept fixed, or with --trunk own a fresh one of [model] in --config), then attention of every

@@ -66,7 +66,7 @@ def write_scores(model: Any, dataset: str | Path, out: Path, cfg: Any, split: st
     kind = model.cfg.a2a_kind
     names = list(scorers(kind, cfg))
     learned = [] if supervised is None else list(supervised) if isinstance(supervised, list | tuple) else [supervised]
-    for scorer in learned:  # model/supervised.py (refused for another predictor), model/scene_scorer.py
+    for scorer in learned:  # model/supervised/ (refused for another predictor), model/scene_scorer/
         scorer.check_dataset(dataset)
         names.append(getattr(scorer, "name", "supervised"))
     schema = schemas.scores(names, model.cfg.a2a_layers)

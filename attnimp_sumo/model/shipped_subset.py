@@ -3,7 +3,7 @@
 ``python -m attnimp_sumo.model.shipped_subset --dataset DATASET_DIR [--folder attnimp_sumo/checkpoints]``
 takes 3 evenly spaced test-split scenes per scenario family (12 on the four generated families), writes
 them as one shard and records every metric of each shipped checkpoint (``lanegcn.pt``, ``transformer.pt`` and the counterfactually
-trained ``lanegcn-cf.pt``, ``transformer-cf.pt``, those in the folder) and of constant velocity on them. ``tests/test_train.py`` loads each checkpoint strictly and
+trained ``lanegcn-cf.pt``, ``transformer-cf.pt``, those in the folder) and of constant velocity on them. ``tests/model/test_train.py`` loads each checkpoint strictly and
 checks it reproduces these numbers to 1e-3 m. Run it after replacing a checkpoint.
 """
 

@@ -30,14 +30,12 @@ ids are refused with the nearest existing ones.
 
 The run to t0 and the state saving happen in a fresh Python process (:func:`_in_fresh_process`): SUMO 1.28
 saves a random generator's state as its draw count since the *first* libsumo session of the process, so a
-state saved in a process that ran a session before does not reload exactly.
-"""
+state saved in a process that ran a session before does not reload exactly."""
 
 from __future__ import annotations
 
 import dataclasses
 import math
-import re
 import shutil
 from collections.abc import Sequence
 from pathlib import Path
@@ -49,12 +47,8 @@ import tomli_w
 
 from attnimp_sumo.common import schemas
 from attnimp_sumo.common.config import (
-    HorizonConfig,
     SceneConfig,
     SimConfig,
-    load_section,
-    read_config,
-    read_toml,
     to_dict,
 )
 from attnimp_sumo.common.files import (
@@ -68,276 +62,22 @@ from attnimp_sumo.common.files import (
 from attnimp_sumo.sim import session as simmod
 from attnimp_sumo.sim.branching import BranchTrack, step_horizon
 from attnimp_sumo.sim.counterfactual import SceneSpec, to_ego_frame
-from attnimp_sumo.sim.runner.inputs import Source, resolve_source
+from attnimp_sumo.sim.export_options import (
+    _DROP,
+    _SECTION_ORDER,
+    _config_options,
+    _is_input_file,
+    _option_section,
+    command_options,
+    zero_sigma,
+)
+from attnimp_sumo.sim.export_study import StudyInputs, locate, matching_row, read_study, table_rows
+from attnimp_sumo.sim.runner.inputs import Source
 
 CONFIG = "branch.sumocfg"
 STATE = "state.xml"
 META = "branch.toml"
 README = "README.txt"
-
-# ------------------------------------------------------------------------------------------- the study
-
-
-@dataclasses.dataclass(frozen=True)
-class StudyInputs:
-    """What ``STUDY_DIR`` says about its scenes: sources, the [sim] [horizon] [scene] the harness used.
-
-    kind: ``study`` (a folder of ``attnimp demo``/``experiment``), ``counterfactuals`` (an ``attnimp
-    counterfactual --out`` folder), ``run`` (``attnimp simulate --out``) or ``scenario``. sources: the
-    runs or scenario folders (a ``scenario`` kind resolves its source per seed). config_file: where [sim]
-    came from ("" = the defaults). table: counterfactuals.parquet when there is one.
-    """
-
-    path: Path
-    kind: str
-    sources: tuple[Source, ...]
-    sim: SimConfig
-    horizon: HorizonConfig
-    scene: SceneConfig
-    config_file: str
-    table: Path | None
-    plans: tuple[Path, ...] = ()
-
-
-def read_study(path: str | Path, config: str | Path | None = None) -> StudyInputs:
-    """``STUDY_DIR`` as :class:`StudyInputs`: a study, counterfactuals, run or scenario folder.
-
-    ``config`` (a TOML with [sim] [horizon] [scene]) is accepted only for a scenario folder: the others
-    bring the config their scenes were made with. Raises ValueError naming the folder and what was expected.
-    """
-    p = Path(path)
-    if not p.is_dir():
-        raise ValueError(f"{p}: not a folder (expected a study, counterfactuals, run or scenario folder)")
-    cf = None
-    if (p / "counterfactuals" / "config.toml").is_file():
-        cf, kind = p / "counterfactuals", "study"
-    elif (p / "config.toml").is_file() and "inputs" in read_toml(p / "config.toml"):
-        cf, kind = p, "counterfactuals"
-    if config and (cf is not None or (p / "run.toml").is_file() or (p / "runs").is_dir()):
-        raise ValueError(f"--config: {p} brings the config its scenes were made with; --config is only "
-                         f"for a scenario folder")
-    if cf is not None:
-        data = read_toml(cf / "config.toml")
-        inputs = data["inputs"]
-        paths, seeds = list(inputs.get("paths", [])), list(inputs.get("seeds", []))
-        if len(paths) != len(seeds) or not paths:
-            raise ValueError(f"{cf / 'config.toml'}: [inputs] needs paths and seeds of one length")
-        sources = tuple(resolve_source(q, int(s)) for q, s in zip(paths, seeds, strict=True))
-        table = cf / "counterfactuals.parquet"
-        return _inputs(p, kind, sources, data, str(cf / "config.toml"), table if table.is_file() else None,
-                       tuple(sorted((cf / "plans").glob("*.json"))))
-    if (p / "run.toml").is_file():
-        cfg = p / "config.toml"
-        data = read_toml(cfg) if cfg.is_file() else {}
-        return _inputs(p, "run", (resolve_source(p),), data, str(cfg) if cfg.is_file() else "", None)
-    if (p / "runs").is_dir():
-        runs = sorted(q for q in (p / "runs").iterdir() if (q / "run.toml").is_file())
-        if not runs:
-            raise ValueError(f"{p}: runs/ holds no run folder (run.toml)")
-        cfg = next((c for c in (p / "stage-configs" / "counterfactual.toml", p / "study.toml") if c.is_file()), None)
-        data = read_toml(cfg) if cfg else {}
-        return _inputs(p, "study", tuple(resolve_source(q) for q in runs), data, str(cfg or ""), None)
-    if (p / "scenario.toml").is_file():
-        resolve_source(p)  # checks the folder (scenario.sumocfg, no outputs)
-        data = read_config(config, ("sim", "horizon", "scene")) if config else {}
-        return _inputs(p, "scenario", (), data, str(config or ""), None)
-    raise ValueError(f"{p}: not a study folder (runs/, counterfactuals/), a counterfactuals folder (config.toml "
-                     f"with [inputs]), a run folder (run.toml) or a scenario folder (scenario.toml)")
-
-
-def _inputs(p: Path, kind: str, sources: tuple[Source, ...], data: dict[str, Any], cfg: str,
-            table: Path | None, plans: tuple[Path, ...] = ()) -> StudyInputs:
-    return StudyInputs(p, kind, sources, load_section(SimConfig, data, "sim"),
-                       load_section(HorizonConfig, data, "horizon"), load_section(SceneConfig, data, "scene"),
-                       cfg, table, plans)
-
-
-_SCENE_ID = re.compile(r"^(?P<scenario>[^/]+)/s(?P<seed>\d+)/t(?P<t>\d{7,})/(?P<ego>.+)$")
-
-
-def parse_scene_id(text: str) -> SceneSpec | None:
-    """``scenario/s<seed>/t<t0 in 0.1 s, 7 digits>/<ego>`` as a SceneSpec (None when malformed)."""
-    m = _SCENE_ID.match(text)
-    if not m:
-        return None
-    spec = SceneSpec(m["scenario"], int(m["seed"]), int(m["t"]) / 10.0, m["ego"])
-    return spec if spec.scene_id == text else None
-
-
-def known_scenes(study: StudyInputs) -> list[SceneSpec] | None:
-    """Every scene the study names: the runs' scenes.parquet, the sampled plans and the table's scene ids
-    (None for a scenario folder: any scene of its scenario is a branch point)."""
-    if study.kind == "scenario":
-        return None
-    import json
-
-    out: dict[str, SceneSpec] = {}
-    for src in study.sources:
-        for s in src.scenes or ():
-            out[s.scene_id] = s
-    for plan in study.plans:
-        for x in json.loads(plan.read_text()):
-            s = SceneSpec(*x)
-            out[s.scene_id] = s
-    if study.table is not None:
-        import pandas as pd
-
-        df = pd.read_parquet(study.table, columns=["scenario", "seed", "t0", "ego_id"]).drop_duplicates()
-        for r in df.itertuples():
-            s = SceneSpec(str(r.scenario), int(r.seed), float(r.t0), str(r.ego_id))
-            out[s.scene_id] = s
-    return sorted(out.values(), key=lambda s: (s.scenario, s.seed, s.t0, s.ego_id))
-
-
-def nearest_scenes(known: Sequence[SceneSpec], spec: SceneSpec, n: int = 5) -> list[str]:
-    """Up to ``n`` scene ids nearest ``spec``: of its scenario and seed (else scenario, else any), nearest t0."""
-    pool = ([k for k in known if (k.scenario, k.seed) == (spec.scenario, spec.seed)]
-            or [k for k in known if k.scenario == spec.scenario] or list(known))
-    pool.sort(key=lambda k: (abs(k.t0 - spec.t0), k.ego_id != spec.ego_id, k.t0, k.ego_id))
-    return [k.scene_id for k in pool[:n]]
-
-
-def locate(study: StudyInputs, scene_id: str) -> tuple[Source, SceneSpec]:
-    """The source and spec of ``scene_id``; an unknown id is one ValueError listing the nearest ones."""
-    known = known_scenes(study)
-    spec = parse_scene_id(scene_id)
-    if spec is None:
-        eg = f", e.g. {known[0].scene_id}" if known else ""
-        raise ValueError(f"{scene_id!r} is not a scene id (scenario/s<seed>/t<t0 in 0.1 s, 7 digits>/<ego>{eg})")
-    if study.kind == "scenario":
-        src = resolve_source(study.path, spec.seed)
-        if src.scenario != spec.scenario:
-            raise ValueError(f"scene {scene_id!r}: {study.path} is scenario {src.scenario!r}, not {spec.scenario!r}")
-        return src, spec
-    assert known is not None
-    if spec.scene_id not in {k.scene_id for k in known}:
-        pairs = sorted({f"{k.scenario}/s{k.seed}" for k in known})
-        where = "" if f"{spec.scenario}/s{spec.seed}" in pairs else (
-            f" (no scene of {spec.scenario}/s{spec.seed}; it has {', '.join(pairs[:8])}{' ...' if len(pairs) > 8 else ''})")
-        near = nearest_scenes(known, spec)
-        raise ValueError(f"scene {scene_id!r} is not in {study.path}{where}; nearest existing: "
-                         f"{', '.join(near) if near else 'none (no scenes)'}")
-    for src in study.sources:
-        if (src.scenario, src.seed) == (spec.scenario, spec.seed):
-            return src, spec
-    raise ValueError(f"scene {scene_id!r}: no input of {study.path} is scenario {spec.scenario!r} seed {spec.seed}")
-
-
-def table_rows(study: StudyInputs, scene_id: str) -> list[dict[str, Any]]:
-    """The counterfactuals.parquet rows of one scene (empty without a table)."""
-    if study.table is None:
-        return []
-    import pandas as pd
-
-    cols = ["scene_id", "branch", "removed_ids", "ego_x", "ego_y", "ego_yaw", "ego_speed", "ego_arrived"]
-    df = pd.read_parquet(study.table, columns=cols, filters=[("scene_id", "==", scene_id)])
-    return df.to_dict("records")
-
-
-def matching_row(rows: Sequence[dict[str, Any]], removed: Sequence[str]) -> dict[str, Any] | None:
-    """The first table row whose removal is the set ``removed`` (control for none)."""
-    want = set(removed)
-    for r in rows:
-        if set(map(str, r["removed_ids"])) == want:
-            return r
-    return None
-
-
-# ------------------------------------------------------------------------------------ the SUMO options
-
-# Options a branch config never carries: outputs and logs (it writes nothing), what the export sets itself.
-_DROP = re.compile(r"^(configuration-file|begin|end|load-state(\..*)?|save-state\..*|save-configuration(\..*)?|"
-                   r"save-template(\..*)?|save-schema|output-prefix|log|log-file|message-log|error-log|"
-                   r"netstate-dump(\..*)?|.*-output(\..*)?|.*\.output)$")
-_SECTION_ORDER = ("input", "time", "processing", "routing", "report", "random_number")
-
-
-def command_options(command: Sequence[str]) -> list[tuple[str, str]]:
-    """``--name value`` pairs of a SUMO command line (``sumo -c FILE`` skipped; a flag alone is "true")."""
-    out: list[tuple[str, str]] = []
-    toks = list(command[1:])
-    i = 0
-    while i < len(toks):
-        t = toks[i]
-        if t in ("-c", "--configuration-file"):
-            i += 2
-            continue
-        if not t.startswith("--"):
-            raise ValueError(f"SUMO command line: {t!r} is not a long option (--name value); write [sim] "
-                             f"extra_args with long option names")
-        name, eq, val = t[2:].partition("=")
-        if not eq:
-            if i + 1 < len(toks) and not toks[i + 1].startswith("--"):
-                val = toks[i + 1]
-                i += 1
-            else:
-                val = "true"
-        out.append((name, val))
-        i += 1
-    return out
-
-
-def _config_options(sumocfg: Path) -> list[tuple[str, str, str]]:
-    """(section, name, value) of every option of a .sumocfg, in file order."""
-    root = simmod.read_sumocfg(sumocfg)
-    out = []
-    for sec in root:
-        if not isinstance(sec.tag, str):
-            continue
-        if "value" in sec.attrib:
-            out.append(("processing", sec.tag, sec.get("value", "")))
-        for el in sec.iter():
-            if el is not sec and isinstance(el.tag, str) and "value" in el.attrib:
-                out.append((sec.tag, el.tag, el.get("value", "")))
-    return out
-
-
-def _option_section(name: str) -> str:
-    """The section of a SUMO option in SUMO's own template (``importer.sumo_options``), else processing."""
-    from sumo_scenarios.importer import sumo_options
-
-    return sumo_options().get(name, (name, "processing", ""))[1]
-
-
-def _is_input_file(section: str, name: str) -> bool:
-    return name in ("net-file", "route-files", "additional-files", "weight-files") or (
-        section == "input" and (name.endswith("-file") or name.endswith("-files")))
-
-
-# ------------------------------------------------------------------------- deterministic drivers in XML
-
-_TAG = r"(?:[^>\"']|\"[^\"]*\"|'[^']*')*"
-_VTYPE = re.compile(rf"<vType\b{_TAG}>")
-_CF_CHILD = re.compile(rf"<carFollowing-[A-Za-z0-9]+\b{_TAG}>")
-_SIGMA = re.compile(r"(\ssigma\s*=\s*)(\"[^\"]*\"|'[^']*')")
-_CF_MODEL = re.compile(r"\scarFollowModel\s*=\s*[\"']([^\"']*)[\"']")
-# Car-following models whose sigma is the driver imperfection libsumo's setImperfection sets (Krauss family).
-_KRAUSS = ("", "Krauss", "KraussOrig1", "KraussPS", "KraussX", "SKOrig")
-
-
-def zero_sigma(text: str) -> tuple[str, int]:
-    """``text`` (a route or additional file) with sigma="0" on every vType (and carFollowing-* child) that
-    has a sigma or uses a Krauss-family model; returns the text and how many tags changed."""
-    count = 0
-
-    def fix(tag: str, may_add: bool) -> str:
-        nonlocal count
-        if _SIGMA.search(tag):
-            new = _SIGMA.sub(r'\g<1>"0"', tag)
-        elif may_add:
-            m = _CF_MODEL.search(tag)
-            if (m.group(1) if m else "") not in _KRAUSS:
-                return tag
-            head = tag.index("vType") + len("vType")
-            new = tag[:head] + ' sigma="0"' + tag[head:]
-        else:
-            return tag
-        count += new != tag
-        return new
-
-    text = _VTYPE.sub(lambda m: fix(m.group(0), True), text)
-    text = _CF_CHILD.sub(lambda m: fix(m.group(0), False), text)
-    return text, count
 
 
 # ---------------------------------------------------------------------------------------------- export

@@ -17,7 +17,7 @@ are queried once per vehicle, when it departs. Rows are in time order, vehicles 
   and converts the file after the run. SUMO labels an FCD row with the time at the *start* of the step
   that produced it, so ``t = timestep_time + step_length``. Its values are SUMO's own: x, y are the same
   doubles libsumo returns, angle, speed, acceleration and lane position SUMO's values rounded to
-  float32 (tests/test_record.py checks them against polling row by row).
+  float32 (tests/sim/test_record.py checks them against polling row by row).
 - ``"poll"``: libsumo polls seven values of every vehicle every step (``SumoSession.poll_raw``). Exact
   doubles, slower: each value is one libsumo call with a vehicle lookup by id.
 

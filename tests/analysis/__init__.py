@@ -1,0 +1,1 @@
+"""Tests of analysis: the report, its values and headline, paired and ablation tables, animations."""

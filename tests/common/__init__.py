@@ -1,0 +1,1 @@
+"""Tests of attnimp_sumo.common: the file contracts and the resume rule."""

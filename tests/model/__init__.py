@@ -1,0 +1,1 @@
+"""Tests of attnimp_sumo.model: the predictor, training, importance, the supervised scorer."""

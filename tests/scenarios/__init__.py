@@ -1,0 +1,1 @@
+"""Tests of sumo_scenarios: families, suites, the importer, densities, network hashes."""

@@ -1,0 +1,1 @@
+"""Tests of attnimp_sumo.scenes: scenes, lane graphs, datasets, branch datasets, model inputs."""

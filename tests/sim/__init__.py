@@ -1,0 +1,1 @@
+"""Tests of attnimp_sumo.sim: the session, the recorder, counterfactual branches, the runner, cosim, export-branch."""

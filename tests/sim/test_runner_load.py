@@ -1,0 +1,36 @@
+"""``--branching load`` through the runner is exact however the tasks fall on workers: SUMO 1.28 counts
+random draws across the libsumo sessions of one process and saves that count in a state, so each load-mode
+task must run in a fresh worker (``make_executor(fresh_workers=True)``)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pyarrow.parquet as pq
+
+from attnimp_sumo.common.config import (
+    CounterfactualConfig,
+    HorizonConfig,
+    RunnerConfig,
+    SamplingConfig,
+    SceneConfig,
+    SimConfig,
+)
+from attnimp_sumo.sim import runner
+
+CROSS = Path(__file__).resolve().parents[2] / "sumo_scenarios" / "tiny" / "cross"
+
+
+def test_load_mode_tasks_on_one_worker_equal_fork_mode(tmp_path) -> None:
+    def st(branching: str) -> runner.Settings:
+        return runner.Settings(SimConfig(), HorizonConfig(), SceneConfig(), SamplingConfig(),
+                               CounterfactualConfig(branching=branching), RunnerConfig(workers=1, chunk_scenes=1))
+
+    fork = runner.run_batch([CROSS], tmp_path / "fork", st("fork"), scenes_n=8, end=95.0, progress=False)
+    load = runner.run_batch([CROSS], tmp_path / "load", st("load"), scenes_n=8, end=95.0, progress=False)
+    assert fork["scenes_done"] == load["scenes_done"] == 8
+    a = pq.read_table(tmp_path / "fork" / "counterfactuals.parquet").to_pandas()
+    b = pq.read_table(tmp_path / "load" / "counterfactuals.parquet").to_pandas()
+    assert list(a.branch) == list(b.branch)
+    same = [bool((x == y).all()) if len(x) == len(y) else False for x, y in zip(a.ego_x, b.ego_x, strict=True)]
+    assert all(same), f"{same.count(False)} of {len(same)} load-mode branches differ from fork mode"
