@@ -56,7 +56,7 @@ from attnimp_sumo.entries import (
     entry_source,
     set_split,
 )
-from attnimp_sumo.stages import Stage, _run_all, _slug
+from attnimp_sumo.stages import Stage, StageFailed, _run_all, _slug  # noqa: F401 - StageFailed: the study's error
 from attnimp_sumo.study_stages import JUDGED_FILE, StageTimes, readouts_plan, write_judged
 
 SHIPPED_CHECKPOINTS = Path(__file__).parent / "checkpoints"

@@ -25,7 +25,8 @@ def register(bsub: argparse._SubParsersAction) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from attnimp_sumo.pipeline import StageFailed, load_study, run_study
+    from attnimp_sumo.pipeline import load_study, run_study
+    from attnimp_sumo.stages import StageFailed
     from attnimp_sumo.study_stages import StageTimes
 
     study = load_study(args.config)

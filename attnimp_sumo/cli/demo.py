@@ -35,7 +35,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from attnimp_sumo.pipeline import PRESETS, StageFailed, load_study, run_study
+    from attnimp_sumo.pipeline import PRESETS, load_study, run_study
+    from attnimp_sumo.stages import StageFailed
 
     study = load_study(args.config) if args.config else PRESETS["smallest" if args.smallest else "demo"]
     t = time.perf_counter()

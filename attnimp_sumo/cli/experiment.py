@@ -35,7 +35,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from attnimp_sumo.pipeline import StageFailed, load_study, run_study
+    from attnimp_sumo.pipeline import load_study, run_study
+    from attnimp_sumo.stages import StageFailed
 
     t = time.perf_counter()
     try:

@@ -64,7 +64,7 @@ def _stand_in_python(tmp_path: Path, monkeypatch) -> None:
     fake = tmp_path / "python"
     fake.write_text(f"#!/bin/sh\nshift 2\nexec {sys.executable} \"$@\"\n")
     fake.chmod(0o755)
-    monkeypatch.setattr(pipeline.sys, "executable", str(fake))
+    monkeypatch.setattr(sys, "executable", str(fake))  # the one sys module the stages read it from
 
 
 def _py(tmp_path: Path, name: str, code: str) -> list[str]:

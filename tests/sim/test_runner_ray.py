@@ -24,8 +24,7 @@ pytestmark = pytest.mark.ray
 
 TASK_TIMEOUT = 15.0  # [s] a task of two scenes of the grid takes about 1 s
 
-grid = local.grid  # the session's scenario and its uninterrupted local table of 6 scenes (fixtures)
-reference = local.reference
+reference = local.reference  # the uninterrupted local table of 6 scenes (the grid fixture: tests/sim/conftest.py)
 
 
 @pytest.fixture(scope="module", autouse=True)

@@ -65,6 +65,7 @@ from attnimp_sumo.model.scene_scorer.config import (  # noqa: F401
 )
 from attnimp_sumo.model.scene_scorer.fit import (  # noqa: F401
     Log,
+    _batch,
     batch_loss,
     fit,
     predict,

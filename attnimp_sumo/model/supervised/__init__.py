@@ -76,6 +76,7 @@ from attnimp_sumo.model.supervised.features import (  # noqa: F401
 )
 from attnimp_sumo.model.supervised.fit import (  # noqa: F401
     Rows,
+    _label_rows,
     fit,
     listnet_loss,
     plan,
@@ -91,6 +92,7 @@ from attnimp_sumo.model.supervised.labels import (  # noqa: F401
 from attnimp_sumo.model.supervised.network import (  # noqa: F401
     ScorerNet,
     SupervisedScorer,
+    _atomic_torch_save,
     load_scorer,
     num_parameters,
     save_scorer,

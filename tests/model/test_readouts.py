@@ -14,15 +14,14 @@ from attnimp_sumo.model import importance as imp  # noqa: E402
 from attnimp_sumo.model.shared_removal import FactualCache, shared_removal_modes  # noqa: E402
 from attnimp_sumo.scoring import attention as att  # noqa: E402
 from attnimp_sumo.scoring.readouts import paper_removals  # noqa: E402
-from tests.model.test_importance import (  # noqa: E402, F401 (one_torch_thread: the autouse fixture)
-    EGO,
-    junction_scene,
-    make_scene,
-    one_torch_thread,
+from tests.model.test_importance import (  # noqa: E402
     random_scene,
     small_model,
     write_dataset,
 )
+from tests.scoring.test_scores import EGO, junction_scene, make_scene  # noqa: E402
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def test_paper_removals_are_the_top_k_of_each_aggregation_ties_by_distance() -> None:
