@@ -704,13 +704,16 @@ def check_networks(study: Study, train: bool = False) -> None:
     a held-out run is on an unseen map)."""
     from attnimp_sumo.common.provenance import network_clashes
 
+    if study.study.shared_maps:
+        return
     ckpts = [] if train else [checkpoint_path(c) for c in study.study.checkpoints]
     if study.study.supervised and not train:
         ckpts.append(checkpoint_path(study.study.supervised))
     clashes = network_clashes(study_networks(study), ckpts)
     if clashes:
         more = f" (and {len(clashes) - 1} more)" if len(clashes) > 1 else ""
-        raise ValueError(f"study: {clashes[0]}{more}; a held-out run must be on an unseen map")
+        raise ValueError(f"study: {clashes[0]}{more}; a held-out run must be on an unseen map (set [study] "
+                         f"shared_maps = true to study held-out seeds or hours of a map you also train on)")
 
 
 def run_study(study: Study, work: Path, *, train: bool = False, log: Callable[[str], None] = print) -> Path:
@@ -832,5 +835,8 @@ def _without_empty_entries(data: dict[str, Any]) -> dict[str, Any]:
         sec = {k: v for k, v in sec.items() if k != "readouts"}
         data = {**data, "study": sec}
     if isinstance(sec, dict) and sec.get("external") == []:  # likewise for [study] external
-        data = {**data, "study": {k: v for k, v in sec.items() if k != "external"}}
+        sec = {k: v for k, v in sec.items() if k != "external"}
+        data = {**data, "study": sec}
+    if isinstance(sec, dict) and sec.get("shared_maps") is False:  # likewise for [study] shared_maps
+        data = {**data, "study": {k: v for k, v in sec.items() if k != "shared_maps"}}
     return data

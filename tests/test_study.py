@@ -59,6 +59,7 @@ scenes_per_run = 2
 checkpoints = ["lanegcn"]
 bootstrap = 10
 workers = 2
+shared_maps = true            # both entries run on the tiny cross net: held-out seeds of a map trained on
 
 [[study.scenario]]
 name = "cross-cfg"
@@ -165,7 +166,7 @@ def test_a_second_run_of_the_finished_study_runs_no_stage_again(finished: tuple[
     # the stage configs are rewritten on every start, with the same bytes.
     rewritten = ("counterfactuals", "stage-configs")
     watched = [p for p in out.rglob("*") if p.is_file() and p.parts[len(out.parts)] not in ("logs", *rewritten)
-               and p.name not in (".lock", "study-time.txt")]
+               and p.name not in (".lock", "study-time.txt", "stage-times.json")]  # times add the resume's
     same_bytes = [out / "counterfactuals" / "counterfactuals.parquet", *(out / "stage-configs").iterdir()]
     before = {p: p.stat().st_mtime_ns for p in watched}
     sha_before = {p: _sha(p) for p in same_bytes}
@@ -174,7 +175,7 @@ def test_a_second_run_of_the_finished_study_runs_no_stage_again(finished: tuple[
     assert index == out.resolve() / "report" / "index.html"
     ran = [ln for ln in lines if ln.startswith("[run ]")]
     # only the counterfactual stage is entered (it resumes inside itself and finds every scene done)
-    assert [ln.split(":")[0] for ln in ran] == ["[run ] counterfactual"], ran
+    assert [ln.split(":")[0].split(" (")[0] for ln in ran] == ["[run ] counterfactual"], ran
     skipped = {ln.split(":")[0][len("[skip] "):] for ln in lines if ln.startswith("[skip]")}
     assert {"import cross-cfg", "copy cross-folder", "simulate cross-cfg", "simulate cross-folder-s2",
             "simulate cross-folder-s3", "dataset", "score lanegcn", "report"} <= skipped
@@ -213,8 +214,9 @@ def test_train_fits_the_train_split_of_the_entries(finished: tuple[Path, Path]) 
     toml, out = finished
     lines: list[str] = []
     run_study(load_study(toml), out, train=True, log=lines.append)
-    ran = [ln.split(":")[0] for ln in lines if ln.startswith("[run ]")]
-    assert ran == ["[run ] train", "[run ] score trained", "[run ] counterfactual"], ran
+    ran = [ln.split(":")[0].split(" (")[0] for ln in lines if ln.startswith("[run ]")]
+    # the counterfactual stage starts (in the background) as soon as the runs exist, before training
+    assert ran == ["[run ] counterfactual", "[run ] train", "[run ] score trained"], ran
     metrics = json.loads((out / "train" / "metrics.json").read_text())
     idx = pd.read_parquet(out / "dataset" / "index.parquet")
     assert metrics["train_scenes"] == int((idx["split"] == "train").sum()) == 8 and metrics["val_scenes"] == 0

@@ -692,6 +692,10 @@ class StudyConfig:
     supervised: a supervised importance scorer (``attnimp train-scorer``: a shipped name such as
         "supervised", or a path; "" = none), added to the scores of the *first* checkpoint, the predictor it
         was trained with (``attnimp score --supervised``; another predictor is refused).
+    shared_maps: allow held-out (val / test) runs on a map the study's own train runs or one of its
+        checkpoints was trained on (default false: such a study is refused before anything runs, naming both
+        runs, ``pipeline.check_networks``; true for a user who trains and tests on other seeds or hours of
+        one city, whose report then measures unseen traffic on a seen map).
     external: external scorers / predictors (``attnimp_sumo.api``) named ``module:attribute`` or
         ``path/to/file.py:attribute`` (relative to the study TOML): the study then also exports itself
         (``attnimp export-av2`` into ``export/``), runs the shipped checkpoints (``attnimp predict-av2``) and each
@@ -717,6 +721,7 @@ class StudyConfig:
     supervised: str = ""
     readouts: str = "report"
     external: tuple[str, ...] = ()
+    shared_maps: bool = False
     scenario: tuple[ScenarioEntry, ...] = ()
 
     def __post_init__(self) -> None:
