@@ -226,7 +226,8 @@ def load_inputs(scores_paths: list[str | Path], cf_dirs: list[str | Path]) -> In
     loo["agent_id"] = loo["removed_ids"].map(lambda v: v[0])
     loo = loo.drop_duplicates(["scene_id", "agent_id"])
     sim_cols = [c for c in ("sim_traj_delta", "sim_final_disp", "sim_max_disp", "sim_angular_delta",
-                            "sim_speed_mad", "lane_seq_changed", "common_steps", "ego_arrived") if c in cf.columns]
+                            "sim_speed_mad", "lane_seq_changed", "common_steps", "ego_arrived",
+                            *schemas.COUNTERFACTUAL_TIMING_COLUMNS) if c in cf.columns]
     keep = ["scene_id", "agent_id", *sim_cols, "ego_x", "ego_y"]
 
     agents = sc[sc["row_kind"] == "agent"].copy()

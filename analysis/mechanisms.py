@@ -36,7 +36,7 @@ from analysis.figures import _empty, _png, plt
 from analysis.stats import Stat
 
 #: The class orders (as :mod:`attnimp_sumo.scoring.mechanisms`; kept here so that the report does not need it).
-RELATIONS = ("leader", "queued_ahead", "junction_foe", "adjacent", "follower", "other")
+RELATIONS = ("leader", "queued_ahead", "through_vehicle", "junction_foe", "adjacent", "follower", "other")
 EGO_STATES = ("stopped_at_light", "queued", "turning", "free")
 UNKNOWN = "unknown"
 ALL = "all"
@@ -175,11 +175,7 @@ def mechanism_tables(agents: pd.DataFrame, scorers: list[str] | None, floor: flo
     A deletion counts once whatever the number of A2A kinds (the sim side and the labels are the kind's own)."""
     from analysis.tables import per_scene_metrics, scorer_columns
 
-    agents = agents.copy()
-    for c in ("relation", "ego_state"):
-        if c not in agents:
-            agents[c] = UNKNOWN
-        agents[c] = agents[c].fillna(UNKNOWN).astype(str).replace("", UNKNOWN)
+    agents = with_chains(agents)
     if scorers is None:
         scorers = scorer_columns(agents)
     d_all = agents["sim_traj_delta"].to_numpy(float) if "sim_traj_delta" in agents else np.full(len(agents), np.nan)
@@ -256,6 +252,28 @@ def mechanism_tables(agents: pd.DataFrame, scorers: list[str] | None, floor: flo
                    for k in (1, 3)},
             })
     return Mechanisms(classes, rows, relations, states, float(floor))
+
+
+def with_chains(agents: pd.DataFrame) -> pd.DataFrame:
+    """A copy of ``agents`` with ``relation`` / ``ego_state`` filled ("unknown" where missing) and the class
+    ``through_vehicle`` applied where the counterfactuals carry the divergence steps
+    (:func:`attnimp_sumo.scoring.mechanisms.chain_relations`); ``relation_map`` keeps the map class."""
+    from attnimp_sumo.scoring.mechanisms import chain_relations
+
+    agents = agents.copy()
+    for c in ("relation", "ego_state"):
+        if c not in agents:
+            agents[c] = UNKNOWN
+        agents[c] = agents[c].fillna(UNKNOWN).astype(str).replace("", UNKNOWN)
+    agents["relation_map"] = agents["relation"]
+    need = ("ego_diverge_step", "leader_diverge_step", "leader_id")
+    if len(agents) and all(c in agents for c in need):
+        agents["relation"] = chain_relations(
+            agents["relation"].to_numpy(object), agents["agent_id"].astype(str).to_numpy(object),
+            agents["leader_id"].fillna("").astype(str).to_numpy(object),
+            pd.to_numeric(agents["ego_diverge_step"], errors="coerce").to_numpy(float),
+            pd.to_numeric(agents["leader_diverge_step"], errors="coerce").to_numpy(float))
+    return agents
 
 
 def _plain_mean(v: np.ndarray, what: str) -> Stat:

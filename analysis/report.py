@@ -24,7 +24,7 @@ import jinja2
 import numpy as np
 import pandas as pd
 
-from analysis import animation, figures, paper, stats, truths
+from analysis import animation, deltas, figures, paper, stats, truths
 from analysis import mechanisms as mech
 from analysis import tables as T
 from analysis.load import Inputs, load_inputs
@@ -464,7 +464,9 @@ def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | No
                 f"from x and distance (the nearest vehicle ahead first); the others come from the scores file.",
                 [T.Table("sim_sparsity", "How sparse the simulated ground truth is", ["quantity", "value", "count"],
                          sparsity_rows),
-                 T.Table("scorers_vs_sim", "Scorers against the simulation", list(t7[0].keys()) if t7 else ["A2A", "scorer"], t7)],
+                 T.Table("scorers_vs_sim", "Scorers against the simulation", list(t7[0].keys()) if t7 else ["A2A", "scorer"], t7),
+                 deltas.delta_table(agents, inputs.cf, T.scorer_columns(agents), quantile=cfg.placebo_quantile,
+                                    min_floor=cfg.min_floor, n_boot=cfg.bootstrap, rng=rng)],
                 [(f, k + "precision@1 of every scorer (attention in orange).") for f, k in fk("scorers_precision_at_1")]
                 + [(f, k + "Spearman per scene of every scorer.") for f, k in fk("scorers_spearman")],
                 lead="Every scorer against the simulated truth over all scenes, with every ranking metric, and how sparse "
@@ -485,7 +487,9 @@ def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | No
                 lead="The main numbers per scenario family and per imported scenario."),
         Section("10. Why a vehicle matters",
                 "Each deletion is classed by its vehicle's relation to the ego (leader, queued ahead, junction foe, adjacent, "
-                "follower, other; attnimp_sumo/scoring/mechanisms.py, from the lane-relation rule's levels) and each scene by "
+                "follower, other; attnimp_sumo/scoring/mechanisms.py, from the lane-relation rule's levels; through_vehicle, "
+                "through another vehicle, where the counterfactuals show the deletion changing the ego's leader before the ego) "
+                "and each scene by "
                 "the ego's state at t0 (stopped at a light, queued, turning, free; the first that applies). Effect mass: the sim "
                 "traj delta of the deletions above the noise floor. precision@1 per class: over the judged scenes whose largest "
                 "effect is of that class (the lane-relation rule puts its own leader first by construction). Intervals: "

@@ -53,8 +53,12 @@ float32 each, ego frame). Undefined values are null, never NaN.
 one row per scene and branch: ids, branch (control, control2, placebo, loo, remove_all, set:<name>),
 removed_ids, the ego's deltas against the control (``sim.counterfactual.deltas``: sim_traj_delta,
 sim_final_disp, sim_max_disp [m], sim_angular_delta [rad], sim_speed_mad [m/s], lane_seq_changed),
-common_steps, ego_arrived, identical_to_control, and the ego over the horizon in the ego frame (ego_x,
-ego_y [m], ego_yaw [rad], ego_speed [m/s], ego_lanes). With ``counterfactual.record_agents`` the
+common_steps, ego_arrived, identical_to_control, the arrival delay and divergence steps
+(:data:`COUNTERFACTUAL_TIMING_COLUMNS`: sim_arrival_delay [s] = the branch's time to travel the ego's first
+50 m minus the control's, censored at the horizon; ego_t50 [s] the branch's own, NaN when the ego does not
+get there; ego_diverge_step, leader_diverge_step: the first future step, 1-based, 0 = never, at which the
+ego / its leader at t0 (leader_id, "" when none) differs from the control bit for bit), and the ego over
+the horizon in the ego frame (ego_x, ego_y [m], ego_yaw [rad], ego_speed [m/s], ego_lanes). With ``counterfactual.record_agents`` the
 :data:`COUNTERFACTUAL_AGENT_FIELDS` follow (the scene's agents over the branch; absent steps invalid).
 """
 
@@ -97,9 +101,15 @@ COUNTERFACTUALS = pa.schema([
     ("sim_traj_delta", _f64), ("sim_final_disp", _f64), ("sim_max_disp", _f64), ("sim_angular_delta", _f64),
     ("sim_speed_mad", _f64), ("lane_seq_changed", _b), ("common_steps", _i64), ("ego_arrived", _b),
     ("identical_to_control", _b),
+    ("sim_arrival_delay", _f64), ("ego_t50", _f64), ("ego_diverge_step", _i64), ("leader_id", _s),
+    ("leader_diverge_step", _i64),
     ("ego_x", pa.list_(_f32)), ("ego_y", pa.list_(_f32)), ("ego_yaw", pa.list_(_f32)), ("ego_speed", pa.list_(_f32)),
     ("ego_lanes", pa.list_(_s)),
 ])
+#: Written since the arrival delay (issue 25) and the "through another vehicle" class (issue 27); older
+#: counterfactuals files lack them (the report then says its tables on them are unavailable).
+COUNTERFACTUAL_TIMING_COLUMNS = ("sim_arrival_delay", "ego_t50", "ego_diverge_step", "leader_id",
+                                 "leader_diverge_step")
 COUNTERFACTUAL_AGENT_FIELDS = pa.schema([
     ("agent_ids", pa.list_(_s)), ("agent_x", pa.list_(pa.list_(_f32))), ("agent_y", pa.list_(pa.list_(_f32))),
     ("agent_valid", pa.list_(pa.list_(_b))),

@@ -25,6 +25,18 @@ the ego's path, its next junction and the conflicting lanes):
   ``follower``      level 1: behind the ego (x <= 0) on its lane or on a predecessor of it;
   ``other``         everything else (oncoming traffic, other roads, lanes beyond the look-ahead).
 
+One class comes from the counterfactual branches, not from the map (:func:`chain_relations`; the sim side
+records when the ego and its leader first differ from the control, ``common.schemas.COUNTERFACTUAL_TIMING_COLUMNS``):
+
+  ``through_vehicle`` through another vehicle: the deleted vehicle is not the ego's leader (neither the rule's,
+                    class ``leader``, nor SUMO's leader of the ego at t0, ``leader_id``) and its deletion changes that
+                    leader's future first: the leader's track differs from the control's at an earlier step than the
+                    ego's does (``0 < leader_diverge_step < ego_diverge_step``). It replaces the map class of a
+                    junction foe, an adjacent, a following or an other vehicle; ``queued_ahead`` is kept (such a
+                    vehicle acts through the vehicles between it and the ego by definition: its own mechanism).
+                    Scores files carry the map classes; the report applies this one where the counterfactuals
+                    have the divergence steps.
+
 Ego state at t0 (:func:`ego_state`, one label per scene), first match in this order (precedence):
 
   ``stopped_at_light``  speed < ``STOP_SPEED`` (0.5 m/s) and the signal for the ego is red or yellow at t0
@@ -60,8 +72,13 @@ from attnimp_sumo.scoring.baselines import LaneTopology, lane_relation_levels
 
 LEADER, QUEUED_AHEAD, JUNCTION_FOE, ADJACENT, FOLLOWER, OTHER = (
     "leader", "queued_ahead", "junction_foe", "adjacent", "follower", "other")
-#: The relation classes, in the order tables and figures show them.
-RELATIONS = (LEADER, QUEUED_AHEAD, JUNCTION_FOE, ADJACENT, FOLLOWER, OTHER)
+THROUGH_VEHICLE = "through_vehicle"
+#: The relation classes read from the map (:func:`relation_classes`), in table order.
+MAP_RELATIONS = (LEADER, QUEUED_AHEAD, JUNCTION_FOE, ADJACENT, FOLLOWER, OTHER)
+#: Every relation class, in the order tables and figures show them (``through_vehicle``: :func:`chain_relations`).
+RELATIONS = (LEADER, QUEUED_AHEAD, THROUGH_VEHICLE, JUNCTION_FOE, ADJACENT, FOLLOWER, OTHER)
+#: The map classes that ``through_vehicle`` replaces.
+CHAIN_REPLACES = (JUNCTION_FOE, ADJACENT, FOLLOWER, OTHER)
 #: The lane-relation rule's level -> relation class (level 0 is ``other`` or ``adjacent``, see the docstring).
 LEVEL_RELATION = {5: LEADER, 4: JUNCTION_FOE, 3: ADJACENT, 2: QUEUED_AHEAD, 1: FOLLOWER, 0: OTHER}
 
@@ -96,6 +113,23 @@ def relation_classes(scene: Scene, lookahead: float = JUNCTION_LOOKAHEAD, *, lev
         for k in range(n):
             if out[k] == OTHER and str(scene.agent_lane[k + 1]) in beside:
                 out[k] = ADJACENT
+    return out
+
+
+def chain_relations(relations, agent_ids, leader_ids, ego_steps, leader_steps) -> np.ndarray:
+    """The relation class of each deletion with ``through_vehicle`` applied (module docstring): arrays of one
+    value per deletion: its map class, the deleted vehicle, the ego's leader at t0 ("" none), the first step at
+    which the ego / that leader differs from the control (1-based, 0 never; NaN unknown, e.g. an older
+    counterfactuals file: the map class is kept)."""
+    rel = np.asarray(relations, dtype=object)
+    ego = np.asarray(ego_steps, dtype=np.float64)
+    lead = np.asarray(leader_steps, dtype=np.float64)
+    leader = np.asarray(leader_ids, dtype=object)
+    with np.errstate(invalid="ignore"):
+        chain = ((lead > 0) & (ego > lead) & np.isin(rel, CHAIN_REPLACES)
+                 & (leader != "") & (leader != np.asarray(agent_ids, dtype=object)))
+    out = rel.copy()
+    out[chain] = THROUGH_VEHICLE
     return out
 
 

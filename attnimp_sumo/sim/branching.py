@@ -50,6 +50,8 @@ class BranchTrack:
     x, y [m] (centre), yaw [rad], speed [m/s]: (n,) with n <= F; lanes: n lane ids; arrived: the ego
     left the simulation before the last future step. agents: optional {vehicle id: (n_a, 4) array of
     x, y, yaw, speed} for the scene's agents (``record_agents``; steps absent hold NaN rows are dropped).
+    leader: optional (n, 4) x, y, yaw, speed of the ego's leader at t0 (``LiveScene.leader_id``) after each
+    step the ego was recorded, NaN rows while that vehicle is absent (deleted, arrived, not yet back).
     """
 
     x: np.ndarray
@@ -59,6 +61,7 @@ class BranchTrack:
     lanes: tuple[str, ...]
     arrived: bool
     agents: dict[str, np.ndarray] | None = None
+    leader: np.ndarray | None = None
 
     @property
     def steps(self) -> int:
@@ -75,11 +78,13 @@ class BranchFailed(RuntimeError):
 
 
 def step_horizon(session: simmod.SumoSession, ego_id: str, steps: int,
-                 agent_ids: Sequence[str] = ()) -> BranchTrack:
-    """Step ``steps`` times from now, recording the ego (and ``agent_ids`` when given) after each step."""
+                 agent_ids: Sequence[str] = (), leader: str = "") -> BranchTrack:
+    """Step ``steps`` times from now, recording the ego (and ``agent_ids`` when given, and the vehicle
+    ``leader`` when given) after each step. Recording only reads the simulation (it never changes it)."""
     length = session.static_of(ego_id)[0]
     xs, ys, yaws, sps, lanes = [], [], [], [], []
     rows: list[np.ndarray] = []  # (len(agent_ids), 4) per step: x, y, yaw, speed (NaN while absent)
+    lead: list[np.ndarray] = []  # (4,) per step: the leader's x, y, yaw, speed (NaN while absent)
     arrived = False
     for _ in range(steps):
         session.step()
@@ -94,10 +99,13 @@ def step_horizon(session: simmod.SumoSession, ego_id: str, steps: int,
         lanes.append(lane)
         if agent_ids:
             rows.append(session.poll_centres(agent_ids)[0])
+        if leader:
+            lead.append(session.poll_centres((leader,))[0][0])
     agents = ({a: (np.stack([r[i] for r in rows]) if rows else np.zeros((0, 4))) for i, a in enumerate(agent_ids)}
               if agent_ids else None)
+    lead_arr = (np.stack(lead) if lead else np.zeros((0, 4))) if leader else None
     return BranchTrack(np.array(xs, dtype=np.float64), np.array(ys, dtype=np.float64), np.array(yaws, dtype=np.float64),
-                 np.array(sps, dtype=np.float64), tuple(lanes), arrived, agents)
+                 np.array(sps, dtype=np.float64), tuple(lanes), arrived, agents, lead_arr)
 
 
 # Test hook (never set by the CLI): {"scene_id": ..., "branch": ..., "mode": "exit" | "kill" | "hang" |
@@ -123,7 +131,7 @@ def _apply_fault(fault: Fault | None, scene_id: str, branch: str, attempt: int) 
 
 
 def _child(session: simmod.SumoSession, w: int, spec: Any, branch: Branch, steps: int,
-           agent_ids: Sequence[str], fault: Fault | None, attempt: int) -> None:
+           agent_ids: Sequence[str], fault: Fault | None, attempt: int, leader: str = "") -> None:
     """Body of a forked branch: never returns (``os._exit``)."""
     code = 0
     try:
@@ -131,7 +139,7 @@ def _child(session: simmod.SumoSession, w: int, spec: Any, branch: Branch, steps
         session.forget_after_fork()
         _apply_fault(fault, spec.scene_id, branch.name, attempt)
         session.remove(branch.removed_ids)
-        payload = pickle.dumps(("ok", step_horizon(session, spec.ego_id, steps, agent_ids)), protocol=5)
+        payload = pickle.dumps(("ok", step_horizon(session, spec.ego_id, steps, agent_ids, leader)), protocol=5)
     except BaseException:  # noqa: BLE001 - everything goes back to the parent as text
         payload = pickle.dumps(("error", traceback.format_exc(limit=4)))
         code = 1
@@ -159,7 +167,7 @@ def run_forked(session: simmod.SumoSession, spec: Any, branches: Sequence[Branch
                cfg: CounterfactualConfig, agent_ids: Sequence[str] = (), concurrency: int = 1,
                fault: Fault | None = None, on_branch: Callable[[], None] | None = None,
                cpu: list[float] | None = None, retries: list[dict[str, Any]] | None = None,
-               ) -> tuple[list[BranchTrack], list[float]]:
+               leader: str = "") -> tuple[list[BranchTrack], list[float]]:
     """Run ``branches`` as forked children of the live simulation, at most ``concurrency`` at a time.
 
     A child that dies, raises or outlives ``cfg.branch_timeout`` is killed, reaped and retried
@@ -167,6 +175,7 @@ def run_forked(session: simmod.SumoSession, spec: Any, branches: Sequence[Branch
     Returns the tracks in the order of ``branches`` and each branch's wall time [s]; ``cpu``, when
     given, receives each branch child's CPU time [s] (user + system, page copies included); ``retries``,
     when given, a record of every failed attempt that was retried or gave up (what, when, attempt, error).
+    ``leader``: a vehicle whose track every branch also records (:attr:`BranchTrack.leader`).
     """
     pending = [(i, 0) for i in range(len(branches))]
     pending.reverse()
@@ -181,7 +190,7 @@ def run_forked(session: simmod.SumoSession, spec: Any, branches: Sequence[Branch
                 pid = os.fork()
                 if pid == 0:  # child
                     os.close(r)
-                    _child(session, w, spec, branches[i], steps, agent_ids, fault, attempt)
+                    _child(session, w, spec, branches[i], steps, agent_ids, fault, attempt, leader)
                 os.close(w)
                 now = time.perf_counter()
                 running[r] = _Running(i, attempt, pid, r, now + cfg.branch_timeout, now)
@@ -255,7 +264,7 @@ def _retry_or_fail(job: _Running, err: str, branches: Sequence[Branch], cfg: Cou
 
 def run_loaded(session: simmod.SumoSession, spec: Any, branches: Sequence[Branch], steps: int, *,
                state_file: Path, agent_ids: Sequence[str] = (), fault: Fault | None = None,
-               on_branch: Callable[[], None] | None = None) -> tuple[list[BranchTrack], list[float]]:
+               on_branch: Callable[[], None] | None = None, leader: str = "") -> tuple[list[BranchTrack], list[float]]:
     """Run ``branches`` one after another in this process, each restarted from ``state_file`` (saved at
     the scene's t0 with :data:`sim.EXACT_STATE_OPTIONS`) by ``simulation.load`` (``load`` mode)."""
     tracks, secs = [], []
@@ -264,7 +273,7 @@ def run_loaded(session: simmod.SumoSession, spec: Any, branches: Sequence[Branch
         session.reload_state(state_file, spec.t0)
         _apply_fault(fault if fault and fault.get("mode") == "raise" else None, spec.scene_id, b.name, 0)
         session.remove(b.removed_ids)
-        tracks.append(step_horizon(session, spec.ego_id, steps, agent_ids))
+        tracks.append(step_horizon(session, spec.ego_id, steps, agent_ids, leader))
         secs.append(time.perf_counter() - t)
         if on_branch:
             on_branch()
@@ -279,13 +288,86 @@ def _lane_runs(lanes: Sequence[str]) -> list[str]:
     return out
 
 
-def deltas(control: BranchTrack, branch: BranchTrack, p0: np.ndarray) -> dict[str, Any]:
-    """Deltas of ``branch`` against ``control`` over their common steps (module docstring).
+#: [m] of the ego's path after t0 whose travel time is the arrival delay's clock (docs/DESIGN.md, Deltas).
+ARRIVAL_DISTANCE = 50.0
 
-    ``p0`` (2,) the ego centre at t0 [m]. With no common step the metrics are NaN.
+
+def time_to_travel(track: BranchTrack, p0: np.ndarray, dt: float, distance: float = ARRIVAL_DISTANCE) -> float:
+    """[s] after t0 at which the ego's centre has travelled ``distance`` [m] along its path (the summed step
+    lengths of the centre from ``p0``; linear within the step), NaN when it does not within its track (the
+    horizon ran out, or it left the simulation first)."""
+    if track.steps == 0:
+        return math.nan
+    x = np.concatenate([[p0[0]], track.x])
+    y = np.concatenate([[p0[1]], track.y])
+    s = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(x), np.diff(y)))])
+    k = int(np.searchsorted(s, distance, side="left"))
+    if k >= s.size:
+        return math.nan
+    if k == 0:
+        return 0.0
+    frac = (distance - s[k - 1]) / (s[k] - s[k - 1])
+    return float((k - 1 + frac) * dt)
+
+
+def arrival_delay(t_control: float, t_branch: float, horizon_s: float) -> float:
+    """[s] the branch's time to travel :data:`ARRIVAL_DISTANCE` minus the control's (positive: the deletion
+    delayed the ego). A branch that does not get there within the horizon counts as getting there at the
+    horizon ``horizon_s`` (censored: a lower bound of the change); 0 when neither gets there."""
+    tc = horizon_s if math.isnan(t_control) else t_control
+    tb = horizon_s if math.isnan(t_branch) else t_branch
+    return float(tb - tc)
+
+
+def _first_difference(a: np.ndarray, b: np.ndarray) -> int:
+    """The first step (1-based) at which two (n, k) track arrays differ bit for bit (NaN rows, an absent
+    vehicle, equal to each other), a longer track's extra steps included; 0 when they never differ."""
+    n = min(len(a), len(b))
+    if n:
+        same = (a[:n] == b[:n]) | (np.isnan(a[:n]) & np.isnan(b[:n]))
+        bad = np.flatnonzero(~same.reshape(n, -1).all(axis=1))
+        if bad.size:
+            return int(bad[0]) + 1
+    return n + 1 if len(a) != len(b) else 0
+
+
+def divergence_step(control: BranchTrack, branch: BranchTrack) -> int:
+    """The first future step (1-based) at which the ego's state (position, yaw, speed, lane, presence) in
+    ``branch`` differs from ``control`` bit for bit; 0 when it never does."""
+    a = np.column_stack([control.x, control.y, control.yaw, control.speed])
+    b = np.column_stack([branch.x, branch.y, branch.yaw, branch.speed])
+    k = _first_difference(a, b)
+    lanes = next((i + 1 for i, (p, q) in enumerate(zip(control.lanes, branch.lanes, strict=False)) if p != q), 0)
+    if lanes and (k == 0 or lanes < k):
+        k = lanes
+    if k == 0 and control.arrived != branch.arrived:
+        k = min(control.steps, branch.steps) + 1
+    return k
+
+
+def leader_divergence_step(control: BranchTrack, branch: BranchTrack) -> int:
+    """The first future step (1-based) at which the track of the ego's leader at t0 differs (bit for bit,
+    presence included) from the control's; 0 when it never does or no leader was recorded."""
+    if control.leader is None or branch.leader is None:
+        return 0
+    return _first_difference(control.leader, branch.leader)
+
+
+def deltas(control: BranchTrack, branch: BranchTrack, p0: np.ndarray, dt: float = 0.1,
+           horizon_steps: int | None = None) -> dict[str, Any]:
+    """Deltas of ``branch`` against ``control`` over their common steps (module docstring of
+    :mod:`attnimp_sumo.sim.counterfactual`), the arrival delay and the divergence steps.
+
+    ``p0`` (2,) the ego centre at t0 [m]; ``dt`` [s] the step; ``horizon_steps`` the horizon F (default: the
+    longer track's length) for the censoring of the arrival delay. With no common step the displacement
+    metrics are NaN.
     """
     n = min(control.steps, branch.steps)
-    out: dict[str, Any] = {"common_steps": n}
+    f = max(control.steps, branch.steps) if horizon_steps is None else horizon_steps
+    tc, tb = time_to_travel(control, p0, dt), time_to_travel(branch, p0, dt)
+    out: dict[str, Any] = {"common_steps": n, "ego_t50": tb, "sim_arrival_delay": arrival_delay(tc, tb, f * dt),
+                           "ego_diverge_step": divergence_step(control, branch),
+                           "leader_diverge_step": leader_divergence_step(control, branch)}
     if n == 0:
         out.update(sim_traj_delta=math.nan, sim_final_disp=math.nan, sim_max_disp=math.nan,
                    sim_angular_delta=math.nan, sim_speed_mad=math.nan, lane_seq_changed=False)

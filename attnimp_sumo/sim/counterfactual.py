@@ -30,9 +30,18 @@ non-causal part; a placebo that shares the ego's lane measures its size, and the
 is set from the placebos.
 
 Deltas of a branch B against control C over their common steps n (the ego may arrive before T):
-sim_traj_delta = mean_k |C_k - B_k| [m], sim_final_disp = |C_n - B_n| [m], sim_max_disp [m],
+sim_traj_delta = mean_k |C_k - B_k| [m], sim_final_disp = |C_n - B_n| [m], sim_max_disp = max_k |C_k - B_k| [m],
 sim_angular_delta = |angle(C_n - p0) - angle(B_n - p0)| wrapped to [0, pi] [rad],
 sim_speed_mad = mean_k |v_C - v_B| [m/s], lane_seq_changed (the sequences of distinct lanes differ).
+The arrival delay (``branching.arrival_delay``): sim_arrival_delay = t50(B) - t50(C) [s], where t50 (column
+ego_t50, the branch's own) is the time after t0 at which the ego's centre has travelled
+``branching.ARRIVAL_DISTANCE`` = 50 m along its path; a branch whose ego does not get there within the
+horizon (or leaves the simulation first) counts as getting there at T (censored: the delay is then a lower
+bound of the change, and 0 when neither gets there). The divergence steps (1-based, 0 = never):
+ego_diverge_step, the first step at which the ego differs from the control bit for bit, and
+leader_diverge_step, the same for the ego's leader at t0 (leader_id, SUMO's ``getLeader`` at t0 within
+``LEADER_LOOKAHEAD``; "" when none): a deletion that changes the leader before the ego acts through it
+(``scoring.mechanisms.THROUGH_VEHICLE``).
 """
 
 from __future__ import annotations
@@ -69,6 +78,8 @@ from attnimp_sumo.sim.branching import (
 from attnimp_sumo.sim.pruning import run_pruned
 
 BRANCH_ORDER = ("control", "control2", "placebo", "loo", "remove_all")
+#: [m] how far ahead the ego's leader at t0 is looked for (``SumoSession.leader_of``).
+LEADER_LOOKAHEAD = 100.0
 
 
 
@@ -144,8 +155,10 @@ def agent_columns(track: BranchTrack, agent_ids: Sequence[str], p0: np.ndarray, 
 
 
 def make_rows(spec: SceneSpec, branches: Sequence[Branch], tracks: Sequence[BranchTrack],
-              p0: np.ndarray, yaw0: float) -> list[dict[str, Any]]:
-    """One row per branch (:data:`common.schemas.COUNTERFACTUALS`); ``branches[0]`` must be the control."""
+              p0: np.ndarray, yaw0: float, *, dt: float = 0.1, horizon_steps: int | None = None,
+              leader_id: str = "") -> list[dict[str, Any]]:
+    """One row per branch (:data:`common.schemas.COUNTERFACTUALS`); ``branches[0]`` must be the control.
+    ``dt`` [s] the step, ``horizon_steps`` F, ``leader_id`` the ego's leader at t0 (its tracks in ``tracks``)."""
     control = tracks[0]
     rows = []
     for b, tr in zip(branches, tracks, strict=True):
@@ -153,7 +166,8 @@ def make_rows(spec: SceneSpec, branches: Sequence[Branch], tracks: Sequence[Bran
         rows.append({
             "scene_id": spec.scene_id, "scenario": spec.scenario, "seed": spec.seed, "t0": spec.t0,
             "ego_id": spec.ego_id, "branch": b.name, "removed_ids": list(b.removed_ids),
-            **deltas(control, tr, p0), "ego_arrived": tr.arrived, "identical_to_control": control.identical(tr),
+            **deltas(control, tr, p0, dt, horizon_steps), "leader_id": leader_id,
+            "ego_arrived": tr.arrived, "identical_to_control": control.identical(tr),
             "ego_x": ex.astype(np.float32), "ego_y": ey.astype(np.float32), "ego_yaw": eyaw.astype(np.float32),
             "ego_speed": tr.speed.astype(np.float32), "ego_lanes": list(tr.lanes),
         })
@@ -198,6 +212,7 @@ class LiveScene:
     placebo_id: str
     others: tuple[str, ...] = ()  # every other vehicle present at t0 ...
     distances: np.ndarray | None = None  # ... and its centre distance to the ego [m] (for pruning)
+    leader_id: str = ""  # SUMO's leader of the ego at t0 (LEADER_LOOKAHEAD), "" when none
 
 
 def live_scene(session: simmod.SumoSession, ego_id: str, scene_cfg: SceneConfig, horizon_s: float,
@@ -220,7 +235,8 @@ def live_scene(session: simmod.SumoSession, ego_id: str, scene_cfg: SceneConfig,
     if far.size:
         names = np.array([ids[others[j]] for j in far])
         placebo = str(names[np.lexsort((names, d[far]))[0]])
-    return LiveScene(p0, float(st["yaw"][k]), agents, placebo, tuple(ids[j] for j in others), d)
+    return LiveScene(p0, float(st["yaw"][k]), agents, placebo, tuple(ids[j] for j in others), d,
+                     session.leader_of(ego_id, LEADER_LOOKAHEAD))
 
 
 def sample_draw(scene_id: str, vehicle_id: str) -> float:
@@ -298,7 +314,7 @@ def run_scenario(sumocfg: str | Path, seed: int, scenes: Sequence[SceneSpec], *,
             if not load or isinstance(live, SceneOutcome):
                 out = live if isinstance(live, SceneOutcome) else _run_scene(
                     session, spec, live, steps, cfg, removal_sets.get(spec.scene_id, ()), concurrency,
-                    fault, None, on_start, on_branch, reach)
+                    fault, None, on_start, on_branch, reach, sim.step_length)
                 out.seconds = time.perf_counter() - t_start
                 outcomes.append(out)
                 if on_scene:
@@ -310,7 +326,7 @@ def run_scenario(sumocfg: str | Path, seed: int, scenes: Sequence[SceneSpec], *,
         for spec, live, state_file, spent in prepared:
             t_start = time.perf_counter()
             out = _run_scene(session, spec, live, steps, cfg, removal_sets.get(spec.scene_id, ()), concurrency,
-                             fault, state_file, on_start, on_branch)
+                             fault, state_file, on_start, on_branch, dt=sim.step_length)
             out.seconds = spent + time.perf_counter() - t_start
             outcomes.append(out)
             if on_scene:
@@ -322,7 +338,7 @@ def _run_scene(session: simmod.SumoSession, spec: SceneSpec, live: LiveScene, st
                cfg: CounterfactualConfig, extra_sets: Sequence[tuple[str, Sequence[str]]], concurrency: int,
                fault: Fault | None, state_file: Path | None,
                on_start: Callable[[SceneSpec, int], None] | None,
-               on_branch: Callable[[], None] | None, reach: float = 0.0) -> SceneOutcome:
+               on_branch: Callable[[], None] | None, reach: float = 0.0, dt: float = 0.1) -> SceneOutcome:
     branches = scene_branches(live, cfg, extra_sets, spec.scene_id)
     if on_start:
         on_start(spec, len(branches))
@@ -333,17 +349,18 @@ def _run_scene(session: simmod.SumoSession, spec: SceneSpec, live: LiveScene, st
         if state_file is None and cfg.prune:
             tracks, secs, prune = run_pruned(session, spec, live, branches, steps, cfg=cfg, reach=reach,
                                              agent_ids=record, concurrency=concurrency, fault=fault,
-                                             on_branch=on_branch, retries=retries)
+                                             on_branch=on_branch, retries=retries, leader=live.leader_id)
         elif state_file is None:
             tracks, secs = run_forked(session, spec, branches, steps, cfg=cfg, agent_ids=record,
-                                      concurrency=concurrency, fault=fault, on_branch=on_branch, retries=retries)
+                                      concurrency=concurrency, fault=fault, on_branch=on_branch, retries=retries,
+                                      leader=live.leader_id)
         else:
             tracks, secs = run_loaded(session, spec, branches, steps, state_file=state_file,
-                                      agent_ids=record, fault=fault, on_branch=on_branch)
+                                      agent_ids=record, fault=fault, on_branch=on_branch, leader=live.leader_id)
     except BranchFailed as e:
         return SceneOutcome(spec, [], error=str(e), placebo_id=live.placebo_id, num_agents=len(live.agent_ids),
                             retries=retries)
-    rows = make_rows(spec, branches, tracks, live.p0, live.yaw0)
+    rows = make_rows(spec, branches, tracks, live.p0, live.yaw0, dt=dt, horizon_steps=steps, leader_id=live.leader_id)
     if cfg.record_agents:
         for row, tr in zip(rows, tracks, strict=True):
             row.update(agent_columns(tr, live.agent_ids, live.p0, live.yaw0))

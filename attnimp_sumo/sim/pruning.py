@@ -118,11 +118,12 @@ def _in_pruned_holder(session: simmod.SumoSession, far: Sequence[str], body: Cal
 def run_pruned(session: simmod.SumoSession, spec: Any, live: Any, branches: Sequence[Branch], steps: int, *,
                cfg: CounterfactualConfig, reach: float, agent_ids: Sequence[str] = (), concurrency: int = 1,
                fault: Fault | None = None, on_branch: Callable[[], None] | None = None,
-               retries: list[dict[str, Any]] | None = None) -> tuple[list[BranchTrack], list[float], dict[str, Any]]:
+               retries: list[dict[str, Any]] | None = None, leader: str = "",
+               ) -> tuple[list[BranchTrack], list[float], dict[str, Any]]:
     """The scene's branches (``branches[0]`` the control) with pruning; returns the tracks and seconds in
     the order of ``branches`` and the scene's pruning record (mode, reach_m, pruned, vehicles, tries,
     and for a validated scene its comparison)."""
-    kw = {"cfg": cfg, "agent_ids": agent_ids, "concurrency": concurrency, "fault": fault}
+    kw = {"cfg": cfg, "agent_ids": agent_ids, "concurrency": concurrency, "fault": fault, "leader": leader}
     dist = np.asarray(live.distances if live.distances is not None else np.zeros(0), dtype=np.float64)
     retries = retries if retries is not None else []
     (control,), (control_s,) = run_forked(session, spec, [branches[0]], steps, retries=retries, **kw)

@@ -184,6 +184,12 @@ class SumoSession:
                 done.append(vid)
         return done
 
+    def leader_of(self, vid: str, distance: float) -> str:
+        """The vehicle SUMO sees as ``vid``'s leader now (``vehicle.getLeader``: the nearest vehicle ahead on
+        its lane and the lanes its route continues on, looking at least ``distance`` [m] ahead); "" when none."""
+        got = libsumo.vehicle.getLeader(vid, float(distance))
+        return str(got[0]) if got and got[0] else ""
+
     def static_of(self, vid: str) -> tuple[float, float, str]:
         """(length [m], width [m], vClass) of a vehicle, queried once and cached."""
         s = self._static.get(vid)

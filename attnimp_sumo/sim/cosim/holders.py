@@ -122,12 +122,13 @@ def _holder_body(session: simmod.SumoSession, cmd_r: int, res_w: int, st: CosimS
             record_ids = live.agent_ids if st.counterfactual.record_agents else ()
             try:
                 tracks, secs = cf.run_forked(session, spec, branches, steps, cfg=st.counterfactual,
-                                             agent_ids=record_ids, cpu=cpu)
+                                             agent_ids=record_ids, cpu=cpu, leader=live.leader_id)
             except cf.BranchFailed as e:
                 outcomes.append(cf.SceneOutcome(spec, [], error=str(e), placebo_id=live.placebo_id,
                                                 num_agents=len(live.agent_ids)))
                 continue
-            rows = cf.make_rows(spec, branches, tracks, live.p0, live.yaw0)
+            rows = cf.make_rows(spec, branches, tracks, live.p0, live.yaw0, dt=st.sim.step_length,
+                                horizon_steps=steps, leader_id=live.leader_id)
             if st.counterfactual.record_agents:
                 for row, tr in zip(rows, tracks, strict=True):
                     row.update(cf.agent_columns(tr, live.agent_ids, live.p0, live.yaw0))

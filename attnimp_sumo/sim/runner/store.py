@@ -90,7 +90,8 @@ def merge(out: str | Path, specs: Sequence[Any], sets: SetsByScene,
             failed.append(json.loads(failed_path(out, key).read_text()))
         else:
             failed.append({"scene_id": s.scene_id, "error": "not run"})
-    table = pa.concat_tables(tables) if tables else schemas.COUNTERFACTUALS.empty_table()
+    # promote: parts written before a column was added (a folder resumed across versions) get nulls there
+    table = pa.concat_tables(tables, promote_options="default") if tables else schemas.COUNTERFACTUALS.empty_table()
     atomic_write_bytes(out / "counterfactuals.parquet", _parquet_bytes(table))
     summary = _summary(table, len(specs), infos, failed, wall_seconds)
     summary["retries"] = _retries(out, infos, failed)
