@@ -16,6 +16,7 @@ from attnimp_sumo.common.config import (
     SceneConfig,
     SimConfig,
 )
+from attnimp_sumo.sim import branching as br
 from attnimp_sumo.sim import counterfactual as cf
 from attnimp_sumo.sim import sampler
 from attnimp_sumo.sim import session as simmod
@@ -101,6 +102,45 @@ def test_ego_frame_puts_the_start_at_origin_and_heading_along_x() -> None:
     np.testing.assert_allclose(yaw, 0.0, atol=1e-12)
 
 
+def test_time_to_travel_fifty_metres_interpolates_within_the_step_and_is_nan_short_of_it() -> None:
+    # 20 m per 0.1 s step from the origin: 50 m is reached half way through the third step
+    fast = track([20, 40, 60, 80], [0, 0, 0, 0])
+    assert br.time_to_travel(fast, np.zeros(2), 0.1) == pytest.approx(0.25)
+    # the path length, not the distance from p0: a zig-zag of 30 m legs reaches 50 m in the second leg
+    zig = track([30, 30], [0, 30])
+    assert br.time_to_travel(zig, np.zeros(2), 0.1) == pytest.approx(0.1 + 0.1 * 20 / 30)
+    assert math.isnan(br.time_to_travel(track([1, 2, 3], [0, 0, 0]), np.zeros(2), 0.1))
+
+
+def test_arrival_delay_is_censored_at_the_horizon() -> None:
+    assert br.arrival_delay(3.0, 4.5, 8.0) == pytest.approx(1.5)  # the deletion delayed the ego
+    assert br.arrival_delay(3.0, 2.0, 8.0) == pytest.approx(-1.0)
+    assert br.arrival_delay(3.0, math.nan, 8.0) == pytest.approx(5.0)  # a lower bound: at least 5 s later
+    assert br.arrival_delay(math.nan, 6.0, 8.0) == pytest.approx(-2.0)
+    assert br.arrival_delay(math.nan, math.nan, 8.0) == 0.0
+    c, b = track([20, 40, 60, 80], [0] * 4), track([10, 20, 30, 40], [0] * 4)
+    d = cf.deltas(c, b, np.zeros(2), dt=0.1, horizon_steps=80)
+    assert d["ego_t50"] != d["ego_t50"] and d["sim_arrival_delay"] == pytest.approx(8.0 - 0.25)
+
+
+def test_divergence_steps_are_the_first_step_that_differs_bit_for_bit() -> None:
+    c = track([1, 2, 3, 4], [0, 0, 0, 0], lanes=("a", "a", "b", "b"))
+    assert br.divergence_step(c, c) == 0
+    assert br.divergence_step(c, track([1, 2, 3, 4.000001], [0, 0, 0, 0], lanes=("a", "a", "b", "b"))) == 4
+    assert br.divergence_step(c, track([1, 2, 3, 4], [0, 0, 0, 0], lanes=("a", "b", "b", "b"))) == 2
+    assert br.divergence_step(c, track([1, 2], [0, 0], lanes=("a", "a"), arrived=True)) == 3  # gone after step 2
+    lead = np.array([[5.0, 0, 0, 1], [6.0, 0, 0, 1], [np.nan] * 4])
+    moved = lead.copy()
+    moved[1, 0] = 6.5
+    lc = dataclasses.replace(c, leader=lead)
+    assert br.leader_divergence_step(lc, dataclasses.replace(c, leader=lead.copy())) == 0  # NaN rows are equal
+    assert br.leader_divergence_step(lc, dataclasses.replace(c, leader=moved)) == 2
+    assert br.leader_divergence_step(lc, dataclasses.replace(c, leader=np.full((3, 4), np.nan))) == 1  # deleted
+    assert br.leader_divergence_step(c, c) == 0  # no leader recorded
+    d = cf.deltas(lc, dataclasses.replace(c, leader=moved, x=np.array([1, 2, 3.5, 4.0])), np.zeros(2))
+    assert d["ego_diverge_step"] == 3 and d["leader_diverge_step"] == 2
+
+
 # ---------------------------------------------------------------------------------- on the live sim
 
 
@@ -124,6 +164,20 @@ def test_some_leave_one_out_moves_the_ego_and_removed_ids_are_the_scene_agents(
         assert len(loo) == o.num_agents and o.spec.ego_id not in loo
         allrow = [r for r in o.rows if r["branch"] == "remove_all"]
         assert (allrow[0]["removed_ids"] == loo) if loo else not allrow
+
+
+def test_divergence_steps_and_the_leader_on_the_live_sim(fork_outcomes: list[cf.SceneOutcome]) -> None:
+    rows = [r for o in fork_outcomes for r in o.rows]
+    assert all((r["ego_diverge_step"] == 0) == r["identical_to_control"] for r in rows)
+    assert all(r["ego_diverge_step"] == 0 and r["leader_diverge_step"] == 0 and r["sim_arrival_delay"] == 0.0
+               for r in rows if r["branch"] in ("control", "control2"))
+    led = [o for o in fork_outcomes if o.rows and o.rows[0]["leader_id"]]
+    assert led  # some ego has a leader at t0 ...
+    for o in led:  # ... and deleting that leader changes its track at the first step
+        hit = [r for r in o.rows if r["branch"] == "loo" and r["removed_ids"] == [o.rows[0]["leader_id"]]]
+        assert all(r["leader_diverge_step"] == 1 for r in hit)
+    moved = [r for r in rows if r["branch"] == "loo" and r["ego_diverge_step"] > 0]
+    assert moved and all(r["common_steps"] > 0 for r in moved)
 
 
 def test_placebo_is_beyond_reach_and_leaves_the_ego_unchanged(grid: Path,

@@ -159,7 +159,8 @@ def test_every_relation_class_from_the_rules_levels_with_the_adjacent_lane_behin
     # the rule itself leaves the vehicle behind on the adjacent lane at 0 (the refinement is the module's)
     levels = dict(zip(scene.agent_ids[1:], bl.lane_relation_levels(scene).tolist(), strict=True))
     assert levels["beside_behind"] == 0 and levels["far_ahead"] == 2 and levels["leader"] == 5
-    assert set(got.values()) == set(mx.RELATIONS)
+    assert set(got.values()) == set(mx.MAP_RELATIONS)
+    assert set(mx.RELATIONS) == set(mx.MAP_RELATIONS) | {mx.THROUGH_VEHICLE}
 
 
 def test_a_scene_with_only_the_ego_has_no_relations_and_a_state() -> None:
@@ -375,3 +376,45 @@ def test_the_largest_effect_tied_across_classes_counts_for_each_and_unknown_labe
     tables = amx.mechanism_report_tables(m)
     assert [t.name for t in tables] == ["mechanism_classes", "mechanism_scorers"] and "unknown" in tables[0].note
     assert amx.mechanism_figure(m)[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+# ------------------------------------------------------------------------------ through another vehicle
+
+
+def test_through_vehicle_needs_the_leader_to_change_strictly_before_the_ego() -> None:
+    # (map class, deleted, ego's leader, ego diverge step, leader diverge step) -> class
+    cases = [
+        (mx.JUNCTION_FOE, "f", "L", 12, 5, mx.THROUGH_VEHICLE),  # the leader yields to f first, then the ego
+        (mx.ADJACENT, "a", "L", 9, 3, mx.THROUGH_VEHICLE),  # a cuts in ahead of the leader
+        (mx.OTHER, "o", "L", 20, 19, mx.THROUGH_VEHICLE),
+        (mx.JUNCTION_FOE, "f", "L", 5, 5, mx.JUNCTION_FOE),  # both at once: not through the leader
+        (mx.JUNCTION_FOE, "f", "L", 4, 9, mx.JUNCTION_FOE),  # the ego first
+        (mx.ADJACENT, "a", "L", 0, 3, mx.ADJACENT),  # the ego never changes
+        (mx.ADJACENT, "a", "L", 7, 0, mx.ADJACENT),  # the leader never changes
+        (mx.FOLLOWER, "L", "L", 3, 1, mx.FOLLOWER),  # the deleted vehicle is SUMO's leader itself
+        (mx.LEADER, "x", "L", 3, 1, mx.LEADER),  # the rule's leader stays the leader
+        (mx.QUEUED_AHEAD, "q", "L", 30, 10, mx.QUEUED_AHEAD),  # queued ahead is its own chain class
+        (mx.OTHER, "o", "", 7, 2, mx.OTHER),  # no leader at t0
+        (mx.OTHER, "o", "L", math.nan, math.nan, mx.OTHER),  # an older counterfactuals file
+    ]
+    rel, agent, leader, ego, lead, want = (list(c) for c in zip(*cases, strict=True))
+    assert mx.chain_relations(rel, agent, leader, ego, lead).tolist() == want
+
+
+def test_the_report_classes_a_chain_through_the_leader_and_keeps_the_map_class_beside() -> None:
+    df = joined()
+    df = df[df["a2a_kind"] == "lanegcn"].copy()
+    # S2's junction foe e changed the leader d at step 4 and the ego at step 9; the others never changed first
+    df["leader_id"] = df["scene_id"].map({"S1": "a", "S2": "d", "S3": "g", "S4": "j"})
+    df["ego_diverge_step"] = np.where(df["sim_traj_delta"] > 0, 9, 0)
+    df["leader_diverge_step"] = np.where(df["agent_id"] == "e", 4, np.where(df["agent_id"] == "i", 12, 0))
+    m = amx.mechanism_tables(df, ["score_attention_last", "score_distance"], FLOOR, 0, None)
+    assert m.relations == ["leader", "queued_ahead", "through_vehicle", "adjacent", "follower", "other"]
+    assert m.get("through_vehicle")["deletions"] == 1 and m.get("junction_foe") is None
+    assert m.get("through_vehicle")["judged scenes with the largest effect here"] == 1  # S2
+    assert m.get("through_vehicle", amx.ALL, "distance")["precision@1"].value == 1.0  # distance puts e first in S2
+    assert m.get("through_vehicle", amx.ALL, "attention_last")["precision@1"].value == 0.0
+    assert m.get("adjacent")["deletions"] == 1  # i: the leader changed after the ego (step 12 > 9)
+    assert amx.with_chains(df).set_index("agent_id").loc["e", "relation_map"] == "junction_foe"
+    old = amx.mechanism_tables(df.drop(columns=["leader_diverge_step"]), ["score_distance"], FLOOR, 0, None)
+    assert "through_vehicle" not in old.relations and old.get("junction_foe")["deletions"] == 1

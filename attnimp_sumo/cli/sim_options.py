@@ -21,14 +21,22 @@ def add_pool_options(p: argparse.ArgumentParser, *, backend_help: str, workers_h
 def add_run_options(p: argparse.ArgumentParser, *, sections: str) -> None:
     """--deterministic-drivers, --config (naming its TOML sections), --no-progress."""
     p.add_argument("--deterministic-drivers", action="store_true", help="sigma = 0 for every driver")
+    p.add_argument("--pin-randomness", action="store_true",
+                   help="also close the other channels through which a deletion re-deals traffic it cannot reach "
+                        "([sim] pin_randomness: static rerouting weights, no random edge-weight factor or departure "
+                        "offset; docs/DESIGN.md section 5)")
     p.add_argument("--config", metavar="FILE", help=f"TOML with {sections} sections")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def sim_from(data: Mapping[str, Any], args: argparse.Namespace) -> SimConfig:
-    """[sim] of the config, with --deterministic-drivers applied."""
+    """[sim] of the config, with --deterministic-drivers and --pin-randomness applied."""
     sim = load_section(SimConfig, data, "sim")
-    return dataclasses.replace(sim, deterministic_drivers=True) if args.deterministic_drivers else sim
+    if args.deterministic_drivers:
+        sim = dataclasses.replace(sim, deterministic_drivers=True)
+    if getattr(args, "pin_randomness", False):
+        sim = dataclasses.replace(sim, pin_randomness=True)
+    return sim
 
 
 def runner_from(data: Mapping[str, Any], args: argparse.Namespace,

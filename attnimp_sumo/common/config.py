@@ -37,13 +37,19 @@ class SimConfig:
         jump are recorded as invalid).
     deterministic_drivers: force every vehicle type's ``sigma`` (driver imperfection) to 0, so that
         every difference between branches is causal, none is driver noise.
-    extra_args: further SUMO command-line options, passed unchanged.
+    pin_randomness: also switch off the other ways a deletion can re-deal traffic it cannot reach
+        (``session.PIN_OPTIONS``, docs/DESIGN.md section 5): the rerouting devices' edge weights stop
+        adapting to the live speeds of every vehicle (routes on the net's static travel times), no random
+        edge-weight disturbance, no random departure offset. It changes the traffic of scenarios that use
+        these features (so the run and its counterfactuals must share it, like every [sim] field).
+    extra_args: further SUMO command-line options, passed unchanged (before the pinning options).
     """
 
     step_length: float = 0.1
     thread_rngs: int = 0
     time_to_teleport: float = 300.0
     deterministic_drivers: bool = False
+    pin_randomness: bool = False
     extra_args: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:

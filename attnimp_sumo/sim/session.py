@@ -23,6 +23,7 @@ import numpy as np
 from attnimp_sumo.common.config import SimConfig
 from attnimp_sumo.common.files import read_input_bytes
 from attnimp_sumo.common.geometry import sumo_angle_to_yaw
+from attnimp_sumo.sim.randomness import PIN_OPTIONS
 
 _LIVE_SESSION: SumoSession | None = None
 
@@ -85,7 +86,7 @@ def sumo_command(sumocfg: str | Path, seed: int, sim: SimConfig, extra: Sequence
         "--no-warnings", "true",
         "--duration-log.disable", "true",
     ]
-    cmd += list(sim.extra_args) + list(extra)
+    cmd += list(sim.extra_args) + (list(PIN_OPTIONS) if sim.pin_randomness else []) + list(extra)
     return cmd
 
 

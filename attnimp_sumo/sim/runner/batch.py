@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from attnimp_sumo.common.files import atomic_write_bytes, sha256_file
+from attnimp_sumo.sim.randomness import randomness_record
 from attnimp_sumo.sim.runner.executors import Executor, check_backend, describe_failure, make_executor
 from attnimp_sumo.sim.runner.inputs import (
     Source,
@@ -88,7 +89,8 @@ def run_batch(inputs: Sequence[str | Path], out: str | Path, settings: Settings,
             _execute(executor, tasks, settings, out, progress, sets)
         finally:
             executor.close()
-        return merge(out, all_specs, sets, wall_seconds=time.perf_counter() - t_wall)
+        return merge(out, all_specs, sets, wall_seconds=time.perf_counter() - t_wall,
+                     randomness=randomness_record(settings.sim))
 
 
 def _sources(inputs: Sequence[str | Path], seed: int | None, end: float | None, settings: Settings) -> list[Source]:

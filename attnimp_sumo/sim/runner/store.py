@@ -74,9 +74,10 @@ def write_outcome(out: str | Path, o: Any, sets: RemovalSets) -> None:
 
 
 def merge(out: str | Path, specs: Sequence[Any], sets: SetsByScene,
-          wall_seconds: float = math.nan) -> dict[str, Any]:
+          wall_seconds: float = math.nan, randomness: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """Merge the parts of ``specs`` into ``counterfactuals.parquet`` and write ``summary.json``
-    (returned). A scene without a part counts as failed, with its failure record's error or "not run"."""
+    (returned). A scene without a part counts as failed, with its failure record's error or "not run".
+    ``randomness``: which sources of randomness the sessions pinned (``session.randomness_record``)."""
     out = Path(out)
     tables, infos, failed = [], [], []
     for s in sorted(specs, key=lambda s: s.scene_id):
@@ -95,6 +96,8 @@ def merge(out: str | Path, specs: Sequence[Any], sets: SetsByScene,
     atomic_write_bytes(out / "counterfactuals.parquet", _parquet_bytes(table))
     summary = _summary(table, len(specs), infos, failed, wall_seconds)
     summary["retries"] = _retries(out, infos, failed)
+    if randomness is not None:
+        summary["randomness"] = dict(randomness)
     if any("prune" in i for i in infos):
         summary.update(_pruning(infos))
     atomic_write_bytes(out / "summary.json", json.dumps(summary, indent=2).encode())
