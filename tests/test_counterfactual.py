@@ -333,3 +333,51 @@ def test_no_vehicle_far_enough_means_no_placebo_branch_and_it_is_recorded(grid: 
                            cfg=dataclasses.replace(CF, leave_one_out=False))
     assert not o.error and o.placebo_id == ""
     assert [r["branch"] for r in o.rows] == ["control", "control2", "remove_all"]
+
+
+def test_pin_randomness_adds_its_options_last_and_is_recorded(grid: Path) -> None:
+    from attnimp_sumo.sim import randomness
+
+    cfg = grid / "scenario.sumocfg"
+    plain = simmod.sumo_command(cfg, 1, SimConfig(extra_args=("--a", "1")))
+    pinned = simmod.sumo_command(cfg, 1, SimConfig(pin_randomness=True, extra_args=("--a", "1")))
+    assert pinned == plain + list(randomness.PIN_OPTIONS)  # after extra_args: the pins win
+    assert "--device.rerouting.adaptation-interval" not in plain
+    rec = randomness.randomness_record(SimConfig(deterministic_drivers=True, pin_randomness=True))
+    assert rec["pin_randomness"] and rec["sumo_options"] == list(randomness.PIN_OPTIONS)
+    assert any("rerouting" in p for p in rec["pinned"]) and any("sigma" in p for p in rec["pinned"])
+    assert not randomness.randomness_record(SimConfig())["sumo_options"]
+    with simmod.SumoSession(cfg, seed=2, sim=SimConfig(pin_randomness=True)) as s:  # SUMO accepts the options
+        s.step_until(5.0)
+
+
+class _FakeSession:
+    """What live_scene reads of a session: ego at the origin, an agent, two far vehicles."""
+
+    pos = {"ego": (0.0, 0.0), "near": (10.0, 0.0), "far_on_route": (500.0, 0.0), "far_off": (600.0, 0.0)}
+    routes = {"ego": ("e0", "e1", "e_far"), "near": ("e0", "e1"), "far_on_route": ("e_far", "e9"),
+              "far_off": ("x1",)}
+
+    time = 10.0
+
+    def vehicle_ids(self) -> tuple[str, ...]:
+        return tuple(self.pos)
+
+    def poll(self, ids):  # noqa: ANN001, ANN201
+        return {"x": np.array([self.pos[i][0] for i in ids]), "y": np.array([self.pos[i][1] for i in ids]),
+                "yaw": np.zeros(len(ids))}
+
+    def route_ahead(self, vid: str) -> tuple[str, ...]:
+        return self.routes[vid]
+
+    def leader_of(self, vid: str, distance: float) -> str:
+        return "near"
+
+
+def test_an_off_route_placebo_skips_vehicles_on_the_routes_ahead_of_the_ego_and_its_agents() -> None:
+    s = _FakeSession()
+    plain = cf.live_scene(s, "ego", SCENE, 8.0, 14.0)
+    assert plain.placebo_id == "far_on_route" and plain.leader_id == "near" and plain.agent_ids == ("near",)
+    off = cf.live_scene(s, "ego", SCENE, 8.0, 14.0, off_route=True)
+    assert off.placebo_id == "far_off"
+    assert cf.placebo_blocked_edges(s, ("ego", "near")) == {"e0", "e1", "e_far"}

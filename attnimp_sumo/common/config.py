@@ -212,6 +212,9 @@ class CounterfactualConfig:
         for machines without fork).
     control2: run a second control branch (its deltas against the first must be exactly 0).
     placebo: run a branch that deletes one vehicle farther than radius + T * network speed limit.
+    placebo_off_route: the placebo must also be on none of the edges still ahead on the routes of the ego
+        and the scene's agents (a deletion there reaches the ego faster than any vehicle drives: through a
+        queue, one vehicle per step, and through the strategic lane choice; docs/DESIGN.md section 5).
     leave_one_out: one branch per agent of the scene (or a sample of them: loo_nearest, loo_sample).
     loo_nearest, loo_sample: which agents get a leave-one-out branch. 0 / 1.0 (the default) = every agent;
         otherwise the ``loo_nearest`` nearest agents (0 = none by distance) and each other agent with
@@ -237,6 +240,7 @@ class CounterfactualConfig:
     branching: str = "fork"
     control2: bool = True
     placebo: bool = True
+    placebo_off_route: bool = False
     leave_one_out: bool = True
     loo_nearest: int = 0
     loo_sample: float = 1.0

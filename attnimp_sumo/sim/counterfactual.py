@@ -216,9 +216,11 @@ class LiveScene:
 
 
 def live_scene(session: simmod.SumoSession, ego_id: str, scene_cfg: SceneConfig, horizon_s: float,
-               v_max: float) -> LiveScene:
+               v_max: float, off_route: bool = False) -> LiveScene:
     """Agents of the scene now (``types.select_agents`` on vehicle centres) and a placebo vehicle: the
-    nearest vehicle farther than ``radius + horizon_s * v_max`` [m] ("" when there is none)."""
+    nearest vehicle farther than ``radius + horizon_s * v_max`` [m] ("" when there is none); with
+    ``off_route`` (``counterfactual.placebo_off_route``) also on none of the edges still ahead on the routes
+    of the ego and the scene's agents (:func:`placebo_blocked_edges`)."""
     ids = tuple(sorted(session.vehicle_ids()))  # ties in distance broken by vehicle id, as the scene builder does
     if ego_id not in ids:
         raise ValueError(f"ego {ego_id!r} is not in the simulation at t = {session.time:.1f} s")
@@ -231,12 +233,28 @@ def live_scene(session: simmod.SumoSession, ego_id: str, scene_cfg: SceneConfig,
     agents = tuple(ids[others[j]] for j in sel)
     d = np.hypot(xy[:, 0] - p0[0], xy[:, 1] - p0[1]) if len(others) else np.zeros(0)
     far = np.flatnonzero(d > scene_cfg.radius + horizon_s * v_max)
+    if off_route and far.size:
+        blocked = placebo_blocked_edges(session, (ego_id, *agents))
+        edge = {int(j): session.route_ahead(ids[others[j]])[:1] for j in far}  # the edge each is on
+        far = np.array([j for j in far if not (edge[int(j)] and edge[int(j)][0] in blocked)], dtype=np.int64)
     placebo = ""
     if far.size:
         names = np.array([ids[others[j]] for j in far])
         placebo = str(names[np.lexsort((names, d[far]))[0]])
     return LiveScene(p0, float(st["yaw"][k]), agents, placebo, tuple(ids[j] for j in others), d,
                      session.leader_of(ego_id, LEADER_LOOKAHEAD))
+
+
+def placebo_blocked_edges(session: simmod.SumoSession, vehicle_ids: Sequence[str]) -> set[str]:
+    """The edges still ahead on the routes of ``vehicle_ids`` (the ego and the scene's agents). A vehicle on
+    one of them is no placebo (docs/DESIGN.md section 5): SUMO's drivers react within one step to the
+    vehicle ahead, so a deletion travels back through a queue one vehicle per step, faster than any
+    vehicle; and their strategic lane choice reads the occupancy of the lanes along their route up to
+    3 km ahead. Both reach beyond radius + T * v_max."""
+    out: set[str] = set()
+    for v in vehicle_ids:
+        out.update(session.route_ahead(v))
+    return out
 
 
 def sample_draw(scene_id: str, vehicle_id: str) -> float:
@@ -308,7 +326,7 @@ def run_scenario(sumocfg: str | Path, seed: int, scenes: Sequence[SceneSpec], *,
                     spec, [], error=f"t0 = {spec.t0} s is beyond the simulation's end")
             else:
                 try:
-                    live = live_scene(session, spec.ego_id, scene_cfg, horizon_s, v_max)
+                    live = live_scene(session, spec.ego_id, scene_cfg, horizon_s, v_max, cfg.placebo_off_route)
                 except ValueError as e:
                     live = SceneOutcome(spec, [], error=str(e))
             if not load or isinstance(live, SceneOutcome):

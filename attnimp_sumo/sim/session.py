@@ -185,6 +185,11 @@ class SumoSession:
                 done.append(vid)
         return done
 
+    def route_ahead(self, vid: str) -> tuple[str, ...]:
+        """The edges of ``vid``'s route from the one it is on (or last left, inside a junction) to its end."""
+        route = libsumo.vehicle.getRoute(vid)
+        return tuple(route[max(0, int(libsumo.vehicle.getRouteIndex(vid))):])
+
     def leader_of(self, vid: str, distance: float) -> str:
         """The vehicle SUMO sees as ``vid``'s leader now (``vehicle.getLeader``: the nearest vehicle ahead on
         its lane and the lanes its route continues on, looking at least ``distance`` [m] ahead); "" when none."""

@@ -110,7 +110,8 @@ def _holder_body(session: simmod.SumoSession, cmd_r: int, res_w: int, st: CosimS
         for spec, expected, loo_ids, sets in orders:
             t = time.perf_counter()
             try:
-                live = cf.live_scene(session, spec.ego_id, st.scene, horizon_s, v_max)
+                live = cf.live_scene(session, spec.ego_id, st.scene, horizon_s, v_max,
+                                     st.counterfactual.placebo_off_route)
             except ValueError as e:
                 outcomes.append(cf.SceneOutcome(spec, [], error=str(e)))
                 continue
