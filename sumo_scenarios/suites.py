@@ -12,6 +12,11 @@ Presets:
   test 301-306 per family, in blocks of the densities' order (medium 101-115, heavy 116-130, dense
   131-145; val medium 201-202, heavy 203-204, dense 205-206; test likewise 301-306). None of these is a
   seed of ``default`` (1-6). Imported scenarios (Bologna Pasubio) are in no generated suite.
+- ``benchmark``: the three tiers of the benchmark (docs/DESIGN.md, "The benchmark protocol"). Train and
+  val exactly as ``large`` (the same 180 train and 24 val scenarios); test: per family and density 3 seeds
+  of their own (401-409 per family: 9 runs per family, 36 in all) that no choice ever saw (``large``'s
+  test seeds 301-306 were read for choices, so they are spent). Every family's network depends on the
+  seed, and ``sumo_scenarios/networks.json`` records every entry's network hash: the tiers share none.
 
 An entry's ``density`` (None: the preset's) is its own; the folder of such an entry is named like the
 scenario (``grid-s131-dense``), the others ``<family>-s<seed>`` as before.
@@ -26,6 +31,8 @@ scenario (``grid-s131-dense``), the others ``<family>-s<seed>`` as before.
 from __future__ import annotations
 
 import dataclasses
+import os
+import shutil
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -96,6 +103,8 @@ PRESETS: dict[str, Preset] = {
                     SuiteEntry("spider", 1, "val"), SuiteEntry("arterial", 1, "test")), end=300.0),
     "large": Preset(_mixed_entries(tuple(FAMILIES), LARGE_DENSITIES, {"train": 15, "val": 2, "test": 2},
                                    {"train": 101, "val": 201, "test": 301}), end=600.0),
+    "benchmark": Preset(_mixed_entries(tuple(FAMILIES), LARGE_DENSITIES, {"train": 15, "val": 2, "test": 3},
+                                       {"train": 101, "val": 201, "test": 401}), end=600.0),
 }
 
 
@@ -125,7 +134,12 @@ def suite(out_dir: str | Path, preset: str = "default", *, end: float | None = N
         if d not in DENSITIES:
             raise ValueError(f"--density: expected one of {list(DENSITIES)}, got {d!r}")
     rows = []
+    out = Path(out_dir).absolute()
+    # Each scenario is generated (atomically) into a parts folder beside the suite first, so a killed run
+    # resumes with the scenarios it finished; the suite folder itself appears only when complete.
+    parts = out.parent / f".{out.name}.parts"
     with StagingDir(out_dir) as tmp:
+        parts.mkdir(parents=True, exist_ok=True)
         bar = None
         if progress:
             from tqdm import tqdm
@@ -133,7 +147,10 @@ def suite(out_dir: str | Path, preset: str = "default", *, end: float | None = N
             bar = tqdm(total=len(pre.entries), desc="scenarios", unit="scn", file=sys.stderr)
         for e in pre.entries:
             folder_name = _folder_name(e)
-            d = generate(e.family, e.seed, tmp / folder_name, e.density or density, end=end, split=e.split)
+            d = parts / folder_name
+            if not _complete_part(d, e, end, e.density or density):
+                shutil.rmtree(d, ignore_errors=True)
+                generate(e.family, e.seed, d, e.density or density, end=end, split=e.split)
             name = read_manifest(d)["scenario"]["name"]
             row = {"name": name, "family": e.family, "seed": e.seed, "split": e.split, "dir": folder_name}
             if e.density is not None:
@@ -144,11 +161,25 @@ def suite(out_dir: str | Path, preset: str = "default", *, end: float | None = N
                 bar.update(1)
         if bar is not None:
             bar.close()
+        for r in rows:
+            os.replace(parts / r["dir"], tmp / r["dir"])
         head = {"suite": {"preset": preset, "density": "mixed" if own else density, "end": end,
                           "sumo_version": _sumo.sumo_version()}}
         text = tomli_w.dumps(head) + "".join(f"\n[[scenario]]\n{tomli_w.dumps(r)}" for r in rows)
         (tmp / SUITE_FILE).write_text(text, encoding="utf-8")
+    shutil.rmtree(parts, ignore_errors=True)
     return Path(out_dir)
+
+
+def _complete_part(d: Path, e: SuiteEntry, end: float, density: str) -> bool:
+    """Whether ``d`` is a finished scenario folder of entry ``e`` (from a killed earlier run)."""
+    try:
+        data = read_manifest(d)
+    except (OSError, ValueError):
+        return False
+    sc, params = data["scenario"], data.get("params", {})
+    return (sc.get("family"), sc.get("seed"), sc.get("split"), sc.get("end"), params.get("density")) == (
+        e.family, e.seed, e.split, end, density)
 
 
 def read_suite(folder: str | Path) -> list[dict]:
