@@ -138,6 +138,13 @@ def test_report_folder_holds_markdown_figures_tables_and_config(small_report):
     assert {"Pearson vs sim traj delta", "Pearson vs sim traj delta lo", "Pearson vs sim traj delta hi",
             "Pearson vs sim traj delta n_scenes"} <= set(t1.columns)
     assert (small_report / "config.toml").read_text().count("bootstrap = 200") == 1
+    # the ordering under each delta; the synthetic counterfactuals predate the arrival delay
+    dl = pd.read_csv(small_report / "tables" / "delta_ordering.csv")
+    assert list(dict.fromkeys(dl["delta"])) == ["mean displacement", "final displacement", "largest displacement",
+                                                "arrival delay (first 50 m)"]
+    late = dl[dl["delta"] == "arrival delay (first 50 m)"]
+    assert len(late) == 1 and late["precision@1"].isna().all()
+    assert "unavailable" in md
 
 
 def test_page_says_nothing_is_nan_and_every_correlation_has_its_scene_count(small_report):

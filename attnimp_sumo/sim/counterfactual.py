@@ -27,7 +27,10 @@ vehicles that diverged at once were on the placebo's 483 m lane, 213 m from the 
 step 1, those ahead at step 2). With ``--deterministic-drivers`` (sigma = 0) the placebo moved the ego in
 0 of 30. So with driver noise, a leave-one-out delta of a vehicle that shares a lane with the ego holds a
 non-causal part; a placebo that shares the ego's lane measures its size, and the report's noise floor
-is set from the placebos.
+is set from the placebos. Beyond driver noise (docs/DESIGN.md section 5): rerouting devices share edge weights
+averaged from every vehicle's speed (``[sim] pin_randomness`` makes them static), and a deletion travels back
+through a queue one vehicle per step and into the strategic lane choice of vehicles whose route it is on
+(``counterfactual.placebo_off_route`` keeps the placebo off the routes ahead of the ego and its agents).
 
 Deltas of a branch B against control C over their common steps n (the ego may arrive before T):
 sim_traj_delta = mean_k |C_k - B_k| [m], sim_final_disp = |C_n - B_n| [m], sim_max_disp = max_k |C_k - B_k| [m],

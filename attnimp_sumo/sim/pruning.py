@@ -52,8 +52,12 @@ def validated(scene_id: str, share: float) -> bool:
 
 
 def _same(a: BranchTrack, b: BranchTrack) -> bool:
-    """Bit-identical ego tracks and, when recorded, every agent's."""
+    """Bit-identical ego tracks and, when recorded, the leader's and every agent's (the leader's divergence
+    step must not come from the pruning)."""
     if not a.identical(b):
+        return False
+    if (a.leader is None) != (b.leader is None) or (
+            a.leader is not None and not np.array_equal(a.leader, b.leader, equal_nan=True)):
         return False
     if a.agents is None or b.agents is None:
         return a.agents is None and b.agents is None
