@@ -346,6 +346,7 @@ def test_pin_randomness_adds_its_options_last_and_is_recorded(grid: Path) -> Non
     rec = randomness.randomness_record(SimConfig(deterministic_drivers=True, pin_randomness=True))
     assert rec["pin_randomness"] and rec["sumo_options"] == list(randomness.PIN_OPTIONS)
     assert any("rerouting" in p for p in rec["pinned"]) and any("sigma" in p for p in rec["pinned"])
+    assert not rec["placebo_off_route"] and randomness.randomness_record(SimConfig(), True)["placebo_off_route"]
     assert not randomness.randomness_record(SimConfig())["sumo_options"]
     with simmod.SumoSession(cfg, seed=2, sim=SimConfig(pin_randomness=True)) as s:  # SUMO accepts the options
         s.step_until(5.0)

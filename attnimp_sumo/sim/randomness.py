@@ -23,7 +23,7 @@ PIN_OPTIONS = (
 #: What a session pins, for the records (counterfactual summary.json ``randomness``).
 PINNED_SOURCES = {
     "deterministic_drivers": ["driver imperfection sigma = 0 for every vType and every departing vehicle "
-                              "(car following; jmSigmaMinor follows it)"],
+                              "(car following)"],
     "pin_randomness": ["rerouting devices: edge weights do not adapt to live speeds "
                        "(--device.rerouting.adaptation-interval 0; routing at insertion and periodic rerouting "
                        "use the net's static travel times)",
@@ -31,15 +31,19 @@ PINNED_SOURCES = {
                        "no random departure offset (--random-depart-offset 0)"],
     "always": ["one random stream per lane (--thread-rngs >= lanes): draws of one lane's vehicles never shift "
                "another lane's", "--threads 1 (a fixed update order)"],
+    "placebo_off_route": ["the placebo is on none of the edges still ahead on the routes of the ego and its "
+                          "agents (a deletion travels back through a queue one vehicle per step and into the "
+                          "strategic lane choice of the vehicles whose route it is on)"],
 }
 
 
-def randomness_record(sim: SimConfig) -> dict[str, object]:
-    """Which sources of randomness a session of ``sim`` pins (module constants), for summary.json."""
+def randomness_record(sim: SimConfig, placebo_off_route: bool = False) -> dict[str, object]:
+    """Which channels a session of ``sim`` (and the placebo rule) pins (module constants), for summary.json."""
     pinned = list(PINNED_SOURCES["always"])
-    if sim.deterministic_drivers:
-        pinned += PINNED_SOURCES["deterministic_drivers"]
-    if sim.pin_randomness:
-        pinned += PINNED_SOURCES["pin_randomness"]
+    for key, on in (("deterministic_drivers", sim.deterministic_drivers), ("pin_randomness", sim.pin_randomness),
+                    ("placebo_off_route", placebo_off_route)):
+        if on:
+            pinned += PINNED_SOURCES[key]
     return {"deterministic_drivers": sim.deterministic_drivers, "pin_randomness": sim.pin_randomness,
-            "pinned": pinned, "sumo_options": list(PIN_OPTIONS) if sim.pin_randomness else []}
+            "placebo_off_route": placebo_off_route, "pinned": pinned,
+            "sumo_options": list(PIN_OPTIONS) if sim.pin_randomness else []}

@@ -90,7 +90,7 @@ def run_batch(inputs: Sequence[str | Path], out: str | Path, settings: Settings,
         finally:
             executor.close()
         return merge(out, all_specs, sets, wall_seconds=time.perf_counter() - t_wall,
-                     randomness=randomness_record(settings.sim))
+                     randomness=randomness_record(settings.sim, settings.counterfactual.placebo_off_route))
 
 
 def _sources(inputs: Sequence[str | Path], seed: int | None, end: float | None, settings: Settings) -> list[Source]:
