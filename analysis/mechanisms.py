@@ -2,7 +2,8 @@
 
 Reads the joined frames of :mod:`analysis.load` only (the ``relation`` and ``ego_state`` columns that
 ``attnimp score`` writes, defined in :mod:`attnimp_sumo.scoring.mechanisms`; "unknown" for a scores file
-written before them). :func:`mechanism_tables` gives the rows of two tables, :func:`mechanism_figure` their
+written before them; the class ``through_vehicle`` is applied here, :func:`with_chains`, where the
+counterfactuals carry the divergence steps). :func:`mechanism_tables` gives the rows of two tables, :func:`mechanism_figure` their
 figure, :func:`mechanism_report_tables` the two as report tables. :func:`labels_from_dataset` is the one
 helper that reads something else: it fills the labels of older scores files from the dataset's scenes.
 
