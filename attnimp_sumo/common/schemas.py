@@ -55,7 +55,7 @@ removed_ids, the ego's deltas against the control (``sim.counterfactual.deltas``
 sim_final_disp, sim_max_disp [m], sim_angular_delta [rad], sim_speed_mad [m/s], lane_seq_changed),
 common_steps, ego_arrived, identical_to_control, the arrival delay and divergence steps
 (:data:`COUNTERFACTUAL_TIMING_COLUMNS`: sim_arrival_delay [s] = the branch's time to travel the ego's first
-50 m minus the control's, censored at the horizon; ego_t50 [s] the branch's own, NaN when the ego does not
+50 m minus the control's, censored at the horizon; ego_t50 [s] the branch's own, null when the ego does not
 get there; ego_diverge_step, leader_diverge_step: the first future step, 1-based, 0 = never, at which the
 ego / its leader at t0 (leader_id, "" when none) differs from the control bit for bit), and the ego over
 the horizon in the ego frame (ego_x, ego_y [m], ego_yaw [rad], ego_speed [m/s], ego_lanes). With ``counterfactual.record_agents`` the

@@ -166,10 +166,13 @@ def make_rows(spec: SceneSpec, branches: Sequence[Branch], tracks: Sequence[Bran
     rows = []
     for b, tr in zip(branches, tracks, strict=True):
         ex, ey, eyaw = to_ego_frame(tr, p0, yaw0)
+        d = deltas(control, tr, p0, dt, horizon_steps)
+        if math.isnan(d["ego_t50"]):
+            d["ego_t50"] = None  # null, not NaN: tables compare equal (a resumed run's to an uninterrupted one's)
         rows.append({
             "scene_id": spec.scene_id, "scenario": spec.scenario, "seed": spec.seed, "t0": spec.t0,
             "ego_id": spec.ego_id, "branch": b.name, "removed_ids": list(b.removed_ids),
-            **deltas(control, tr, p0, dt, horizon_steps), "leader_id": leader_id,
+            **d, "leader_id": leader_id,
             "ego_arrived": tr.arrived, "identical_to_control": control.identical(tr),
             "ego_x": ex.astype(np.float32), "ego_y": ey.astype(np.float32), "ego_yaw": eyaw.astype(np.float32),
             "ego_speed": tr.speed.astype(np.float32), "ego_lanes": list(tr.lanes),
