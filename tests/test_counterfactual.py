@@ -16,6 +16,7 @@ from attnimp_sumo.common.config import (
     SceneConfig,
     SimConfig,
 )
+from attnimp_sumo.sim import branching as br
 from attnimp_sumo.sim import counterfactual as cf
 from attnimp_sumo.sim import sampler
 from attnimp_sumo.sim import session as simmod
@@ -101,6 +102,45 @@ def test_ego_frame_puts_the_start_at_origin_and_heading_along_x() -> None:
     np.testing.assert_allclose(yaw, 0.0, atol=1e-12)
 
 
+def test_time_to_travel_fifty_metres_interpolates_within_the_step_and_is_nan_short_of_it() -> None:
+    # 20 m per 0.1 s step from the origin: 50 m is reached half way through the third step
+    fast = track([20, 40, 60, 80], [0, 0, 0, 0])
+    assert br.time_to_travel(fast, np.zeros(2), 0.1) == pytest.approx(0.25)
+    # the path length, not the distance from p0: a zig-zag of 30 m legs reaches 50 m in the second leg
+    zig = track([30, 30], [0, 30])
+    assert br.time_to_travel(zig, np.zeros(2), 0.1) == pytest.approx(0.1 + 0.1 * 20 / 30)
+    assert math.isnan(br.time_to_travel(track([1, 2, 3], [0, 0, 0]), np.zeros(2), 0.1))
+
+
+def test_arrival_delay_is_censored_at_the_horizon() -> None:
+    assert br.arrival_delay(3.0, 4.5, 8.0) == pytest.approx(1.5)  # the deletion delayed the ego
+    assert br.arrival_delay(3.0, 2.0, 8.0) == pytest.approx(-1.0)
+    assert br.arrival_delay(3.0, math.nan, 8.0) == pytest.approx(5.0)  # a lower bound: at least 5 s later
+    assert br.arrival_delay(math.nan, 6.0, 8.0) == pytest.approx(-2.0)
+    assert br.arrival_delay(math.nan, math.nan, 8.0) == 0.0
+    c, b = track([20, 40, 60, 80], [0] * 4), track([10, 20, 30, 40], [0] * 4)
+    d = cf.deltas(c, b, np.zeros(2), dt=0.1, horizon_steps=80)
+    assert d["ego_t50"] != d["ego_t50"] and d["sim_arrival_delay"] == pytest.approx(8.0 - 0.25)
+
+
+def test_divergence_steps_are_the_first_step_that_differs_bit_for_bit() -> None:
+    c = track([1, 2, 3, 4], [0, 0, 0, 0], lanes=("a", "a", "b", "b"))
+    assert br.divergence_step(c, c) == 0
+    assert br.divergence_step(c, track([1, 2, 3, 4.000001], [0, 0, 0, 0], lanes=("a", "a", "b", "b"))) == 4
+    assert br.divergence_step(c, track([1, 2, 3, 4], [0, 0, 0, 0], lanes=("a", "b", "b", "b"))) == 2
+    assert br.divergence_step(c, track([1, 2], [0, 0], lanes=("a", "a"), arrived=True)) == 3  # gone after step 2
+    lead = np.array([[5.0, 0, 0, 1], [6.0, 0, 0, 1], [np.nan] * 4])
+    moved = lead.copy()
+    moved[1, 0] = 6.5
+    lc = dataclasses.replace(c, leader=lead)
+    assert br.leader_divergence_step(lc, dataclasses.replace(c, leader=lead.copy())) == 0  # NaN rows are equal
+    assert br.leader_divergence_step(lc, dataclasses.replace(c, leader=moved)) == 2
+    assert br.leader_divergence_step(lc, dataclasses.replace(c, leader=np.full((3, 4), np.nan))) == 1  # deleted
+    assert br.leader_divergence_step(c, c) == 0  # no leader recorded
+    d = cf.deltas(lc, dataclasses.replace(c, leader=moved, x=np.array([1, 2, 3.5, 4.0])), np.zeros(2))
+    assert d["ego_diverge_step"] == 3 and d["leader_diverge_step"] == 2
+
+
 # ---------------------------------------------------------------------------------- on the live sim
 
 
@@ -124,6 +164,20 @@ def test_some_leave_one_out_moves_the_ego_and_removed_ids_are_the_scene_agents(
         assert len(loo) == o.num_agents and o.spec.ego_id not in loo
         allrow = [r for r in o.rows if r["branch"] == "remove_all"]
         assert (allrow[0]["removed_ids"] == loo) if loo else not allrow
+
+
+def test_divergence_steps_and_the_leader_on_the_live_sim(fork_outcomes: list[cf.SceneOutcome]) -> None:
+    rows = [r for o in fork_outcomes for r in o.rows]
+    assert all((r["ego_diverge_step"] == 0) == r["identical_to_control"] for r in rows)
+    assert all(r["ego_diverge_step"] == 0 and r["leader_diverge_step"] == 0 and r["sim_arrival_delay"] == 0.0
+               for r in rows if r["branch"] in ("control", "control2"))
+    led = [o for o in fork_outcomes if o.rows and o.rows[0]["leader_id"]]
+    assert led  # some ego has a leader at t0 ...
+    for o in led:  # ... and deleting that leader changes its track at the first step
+        hit = [r for r in o.rows if r["branch"] == "loo" and r["removed_ids"] == [o.rows[0]["leader_id"]]]
+        assert all(r["leader_diverge_step"] == 1 for r in hit)
+    moved = [r for r in rows if r["branch"] == "loo" and r["ego_diverge_step"] > 0]
+    assert moved and all(r["common_steps"] > 0 for r in moved)
 
 
 def test_placebo_is_beyond_reach_and_leaves_the_ego_unchanged(grid: Path,
@@ -279,3 +333,52 @@ def test_no_vehicle_far_enough_means_no_placebo_branch_and_it_is_recorded(grid: 
                            cfg=dataclasses.replace(CF, leave_one_out=False))
     assert not o.error and o.placebo_id == ""
     assert [r["branch"] for r in o.rows] == ["control", "control2", "remove_all"]
+
+
+def test_pin_randomness_adds_its_options_last_and_is_recorded(grid: Path) -> None:
+    from attnimp_sumo.sim import randomness
+
+    cfg = grid / "scenario.sumocfg"
+    plain = simmod.sumo_command(cfg, 1, SimConfig(extra_args=("--a", "1")))
+    pinned = simmod.sumo_command(cfg, 1, SimConfig(pin_randomness=True, extra_args=("--a", "1")))
+    assert pinned == plain + list(randomness.PIN_OPTIONS)  # after extra_args: the pins win
+    assert "--device.rerouting.adaptation-interval" not in plain
+    rec = randomness.randomness_record(SimConfig(deterministic_drivers=True, pin_randomness=True))
+    assert rec["pin_randomness"] and rec["sumo_options"] == list(randomness.PIN_OPTIONS)
+    assert any("rerouting" in p for p in rec["pinned"]) and any("sigma" in p for p in rec["pinned"])
+    assert not rec["placebo_off_route"] and randomness.randomness_record(SimConfig(), True)["placebo_off_route"]
+    assert not randomness.randomness_record(SimConfig())["sumo_options"]
+    with simmod.SumoSession(cfg, seed=2, sim=SimConfig(pin_randomness=True)) as s:  # SUMO accepts the options
+        s.step_until(5.0)
+
+
+class _FakeSession:
+    """What live_scene reads of a session: ego at the origin, an agent, two far vehicles."""
+
+    pos = {"ego": (0.0, 0.0), "near": (10.0, 0.0), "far_on_route": (500.0, 0.0), "far_off": (600.0, 0.0)}
+    routes = {"ego": ("e0", "e1", "e_far"), "near": ("e0", "e1"), "far_on_route": ("e_far", "e9"),
+              "far_off": ("x1",)}
+
+    time = 10.0
+
+    def vehicle_ids(self) -> tuple[str, ...]:
+        return tuple(self.pos)
+
+    def poll(self, ids):  # noqa: ANN001, ANN201
+        return {"x": np.array([self.pos[i][0] for i in ids]), "y": np.array([self.pos[i][1] for i in ids]),
+                "yaw": np.zeros(len(ids))}
+
+    def route_ahead(self, vid: str) -> tuple[str, ...]:
+        return self.routes[vid]
+
+    def leader_of(self, vid: str, distance: float) -> str:
+        return "near"
+
+
+def test_an_off_route_placebo_skips_vehicles_on_the_routes_ahead_of_the_ego_and_its_agents() -> None:
+    s = _FakeSession()
+    plain = cf.live_scene(s, "ego", SCENE, 8.0, 14.0)
+    assert plain.placebo_id == "far_on_route" and plain.leader_id == "near" and plain.agent_ids == ("near",)
+    off = cf.live_scene(s, "ego", SCENE, 8.0, 14.0, off_route=True)
+    assert off.placebo_id == "far_off"
+    assert cf.placebo_blocked_edges(s, ("ego", "near")) == {"e0", "e1", "e_far"}
