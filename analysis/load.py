@@ -298,7 +298,8 @@ def load_inputs(scores_paths: list[str | Path], cf_dirs: list[str | Path]) -> In
     ego_of = ctrl["ego_id"] if len(ctrl) else cf.drop_duplicates("scene_id").set_index("scene_id")["ego_id"]
     loo = schemas.loo_rows(cf, ", ".join(str(d) for d in cf_dirs))
     sim_cols = [c for c in ("sim_traj_delta", "sim_final_disp", "sim_max_disp", "sim_angular_delta",
-                            "sim_speed_mad", "lane_seq_changed", "common_steps", "ego_arrived") if c in cf.columns]
+                            "sim_speed_mad", "lane_seq_changed", "common_steps", "ego_arrived",
+                            *schemas.COUNTERFACTUAL_TIMING_COLUMNS) if c in cf.columns]
     keep = ["scene_id", "agent_id", *sim_cols, "ego_x", "ego_y"]
 
     agents = sc[sc["row_kind"] == "agent"].copy()

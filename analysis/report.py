@@ -23,7 +23,7 @@ import jinja2
 import numpy as np
 import pandas as pd
 
-from analysis import figures, paper, stats, truths
+from analysis import deltas, figures, paper, stats, truths
 from analysis import headline as H
 from analysis import mechanisms as mech
 from analysis import populations as pops_mod
@@ -134,7 +134,7 @@ def _mechanisms(agents, cfg, dataset, figs, floor, metrics_by_kind, rng):  # noq
     return extra_notes, mm
 
 
-def _sections(a0, anim_text, answer, cfg, detect, floor, floor_text, gallery, hl, inputs, kinds, lanes_text, mm, paired, seed_tables, split_text, t1m, t1r, t1s, t1x, t2, t3, t7, t8, t9, tj):  # noqa: ANN001, ANN202 - a step of compute
+def _sections(agents, rng, a0, anim_text, answer, cfg, detect, floor, floor_text, gallery, hl, inputs, kinds, lanes_text, mm, paired, seed_tables, split_text, t1m, t1r, t1s, t1x, t2, t3, t7, t8, t9, tj):  # noqa: ANN001, ANN202 - a step of compute
     """The report's sections in order: the answer, the paper's tables and figures, the details."""
     def fk(stem: str) -> list[tuple[str, str]]:
         """(figure file, caption prefix) per A2A kind."""
@@ -261,7 +261,9 @@ def _sections(a0, anim_text, answer, cfg, detect, floor, floor_text, gallery, hl
                  T.Table("scorers_vs_sim", "Scorers against the simulation", list(t7[0].keys()) if t7 else ["A2A", "scorer"], t7),
                  T.Table("scorers_ap_f1", "Average precision and best-threshold F1 for 'this deletion moves the ego above "
                          "the floor' (HOIST's metrics), beside the pooled AUROC, per population",
-                         pops_mod.AP_COLUMNS, detect)],
+                         pops_mod.AP_COLUMNS, detect),
+                 deltas.delta_table(agents, inputs.cf, T.scorer_columns(agents), quantile=cfg.placebo_quantile,
+                                    min_floor=cfg.min_floor, n_boot=cfg.bootstrap, rng=rng)],
                 [(f, k + "precision@1 of every scorer (attention in orange).") for f, k in fk("scorers_precision_at_1")]
                 + [(f, k + "Spearman per scene of every scorer.") for f, k in fk("scorers_spearman")],
                 lead="Every scorer against the simulated truth over all scenes, with every ranking metric, and how sparse "
@@ -282,7 +284,9 @@ def _sections(a0, anim_text, answer, cfg, detect, floor, floor_text, gallery, hl
                 lead="The main numbers per scenario family and per imported scenario."),
         Section("10. Why a vehicle matters",
                 "Each deletion is classed by its vehicle's relation to the ego (leader, queued ahead, junction foe, adjacent, "
-                "follower, other; attnimp_sumo/scoring/mechanisms.py, from the lane-relation rule's levels) and each scene by "
+                "follower, other; attnimp_sumo/scoring/mechanisms.py, from the lane-relation rule's levels; through_vehicle, "
+                "through another vehicle, where the counterfactuals show the deletion changing the ego's leader before the ego) "
+                "and each scene by "
                 "the ego's state at t0 (stopped at a light, queued, turning, free; the first that applies). Effect mass: the sim "
                 "traj delta of the deletions above the noise floor. precision@1 per class: over the judged scenes whose largest "
                 "effect is of that class (the lane-relation rule puts its own leader first by construction). Intervals: "
@@ -316,7 +320,7 @@ def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | No
     answer, detect, hl, paired, seed_tables, split_text = _first_screen(agents, cfg, ctx, figs, floor, kinds, metrics_by_kind, rng, t1x, t7)
     extra_notes, mm = _mechanisms(agents, cfg, dataset, figs, floor, metrics_by_kind, rng)
     a0, anim_text, gallery, lanes_text = _gallery(agents, cfg, dataset, figs, inputs, kinds, out_figs)
-    sections, sparsity_rows = _sections(a0, anim_text, answer, cfg, detect, floor, floor_text, gallery, hl, inputs, kinds, lanes_text, mm, paired, seed_tables, split_text, t1m, t1r, t1s, t1x, t2, t3, t7, t8, t9, tj)
+    sections, sparsity_rows = _sections(agents, rng, a0, anim_text, answer, cfg, detect, floor, floor_text, gallery, hl, inputs, kinds, lanes_text, mm, paired, seed_tables, split_text, t1m, t1r, t1s, t1x, t2, t3, t7, t8, t9, tj)
     label = truths.truth_label(inputs.cf_dirs)
     if second_truth is not None:
         rows2, spars2, said = truths.compare(hl.rows, sparsity_rows, label, second_truth)

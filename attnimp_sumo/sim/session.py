@@ -23,6 +23,7 @@ import numpy as np
 from attnimp_sumo.common.config import SimConfig
 from attnimp_sumo.common.files import read_input_bytes
 from attnimp_sumo.common.geometry import sumo_angle_to_yaw
+from attnimp_sumo.sim.randomness import PIN_OPTIONS
 from sumo_scenarios._sumo import sumo_errors
 
 _LIVE_SESSION: SumoSession | None = None
@@ -86,7 +87,7 @@ def sumo_command(sumocfg: str | Path, seed: int, sim: SimConfig, extra: Sequence
         "--no-warnings", "true",
         "--duration-log.disable", "true",
     ]
-    cmd += list(sim.extra_args) + list(extra)
+    cmd += list(sim.extra_args) + (list(PIN_OPTIONS) if sim.pin_randomness else []) + list(extra)
     return cmd
 
 
@@ -184,6 +185,17 @@ class SumoSession:
                 libsumo.vehicle.remove(vid)
                 done.append(vid)
         return done
+
+    def route_ahead(self, vid: str) -> tuple[str, ...]:
+        """The edges of ``vid``'s route from the one it is on (or last left, inside a junction) to its end."""
+        route = libsumo.vehicle.getRoute(vid)
+        return tuple(route[max(0, int(libsumo.vehicle.getRouteIndex(vid))):])
+
+    def leader_of(self, vid: str, distance: float) -> str:
+        """The vehicle SUMO sees as ``vid``'s leader now (``vehicle.getLeader``: the nearest vehicle ahead on
+        its lane and the lanes its route continues on, looking at least ``distance`` [m] ahead); "" when none."""
+        got = libsumo.vehicle.getLeader(vid, float(distance))
+        return str(got[0]) if got and got[0] else ""
 
     def static_of(self, vid: str) -> tuple[float, float, str]:
         """(length [m], width [m], vClass) of a vehicle, queried once and cached."""
