@@ -129,15 +129,15 @@ def test_train_with_branches_resumes_to_the_same_weights_and_refuses_bad_input(
     b = ["train", "--config", str(tmp_path / "one.toml"), "--dataset", str(study.dataset), "--branches",
          str(study.out), "--quiet", "--out", str(tmp_path / "b")]
     assert main(b) == 0
-    ck = torch.load(tmp_path / "b" / "last.pt", weights_only=False)
+    ck = torch.load(tmp_path / "b" / "last.pt", weights_only=True)
     assert ck["epoch"] == 1
     (tmp_path / "b" / "config.toml").unlink()  # the time limit differs; the rest of the run is the same
     ck["train_config"]["time_limit"] = 0.0
     ck["history"][-1]["stop_reason"] = ""
     torch.save(ck, tmp_path / "b" / "last.pt")
     assert main([*base, "--out", str(tmp_path / "b"), "--resume"]) == 0
-    wa = torch.load(tmp_path / "a" / "last.pt", weights_only=False)["state_dict"]
-    wb = torch.load(tmp_path / "b" / "last.pt", weights_only=False)["state_dict"]
+    wa = torch.load(tmp_path / "a" / "last.pt", weights_only=True)["state_dict"]
+    wb = torch.load(tmp_path / "b" / "last.pt", weights_only=True)["state_dict"]
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
     capsys.readouterr()
     # branch_groups without a branch dataset, a factual dataset given as a branch dataset: one line each

@@ -221,7 +221,7 @@ def test_a_run_killed_inside_an_epoch_resumes_from_its_last_save_to_the_same_wei
     monkeypatch.setattr(train_mod, "train_step", dies_at_the_third_step)
     with pytest.raises(KeyboardInterrupt):
         fit(mcfg, tcfg, scenes[:4], scenes[4:], tmp_path / "killed", progress=False)
-    ck = torch.load(tmp_path / "killed" / "last.pt", weights_only=False)
+    ck = torch.load(tmp_path / "killed" / "last.pt", weights_only=True)
     assert ck["epoch"] == 1 and ck["partial"] is None  # epoch 1 (2 steps) completed, nothing of epoch 2
     calls["n"] = 0
 
@@ -234,11 +234,11 @@ def test_a_run_killed_inside_an_epoch_resumes_from_its_last_save_to_the_same_wei
     monkeypatch.setattr(train_mod, "train_step", dies_at_the_second_step_after_resuming)
     with pytest.raises(KeyboardInterrupt):
         fit(mcfg, tcfg, scenes[:4], scenes[4:], tmp_path / "killed", resume=True, progress=False)
-    ck = torch.load(tmp_path / "killed" / "last.pt", weights_only=False)
+    ck = torch.load(tmp_path / "killed" / "last.pt", weights_only=True)
     assert ck["epoch"] == 1 and ck["partial"]["step"] == 1  # one step of epoch 2 saved mid-epoch
     monkeypatch.setattr(train_mod, "train_step", real)
     done = fit(mcfg, tcfg, scenes[:4], scenes[4:], tmp_path / "killed", resume=True, progress=False)
-    a = torch.load(tmp_path / "whole" / "last.pt", weights_only=False)["state_dict"]
-    b = torch.load(tmp_path / "killed" / "last.pt", weights_only=False)["state_dict"]
+    a = torch.load(tmp_path / "whole" / "last.pt", weights_only=True)["state_dict"]
+    b = torch.load(tmp_path / "killed" / "last.pt", weights_only=True)["state_dict"]
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert done["history"][-1]["train_loss"] == pytest.approx(whole["history"][-1]["train_loss"], rel=1e-6)

@@ -102,7 +102,7 @@ def test_resume_accepts_a_run_saved_before_a_config_field_existed_but_not_anothe
     train = [synthetic_scene(i, num_agents=4) for i in range(4)]
     cfg = tiny_train_config(time_limit=1e-9)
     fit(TINY, cfg, train, [], tmp_path / "a", progress=False)
-    ck = torch.load(tmp_path / "a" / "last.pt", weights_only=False)
+    ck = torch.load(tmp_path / "a" / "last.pt", weights_only=True)
     del ck["train_config"]["pair_rank_weight"]  # as written before the field was added (default: off)
     torch.save(ck, tmp_path / "a" / "last.pt")
     assert fit(TINY, cfg, train, [], tmp_path / "a", resume=True, progress=False)["epochs_done"] == 2
@@ -113,7 +113,7 @@ def test_resume_accepts_a_run_saved_before_a_config_field_existed_but_not_anothe
 def _saved(tmp_path: Path) -> tuple[Path, dict]:
     p = tmp_path / "m.pt"
     save_checkpoint(p, build_model(TINY, seed=0))
-    return p, torch.load(p, weights_only=False)
+    return p, torch.load(p, weights_only=True)
 
 
 def test_checkpoint_of_another_format_version_is_refused_in_one_line(tmp_path):

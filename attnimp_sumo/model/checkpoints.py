@@ -1,6 +1,10 @@
 """Checkpoints of the predictor: a ``torch.save`` dict with a format name and version, the model config
 and the training config as plain dicts, and the weights; read strictly (another format, version or
 config, or NaN weights, is refused in one line).
+
+Every checkpoint holds tensors and plain types only (dict, list, tuple, str, int, float, bool, None) and
+is read with ``torch.load(..., weights_only=True)``: a file whose pickle names anything else (a crafted
+``.pt`` calling ``os.system``) is refused before any of it runs. Extra plain-type fields are kept.
 """
 
 from __future__ import annotations
@@ -57,19 +61,62 @@ def save_checkpoint(path: str | Path, model: Predictor, train_cfg: TrainConfig |
         "epoch": epoch, "metrics": metrics or {}, "best": best, "history": history or [],
         "partial": partial,
     }
-    p = Path(path)
+    save_plain(payload, Path(path))
+
+
+def plain(obj: Any, where: str = "checkpoint") -> Any:
+    """``obj`` with numpy scalars made Python numbers; a TypeError naming the field for anything that is
+    not a tensor or a plain type (what ``torch.load(weights_only=True)`` reads back)."""
+    import numpy as np
+
+    if isinstance(obj, np.generic):  # before float: np.float64 is a float subclass the safe loader refuses
+        return obj.item()
+    if obj is None or isinstance(obj, (bool, int, float, str)) or torch.is_tensor(obj):
+        return obj
+    if isinstance(obj, dict):
+        return {k: plain(v, f"{where}[{k!r}]") for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        out = [plain(v, f"{where}[{i}]") for i, v in enumerate(obj)]
+        return out if isinstance(obj, list) else tuple(out)
+    raise TypeError(f"{where}: a {type(obj).__name__} cannot be stored in a checkpoint (tensors and plain types only)")
+
+
+def save_plain(obj: dict[str, Any], p: Path) -> None:
+    """Write ``obj`` (tensors and plain types, see :func:`plain`) atomically: a temporary of this process
+    beside ``p``, then a rename; the temporary is removed when the write fails (a full disk)."""
+    from attnimp_sumo.common.files import tmp_prefix
+
+    obj = plain(obj, p.name)
     p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(f".{p.name}.tmp")
-    torch.save(payload, tmp)
-    os.replace(tmp, p)
+    tmp = p.with_name(f"{tmp_prefix(p.name)}part.tmp")
+    try:
+        torch.save(obj, tmp)
+        os.replace(tmp, p)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def read_torch_file(p: Path, what: str) -> Any:
-    """The object saved in ``p`` (CPU), or one ValueError line: ``<p>: <what> not found`` or not readable."""
+    """The object saved in ``p`` (CPU), read with ``weights_only=True`` (tensors and plain types; a pickle
+    that names any other callable is refused without running it), or one ValueError line: ``<p>: <what>
+    not found``, not readable, or holding more than tensors and plain types."""
+    import pickle
+
     if not p.is_file():
         raise ValueError(f"{p}: {what} not found")
     try:
-        return torch.load(p, map_location="cpu", weights_only=False)
+        return torch.load(p, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as e:
+        import re
+
+        name = re.search(r"GLOBAL ([\w.]+)", str(e))
+        if name is None:
+            raise ValueError(f"{p}: not a readable torch checkpoint (UnpicklingError)") from None
+        raise ValueError(f"{p}: refused: the {what} holds more than tensors and plain types (it names "
+                         f"{name.group(1)}), so it was not loaded and nothing in it ran; attnimp-sumo writes tensors "
+                         f"and plain types only: retrain, or load the file where you trust it and torch.save its "
+                         f"tensors and plain fields again") from None
     except Exception as e:  # noqa: BLE001 - any unreadable file is the same user error
         raise ValueError(f"{p}: not a readable torch checkpoint ({type(e).__name__})") from None
 

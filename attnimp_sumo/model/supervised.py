@@ -54,7 +54,6 @@ import dataclasses
 import hashlib
 import json
 import math
-import os
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -414,16 +413,9 @@ def save_scorer(path: str | Path, net: ScorerNet, cfg: SupervisedConfig, meta: d
 
 
 def _atomic_torch_save(obj: Any, p: Path) -> None:
-    from attnimp_sumo.common.files import tmp_prefix
+    from attnimp_sumo.model.checkpoints import save_plain
 
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(f"{tmp_prefix(p.name)}part.tmp")
-    try:
-        torch.save(obj, tmp)
-        os.replace(tmp, p)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    save_plain(obj, p)
 
 
 def load_scorer(path: str | Path) -> SupervisedScorer:
@@ -699,7 +691,9 @@ def fit(rows_fit: Rows, rows_val: Rows, floor: float, cfg: SupervisedConfig, sta
     history: list[dict[str, Any]] = []
     best, best_epoch, best_state, epoch0 = -math.inf, -1, None, 0
     if state_path is not None and state_path.is_file():
-        st = torch.load(state_path, map_location="cpu", weights_only=False)
+        from attnimp_sumo.model.checkpoints import read_torch_file
+
+        st = read_torch_file(state_path, "scorer training state")
         net.load_state_dict(st["net"])
         opt.load_state_dict(st["opt"])
         history, best, best_epoch, best_state, epoch0 = (st["history"], st["best"], st["best_epoch"], st["best_state"],
