@@ -30,7 +30,9 @@ reference = local.reference
 
 @pytest.fixture(scope="module", autouse=True)
 def ray_cluster():
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    from attnimp_sumo.sim.runner.ray_backend import start_local_ray
+
+    start_local_ray(2)  # on loopback, as the backend starts it
     yield
     ray.shutdown()
 

@@ -16,6 +16,12 @@ thread of the driver:
 
 Actors are created with ``max_restarts=0, max_task_retries=0``: Ray neither restarts nor retries on its
 own. ``runner.task_retries`` is counted per scene by the batch loop, as on the local backend.
+
+A local Ray (no ``runner.address``) is started on loopback only: its GCS, raylet, workers and agents bind
+127.0.0.1, nothing listens on another interface (Ray on Linux otherwise binds every interface and an agent
+to the machine's external address). It dies with the process that started it: a watchdog process holds
+a pipe from this one and, when the pipe closes (this process exited or was killed with -9), kills every
+process of that Ray at once (Ray's own agents would otherwise outlive it by about a minute).
 """
 
 from __future__ import annotations
@@ -23,6 +29,9 @@ from __future__ import annotations
 import collections
 import concurrent.futures
 import dataclasses
+import os
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -61,8 +70,10 @@ class RayExecutor(Executor):
             raise ValueError(RAY_MISSING) from None
         self.ray = ray
         if not ray.is_initialized():
-            ray.init(address=address or None, num_cpus=None if address else (workers or None),
-                     include_dashboard=False, log_to_driver=False, ignore_reinit_error=True)
+            if address:
+                ray.init(address=address, include_dashboard=False, log_to_driver=False, ignore_reinit_error=True)
+            else:
+                start_local_ray(workers)
         self.workers = workers or int(ray.cluster_resources().get("CPU", 1))
         self.timeout = timeout
 
@@ -191,3 +202,79 @@ class RayExecutor(Executor):
         for job in jobs:
             if not job.future.done():
                 job.future.set_exception(e)
+
+
+# ------------------------------------------------------------------------------- a local Ray instance
+
+LOOPBACK = "127.0.0.1"
+
+# The watchdog (``python -c``): argv = the seconds between looks, then the root pids of its Ray (GCS,
+# raylet, ...). Every WATCH_SECONDS it records those roots and their descendants (pid and start
+# time, so a reused pid is never killed); when its stdin closes (the starter exited or was killed), it
+# sends SIGKILL to every recorded process still alive.
+WATCH_SECONDS = 0.5
+_WATCHDOG = r"""
+import os, select, signal, sys
+every, roots = float(sys.argv[1]), {int(a) for a in sys.argv[2:]}
+def start(p):
+    with open(f"/proc/{p}/stat") as f:
+        return f.read().rsplit(")", 1)[1].split()[19]
+def tree():
+    kids = {}
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/stat") as f:
+                    kids.setdefault(int(f.read().rsplit(")", 1)[1].split()[1]), []).append(int(d))
+            except OSError:
+                pass
+    out, todo = set(), [r for r in roots]
+    while todo:
+        p = todo.pop()
+        if p not in out:
+            out.add(p)
+            todo += kids.get(p, [])
+    return out
+seen = {}
+while True:
+    for p in tree():
+        try:
+            seen.setdefault(p, start(p))
+        except OSError:
+            pass
+    if select.select([sys.stdin], [], [], every)[0] and not os.read(sys.stdin.fileno(), 1 << 16):
+        break
+for p, st in seen.items():
+    try:
+        if start(p) == st:
+            os.kill(p, signal.SIGKILL)
+    except OSError:
+        pass
+"""
+
+
+def start_local_ray(workers: int) -> subprocess.Popen | None:
+    """``ray.init`` of a new local instance bound to loopback, and its watchdog (see the module doc).
+    Returns the watchdog (None where /proc is missing: not Linux)."""
+    import ray
+    import ray._private.ray_constants as rc
+
+    # Ray resolves "127.0.0.1" to the machine's external address unless it is told this is not a cluster
+    # (the constant for this process, the variable for the processes Ray starts)
+    os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"
+    rc.ENABLE_RAY_CLUSTER = False
+    ray.init(num_cpus=workers or None, include_dashboard=False, log_to_driver=False, ignore_reinit_error=True,
+             _node_ip_address=LOOPBACK)
+    if not os.path.isdir("/proc"):
+        return None
+    node = ray._private.worker._global_node
+    roots = [info.process.pid for infos in getattr(node, "all_processes", {}).values() for info in infos
+             if getattr(info, "process", None) is not None]
+    dog = subprocess.Popen([sys.executable, "-c", _WATCHDOG, str(WATCH_SECONDS), *map(str, roots)],
+                           stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                           start_new_session=True, close_fds=True)
+    _WATCHDOGS.append(dog)  # its pipe stays open as long as this process lives
+    return dog
+
+
+_WATCHDOGS: list[subprocess.Popen] = []
