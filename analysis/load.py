@@ -99,6 +99,7 @@ def read_scores(paths: list[str | Path], cf_scenes: set[str], cf_desc: str) -> p
             raise ValueError(f"{p}: none of its {len(ids)} scene ids is in the counterfactuals ({cf_desc}); "
                              f"e.g. {ex_s!r} vs {ex_c!r}")
         frames.append(df.assign(scores_source=str(p)))
+    frames = scorer_names(frames, [Path(p) for p in paths])
     sc = pd.concat(frames, ignore_index=True)
     dup = sc.duplicated(["a2a_kind", "scene_id", "row_kind", "agent_id"])
     if dup.any():
@@ -106,6 +107,41 @@ def read_scores(paths: list[str | Path], cf_scenes: set[str], cf_desc: str) -> p
         raise ValueError(f"{r['scores_source']}: scene {r['scene_id']!r} agent {r['agent_id']!r} "
                          f"({r['a2a_kind']}) is scored twice across the scores files")
     return sc
+
+
+def checkpoint_name(scores: Path) -> str:
+    """The stem of the checkpoint a scores file was made with (``score.checkpoint`` of the
+    ``<stem>.config.toml`` that ``attnimp score`` writes beside it; "" when there is none)."""
+    ck = read_toml_or_empty(scores.with_name(f"{scores.stem}.config.toml")).get("score", {}).get("checkpoint", "")
+    return Path(str(ck)).stem if ck else ""
+
+
+def scorer_names(frames: list[pd.DataFrame], paths: list[Path]) -> list[pd.DataFrame]:
+    """Scorers are keyed by the A2A kind (column ``a2a_kind``) while that names one scores file; the files
+    of two checkpoints of one kind (``lanegcn`` and ``lanegcn-cf``) are keyed by their checkpoint names
+    instead, so the report shows ``rollout · lanegcn-cf`` beside ``rollout · lanegcn``. Files that still
+    share a name are refused in one line naming both."""
+    kinds = [sorted(set(f["a2a_kind"].astype(str))) for f in frames]
+    count: dict[str, int] = {}
+    for ks in kinds:
+        for k in ks:
+            count[k] = count.get(k, 0) + 1
+    out, seen = [], {}
+    for f, p, ks in zip(frames, paths, kinds, strict=True):
+        if any(count[k] > 1 for k in ks):
+            name = checkpoint_name(p)
+            if not name:
+                raise ValueError(f"{p}: another scores file holds the A2A kind {ks[0]!r} too, and this one names no "
+                                 f"checkpoint ({p.stem}.config.toml beside it) to tell them apart")
+            f = f.assign(a2a_kind=name)
+            ks = [name]
+        for k in ks:
+            if k in seen:
+                raise ValueError(f"{p}: scorer {k!r} is also the scorer of {seen[k]}; give scores files of "
+                                 f"checkpoints with different names")
+            seen[k] = p
+        out.append(f)
+    return out
 
 
 def stack_futures(col: pd.Series, horizon: int, common: pd.Series | None = None) -> np.ndarray:

@@ -525,7 +525,21 @@ def compute(inputs: Inputs, cfg: ReportConfig, out_figs: Path, dataset: str | No
 
 
 def _prepare_out(out: Path) -> None:
-    refuse_occupied(out, own=REPORT_FILES)  # an earlier report in the folder is replaced whole
+    """Refuse an --out that holds anything but an earlier report, which is replaced whole: a file in its
+    figures/ or tables/ that its report.md / index.html does not name is a user's, refused in one line."""
+    refuse_occupied(out, own=REPORT_FILES)
+    if not out.is_dir():
+        return
+    text = "".join((out / n).read_text(encoding="utf-8", errors="replace") for n in ("report.md", "index.html")
+                   if (out / n).is_file())
+    for sub in ("figures", "tables"):
+        d = out / sub
+        if d.exists() and not d.is_dir():
+            raise ValueError(f"{out}: --out holds {sub} that is not a report's folder; give a new or empty folder")
+        for q in sorted(d.iterdir()) if d.is_dir() else []:
+            if q.is_dir() or f"{sub}/{q.name}" not in text:
+                raise ValueError(f"{out}: --out holds {sub}/{q.name}, which the earlier report there did not write; "
+                                 f"move it away or give a new --out (an earlier report is replaced whole)")
 
 
 def build_report(scores: list[str | Path], counterfactuals: list[str | Path], out: str | Path,
@@ -561,6 +575,7 @@ def build_report(scores: list[str | Path], counterfactuals: list[str | Path], ou
             **({"dataset": str(Path(dataset).resolve())} if dataset else {}),
             **({"second_truth": str(Path(second_truth).resolve())} if second_truth else {})}})
         if out.exists():
+            _prepare_out(out)  # again: a file a user added while the report was built is not deleted
             old = out.with_name(f".{out.name}.old-{os.getpid()}")
             os.replace(out, old)
             os.replace(tmp, out)

@@ -566,8 +566,24 @@ def check_study(study: Study, train: bool = False) -> None:
     (:func:`check_scenarios`) and, without ``train``, every checkpoint. One ValueError line each."""
     check_scenarios(study)
     if not train:
+        check_scorer_names(study.study.checkpoints)
         for c in study.study.checkpoints:
             checkpoint_path(c)
+    if study.study.supervised:
+        checkpoint_path(study.study.supervised)
+
+
+def check_scorer_names(checkpoints: tuple[str, ...] | list[str]) -> None:
+    """A study's scorers are named after their checkpoints (the stem: ``lanegcn-cf`` for
+    ``lanegcn-cf.pt``), which name their scores files and the report's rows; two of one name are refused
+    in one line, before the first stage runs."""
+    seen: dict[str, str] = {}
+    for c in checkpoints:
+        name = Path(c).stem
+        if name in seen:
+            raise ValueError(f"study.checkpoints: {seen[name]!r} and {c!r} are both named {name!r} (a scorer, its "
+                             f"scores file and its rows in the report are named after the checkpoint); rename one")
+        seen[name] = c
 
 
 def run_study(study: Study, work: Path, *, train: bool = False, log: Callable[[str], None] = print) -> Path:
@@ -586,9 +602,12 @@ def run_study(study: Study, work: Path, *, train: bool = False, log: Callable[[s
 def _run_study(study: Study, work: Path, train: bool, log: Callable[[str], None]) -> Path:
     cfg = work / "study.toml"
     wanted = study_record(study)
+    rerun: set[str] = set()
     if cfg.exists():
-        if _without_empty_entries(read_toml(cfg)) != tomllib.loads(tomli_w.dumps(wanted)):
-            raise ValueError(f"{cfg}: this folder holds a study made with another config; use another --out")
+        have = _without_empty_entries(read_toml(cfg))
+        if have != tomllib.loads(tomli_w.dumps(wanted)):
+            rerun = _resumable_change(have, study, work, train, cfg)
+            write_config(cfg, wanted)  # the study this folder now holds
     else:
         write_config(cfg, wanted)
     for name, sections in STAGE_SECTIONS.items():
@@ -596,9 +615,63 @@ def _run_study(study: Study, work: Path, train: bool, log: Callable[[str], None]
     t = time.perf_counter()
     at_once = study.study.workers or os.cpu_count() or 1
     _run_all(plan(study, work), at_once, work / "logs", log)
-    _run_all(later_stages(study, work, train), at_once, work / "logs", log)
+    later = [dataclasses.replace(st, resumes_itself=True) if st.name in rerun else st
+             for st in later_stages(study, work, train)]  # a report made with another config is made again
+    _run_all(later, at_once, work / "logs", log)
     atomic_write_bytes(work / "study-time.txt", f"{time.perf_counter() - t:.1f} s\n".encode())
     return work / "report" / "index.html"
+
+
+#: Stages that are made again, rather than refused, when a changed config reaches them after they ran.
+REMADE_ON_CHANGE = ("report",)
+
+
+def stage_signatures(study: Study, work: Path, train: bool = False) -> dict[str, tuple[Path, str]]:
+    """Every stage of the study that can be planned now: name -> (its output, what it is made from: its
+    argv, its stage config's sections, its scenario entry). The later stages are left out while the
+    scenario folders they need are missing."""
+    work = work.resolve()
+    s = study.study
+    sigs: dict[str, tuple[Path, str]] = {}
+    entries = list(s.entries())
+    for st in plan(study, work):
+        made_of: Any = st.argv
+        if st.name != "scenarios" and entries:
+            made_of = [st.argv, to_dict(entries.pop(0))]
+        sigs[st.name] = (st.output, repr(made_of))
+    try:
+        later = later_stages(study, work, train)
+    except ValueError:
+        return sigs
+    cfgs = {str(work / "stage-configs" / f"{n}.toml"): n for n in STAGE_SECTIONS}
+    for st in later:
+        used = [to_dict(study.sections(*STAGE_SECTIONS[cfgs[a]])) for a in st.argv if a in cfgs]
+        sigs[st.name] = (st.output, repr([st.argv, used]))
+    return sigs
+
+
+def _resumable_change(have: dict[str, Any], study: Study, work: Path, train: bool, cfg: Path) -> set[str]:
+    """The stages to make again when ``study`` differs from the one recorded in ``cfg`` (``have``): a change
+    that reaches only stages not run yet, or the report, resumes; one that reaches a stage already run
+    (its output exists) is refused in one line naming that stage."""
+    try:
+        old = Study(**{f.name: from_dict(type(f.default), have.get(f.name, {}), f.name)
+                       for f in dataclasses.fields(Study)})
+    except (ValueError, TypeError) as e:
+        raise ValueError(f"{cfg}: this folder holds a study made with another config that this version cannot "
+                         f"read ({e}); use another --out") from None
+    before, now = stage_signatures(old, work, train), stage_signatures(study, work, train)
+    rerun = set()
+    for name, (output, made_of) in before.items():
+        if not output.exists() or now.get(name, (None, made_of))[1] == made_of:
+            continue
+        if name in REMADE_ON_CHANGE:
+            rerun.add(name)
+            continue
+        raise ValueError(f"{cfg}: this folder holds a study made with another config, and the change reaches "
+                         f"the stage {name!r}, which already ran ({output}); use another --out (a change that "
+                         f"reaches only stages not run yet, or the report, resumes)")
+    return rerun
 
 
 def study_record(study: Study) -> dict[str, Any]:

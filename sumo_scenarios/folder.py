@@ -9,6 +9,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import os
 import shutil
 import tomllib
 from collections.abc import Sequence
@@ -18,7 +20,7 @@ from xml.sax.saxutils import quoteattr
 
 import tomli_w
 
-from attnimp_sumo.common.files import clean_stale, publish, stage_for
+from attnimp_sumo.common.files import LOCK, clean_stale, lock_folder, publish, refuse_held, stage_for
 
 from . import _sumo
 
@@ -87,21 +89,26 @@ def read_manifest(folder: str | Path) -> dict[str, Any]:
 
 
 
-def check_out_dir(out_dir: Path) -> None:
-    """Refuse an output folder that exists and holds other data (one line); leftovers of a killed run of
-    the same output are removed first."""
-    if out_dir.is_dir():
+def check_out_dir(out_dir: Path, locked: bool = False) -> None:
+    """Refuse an output folder that exists and holds other data, or a dangling symbolic link (one line);
+    leftovers of a killed run of the same output are removed first (a lone ``.lock`` holds nothing)."""
+    if out_dir.is_symlink() and not out_dir.exists():
+        raise ValueError(f"{out_dir}: --out is a symbolic link to {os.readlink(out_dir)}, which does not exist")
+    if out_dir.is_dir() and not locked:  # ``locked``: this process holds it
+        refuse_held(out_dir)
         clean_stale(out_dir, out_dir.name)
-    if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())):
+    if out_dir.exists() and (not out_dir.is_dir() or any(q.name != LOCK for q in out_dir.iterdir())):
         raise ValueError(f"{out_dir}: output folder exists and is not empty; choose a new --out")
 
 
 class StagingDir:
-    """A temporary folder beside ``out_dir`` renamed onto it on success, removed on failure::
+    """A temporary folder inside ``out_dir`` (created, empty, and held with an OS lock on ``out_dir/.lock``
+    while the stage runs: a second run on it is refused naming the first one's process) whose entries are
+    moved into it on success; removed on failure, with ``out_dir`` when this run created it::
 
         with StagingDir(out) as tmp:
             ... write into tmp ...
-        # out now holds the files
+        # out now holds the files; files a user put into out meanwhile are kept (never deleted)
     """
 
     def __init__(self, out_dir: str | Path) -> None:
@@ -109,14 +116,40 @@ class StagingDir:
         check_out_dir(self.out)
         self.out.parent.mkdir(parents=True, exist_ok=True)
         self.tmp: Path | None = None
+        self.fd: int | None = None
+        self.created = False
 
     def __enter__(self) -> Path:
-        self.tmp = stage_for(self.out)
+        try:
+            self.out.mkdir()
+            self.created = True
+        except FileExistsError:
+            pass
+        try:
+            self.fd = lock_folder(self.out)
+            check_out_dir(self.out, locked=True)  # again, under the lock
+            self.tmp = stage_for(self.out)
+        except BaseException:
+            self._release(failed=True)
+            raise
         return self.tmp
+
+    def _release(self, failed: bool) -> None:
+        if self.fd is not None:
+            (self.out / LOCK).unlink(missing_ok=True)
+            os.close(self.fd)
+            self.fd = None
+        if failed and self.created:
+            with contextlib.suppress(OSError):
+                self.out.rmdir()  # only when empty: nothing of anyone else is removed
 
     def __exit__(self, exc_type: object, *rest: object) -> None:
         assert self.tmp is not None
         if exc_type is not None:
             shutil.rmtree(self.tmp, ignore_errors=True)
+            self._release(failed=True)
             return
-        publish(self.tmp, self.out, last=(MANIFEST, "run.toml"))
+        try:
+            publish(self.tmp, self.out, last=(MANIFEST, "run.toml"))
+        finally:
+            self._release(failed=False)

@@ -96,8 +96,8 @@ def test_the_commands_refuse_a_crafted_checkpoint_without_running_it(tmp_path, c
     # train --resume: a crafted last.pt in the folder of a run
     (tmp_path / "res").mkdir()
     os.replace(p, tmp_path / "res" / "last.pt")
-    from attnimp_sumo.model.train import fit
     from attnimp_sumo.bench.model import synthetic_scene
+    from attnimp_sumo.model.train import fit
 
     with pytest.raises(ValueError, match="refused"):
         fit(TINY, tiny_train_config(), [synthetic_scene(0, num_agents=4)], [], tmp_path / "res", resume=True,

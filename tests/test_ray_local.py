@@ -4,6 +4,7 @@ Ray); the sockets are read from /proc/net/tcp{,6} and matched to the driver's pr
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -40,10 +41,8 @@ def _tree(root: int) -> set[int]:
     kids: dict[int, list[int]] = {}
     for d in os.listdir("/proc"):
         if d.isdigit():
-            try:
+            with contextlib.suppress(OSError):
                 kids.setdefault(int(Path(f"/proc/{d}/stat").read_text().rsplit(")", 1)[1].split()[1]), []).append(int(d))
-            except OSError:
-                pass
     out, todo = set(), [root]
     while todo:
         p = todo.pop()
@@ -121,13 +120,9 @@ def test_a_local_ray_listens_on_loopback_only_and_dies_with_a_killed_parent(tmp_
         time.sleep(0.25)
     names = {}
     for p in alive:
-        try:
+        with contextlib.suppress(OSError):
             names[p] = Path(f"/proc/{p}/comm").read_text().strip()
-        except OSError:
-            pass
     for p in alive:  # do not leave them behind when the test fails
-        try:
+        with contextlib.suppress(OSError):
             os.kill(p, signal.SIGKILL)
-        except OSError:
-            pass
     assert not names, f"outlived the killed driver: {names}"

@@ -499,3 +499,20 @@ def test_second_truth_sets_both_headlines_side_by_side_and_names_each_truth(tmp_
     with pytest.raises(ValueError, match="no report folder"):
         build_report([sp], [cd], tmp_path / "rep2", FAST, second_truth=tmp_path / "in")
     assert not (tmp_path / "rep2").exists()
+
+
+def test_two_checkpoints_of_one_kind_are_reported_side_by_side_under_their_names(tmp_path):
+    sp, cd, _ = write_synthetic(tmp_path / "in", n_scenes=12, seed=2)
+    sp2 = tmp_path / "in" / "scores-cf.parquet"
+    df = pd.read_parquet(sp)
+    df.to_parquet(sp2, index=False)  # the same A2A kind (lanegcn), another checkpoint
+    for p, ck in ((sp, "lanegcn.pt"), (sp2, "lanegcn-cf.pt")):
+        p.with_name(f"{p.stem}.config.toml").write_text(f'[score]\ncheckpoint = "/x/{ck}"\na2a_kind = "lanegcn"\n')
+    build_report([sp, sp2], [cd], tmp_path / "rep", ReportConfig(bootstrap=20, gallery=0))
+    md = (tmp_path / "rep" / "report.md").read_text()
+    assert "lanegcn-cf" in md and "· lanegcn-cf" in md
+    # without the configs there is nothing to tell them apart: one line before any work
+    for p in (sp, sp2):
+        p.with_name(f"{p.stem}.config.toml").unlink()
+    with pytest.raises(ValueError, match="names no checkpoint"):
+        build_report([sp, sp2], [cd], tmp_path / "rep2", ReportConfig(bootstrap=20, gallery=0))

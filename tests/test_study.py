@@ -421,3 +421,76 @@ def test_the_shipped_my_city_study_is_runnable_as_it_is() -> None:
     assert [(e.name, e.path, e.seeds, e.split) for e in s.entries()] == [
         ("my-city", "builtin:bologna-pasubio", (1, 2), "test")]
     assert [st.name for st in plan(study, Path("/nonexistent"))] == ["import my-city"]
+
+
+# --------------------------------------------------- a config checked up front, and a change that resumes
+
+
+def _faked_study(tmp_path: Path, study: Study) -> Path:
+    """A study folder whose stages all ran (their outputs exist), its study.toml written by ``study``."""
+    from attnimp_sumo.common.config import write_config
+
+    w = tmp_path.resolve() / "w"
+    _stub_scenarios(w, study)
+    write_config(w / "study.toml", study_record(study))
+    for st in plan(study, w) + later_stages(study, w):
+        if st.output.suffix:
+            st.output.parent.mkdir(parents=True, exist_ok=True)
+            st.output.write_text("done")
+        else:
+            st.output.mkdir(parents=True, exist_ok=True)
+    return w
+
+
+def _with(base: Study, **kw) -> Study:
+    return dataclasses.replace(base, study=dataclasses.replace(base.study, **kw))
+
+
+def test_a_change_that_reaches_only_the_report_resumes_and_one_that_reaches_a_finished_stage_is_refused(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from attnimp_sumo import pipeline
+
+    base = PRESETS["smallest"]
+    w = _faked_study(tmp_path, base)
+    ran: list[list[tuple[str, bool]]] = []
+    monkeypatch.setattr(pipeline, "_run_all", lambda stages, *a: ran.append([(s.name, s.resumes_itself) for s in stages]))
+    run_study(_with(base, bootstrap=77), w)  # the report only: it is made again
+    assert ("report", True) in ran[-1] and ("dataset", False) in ran[-1]
+    assert "bootstrap = 77" in (w / "study.toml").read_text()
+    with pytest.raises(ValueError, match="'counterfactual', which already ran"):
+        run_study(_with(base, bootstrap=77, scenes_per_run=3), w)
+    shutil.rmtree(w / "counterfactuals")  # not run yet: a change that reaches it resumes
+    run_study(_with(base, bootstrap=77, scenes_per_run=3), w)
+    assert ("counterfactual", True) in ran[-1]
+    with pytest.raises(ValueError, match="'dataset', which already ran"):
+        run_study(dataclasses.replace(base, scene=dataclasses.replace(base.scene, radius=50.0)), w)
+
+
+@pytest.mark.parametrize("line", ["bootstrap = nan", "scenes_per_run = 3.5", "pasubio_end = inf",
+                                  "bootstrap = \"many\"", "workers = true"])
+def test_a_study_value_of_the_wrong_type_or_not_finite_is_refused_when_loaded(line: str, tmp_path: Path) -> None:
+    toml = tmp_path / "s.toml"
+    toml.write_text(f"[study]\nsuite_preset = \"demo\"\npasubio = false\n{line}\n")
+    key = line.split(" =")[0]
+    with pytest.raises(ValueError, match=f"study.{key}: expected") as e:
+        load_study(toml)
+    assert "\n" not in str(e.value)
+    toml.write_text("[study]\nsuite_preset = \"demo\"\npasubio = false\n[sampling]\nwarmup = nan\n")
+    with pytest.raises(ValueError, match="sampling.warmup: expected a finite number"):
+        load_study(toml)
+
+
+def test_two_checkpoints_of_one_name_are_refused_before_the_first_stage(tmp_path: Path) -> None:
+    a, b = tmp_path / "a" / "best.pt", tmp_path / "b" / "best.pt"
+    for p in (a, b):
+        p.parent.mkdir()
+        shutil.copyfile(SHIPPED_CHECKPOINTS / "lanegcn.pt", p)
+    study = _with(PRESETS["smallest"], checkpoints=(str(a), str(b)))
+    with pytest.raises(ValueError, match="both named 'best'"):
+        run_study(study, tmp_path / "out")
+    assert not (tmp_path / "out").exists()
+    # a -cf checkpoint beside its base kind: two names, two scores files
+    study = _with(PRESETS["smallest"], checkpoints=("lanegcn", "lanegcn-cf"))
+    _stub_scenarios(tmp_path / "w", study)
+    names = [st.name for st in later_stages(study, tmp_path / "w")]
+    assert "score lanegcn" in names and "score lanegcn-cf" in names

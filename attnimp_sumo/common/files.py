@@ -77,7 +77,7 @@ def stage_for(out: str | Path) -> Path:
     """The temporary folder in which to build output folder ``out``: beside it, or inside it when ``out``
     is an existing empty folder (so an empty writable ``--out`` under a read-only parent works)."""
     o = Path(out)
-    if o.is_dir() and not any(q for q in o.iterdir() if not _is_stale_of(q, o.name)):
+    if o.is_dir() and not any(q for q in o.iterdir() if not _is_stale_of(q, o.name) and q.name != LOCK):
         return staging_dir(o, o.name)
     return staging_dir(o.parent, o.name)
 
@@ -90,20 +90,26 @@ def _is_stale_of(q: Path, name: str) -> bool:
 
 def publish(tmp: Path, out: str | Path, last: tuple[str, ...] = ()) -> None:
     """Put the finished folder ``tmp`` (from :func:`stage_for`) in place as ``out``: one rename beside it,
-    or, staged inside ``out``, each entry renamed into ``out`` with the names in ``last`` (the files that
-    say a folder is complete) moved last."""
+    or, when ``out`` exists (staged inside it, or a folder that appeared during the run), each entry
+    renamed into ``out`` with the names in ``last`` (the files that say a folder is complete) moved last.
+
+    Nothing already in ``out`` is deleted or overwritten: files a user put there while the stage ran stay,
+    and an entry of ``tmp`` whose name is taken there is refused in one line before anything moves (the
+    finished output is then kept, visible, as ``<out>.unpublished-<pid>``)."""
     o = Path(out)
-    if tmp.parent == o:
-        entries = sorted(tmp.iterdir(), key=lambda q: (q.name in last, last.index(q.name) if q.name in last else 0))
-        for q in entries:
-            os.replace(q, o / q.name)
-        tmp.rmdir()
+    if not o.is_dir():
+        os.replace(tmp, o)
         return
-    if o.is_dir():
-        for q in o.iterdir():  # only leftovers of dead runs can be here (the caller refused anything else)
-            shutil.rmtree(q, ignore_errors=True) if q.is_dir() else q.unlink(missing_ok=True)
-        o.rmdir()
-    os.replace(tmp, o)
+    entries = sorted(tmp.iterdir(), key=lambda q: (q.name in last, last.index(q.name) if q.name in last else 0))
+    taken = [q.name for q in entries if os.path.lexists(o / q.name)]
+    if taken:
+        kept = o.with_name(f"{o.name}.unpublished-{os.getpid()}")
+        os.replace(tmp, kept)
+        raise ValueError(f"{o}: {taken[0]!r} appeared there while this stage ran; nothing there was replaced, "
+                         f"the finished output is in {kept}")
+    for q in entries:
+        os.replace(q, o / q.name)
+    tmp.rmdir()
 
 
 def atomic_write_bytes(path: str | Path, payload: bytes) -> None:
@@ -148,8 +154,9 @@ def refuse_occupied(out: str | Path, own: Iterable[str] = (), hint: str = "") ->
         return o
     if not o.is_dir():
         raise ValueError(f"{o}: --out exists and is not a folder")
+    refuse_held(o)
     clean_stale(o, o.name)  # what a killed run of this stage left inside
-    other = sorted({p.name for p in o.iterdir()} - set(own))
+    other = sorted({p.name for p in o.iterdir()} - set(own) - {LOCK})  # a lock alone holds nothing
     if other:
         raise ValueError(f"{o}: --out exists and holds other data ({other[0]!r}){hint}; give a new or empty folder")
     return o
@@ -223,3 +230,23 @@ def lock_folder(folder: str | Path) -> int:
     os.ftruncate(fd, 0)
     os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
     return fd
+
+
+def refuse_held(folder: str | Path) -> None:
+    """Refuse, in the one line of :func:`lock_folder`, a folder held by a live run; a no-op otherwise
+    (no lock file, or one whose process is gone)."""
+    d = Path(folder)
+    if not (d / LOCK).is_file():
+        return
+    try:
+        fd = os.open(d / LOCK, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+        raise ValueError(f"{d}: in use by a live run (process {holder}); wait for it to finish or use "
+                         f"another --out") from None
+    finally:
+        os.close(fd)

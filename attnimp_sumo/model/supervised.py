@@ -63,6 +63,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from attnimp_sumo.common.config import checked as _checked
 from attnimp_sumo.common.scene import SCENE_FEATURES, Scene
 from attnimp_sumo.model.batch import collate
 from attnimp_sumo.model.network import Predictor
@@ -138,6 +139,9 @@ class SupervisedConfig:
             raise ValueError("supervised.lr must be > 0 and supervised.weight_decay >= 0")
         if not 0 < self.val_share < 1:
             raise ValueError(f"supervised.val_share: expected in (0, 1), got {self.val_share}")
+
+
+_checked("supervised")(SupervisedConfig)  # type and finiteness of every value first (common.config.checked)
 
 
 # ------------------------------------------------------------------------------------------ the predictor

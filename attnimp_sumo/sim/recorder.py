@@ -65,7 +65,7 @@ import pyarrow.parquet as pq
 
 from attnimp_sumo.common import schemas
 from attnimp_sumo.common.config import HorizonConfig, RecordConfig, SamplingConfig, SimConfig
-from attnimp_sumo.common.files import open_input, refuse_occupied
+from attnimp_sumo.common.files import open_input, refuse_occupied, umask_mode
 from attnimp_sumo.common.geometry import sumo_angle_to_yaw
 from attnimp_sumo.common.sampling import candidate_steps, pick_egos, step_time, time_ms
 from attnimp_sumo.common.scene import make_scene_id
@@ -294,8 +294,9 @@ def simulate(scenario_dir: str | Path, seed: int, out: str | Path, *, end: float
     """``attnimp simulate``: record one run of a scenario folder into the run folder ``out``.
 
     Writes ``schemas.RUN_FILES`` (columns: ``schemas.VEHICLE_COLUMNS``, ``LANE_COLUMNS``, ``SCENE_COLUMNS``)
-    into a temporary folder beside ``out`` and renames it onto ``out`` when everything is written, so
-    ``out`` is either complete or absent. ``end`` [s] defaults to the scenario's ``[scenario] end``.
+    into a temporary folder inside ``out`` (held with a lock: a second run on it is refused) and moves
+    them into ``out`` when everything is written, run.toml last, so ``out`` is complete when run.toml is
+    there; files a user puts into ``out`` meanwhile are kept. ``end`` [s] defaults to the scenario's ``[scenario] end``.
     Refuses an ``out`` that exists and holds other data.
     Returns run.toml's content (its ``traffic`` table: :func:`attnimp_sumo.sim.traffic_stats.traffic_stats`).
     """
@@ -323,6 +324,8 @@ def simulate(scenario_dir: str | Path, seed: int, out: str | Path, *, end: float
     end = float(meta["end"]) if end is None else float(end)
     if not math.isfinite(end) or end <= begin + sim.step_length / 2:
         raise ValueError(f"--end {end:g} s: expected a time after the scenario's begin ({begin:g} s)")
+    if (Path(out) / "run.toml").is_file():
+        raise ValueError(f"{out}: already holds a complete run (run.toml); give a new --out")
     refuse_occupied(out)
     with StagingDir(out) as tmp:
         res = record(sumocfg, seed, end, tmp / "vehicles.parquet", sim=sim, rec=rec, progress=progress)
@@ -342,7 +345,7 @@ def simulate(scenario_dir: str | Path, seed: int, out: str | Path, *, end: float
                                        teleports=res.teleports, steps=res.steps)  # run.toml's [traffic] table
         write_config(tmp / "run.toml", run)  # top-level keys (contract: scenario_dir, scenario, seed, end)
         for f in tmp.iterdir():
-            f.chmod(0o644)  # atomic_write_bytes' temporary files are private (0600)
+            f.chmod(umask_mode())  # the umask's mode, as every stage (some writers make private temporaries)
     return run
 
 
