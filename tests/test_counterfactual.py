@@ -279,3 +279,21 @@ def test_no_vehicle_far_enough_means_no_placebo_branch_and_it_is_recorded(grid: 
                            cfg=dataclasses.replace(CF, leave_one_out=False))
     assert not o.error and o.placebo_id == ""
     assert [r["branch"] for r in o.rows] == ["control", "control2", "remove_all"]
+
+
+def test_a_removal_set_and_remove_all_delete_every_vehicle_they_list(grid: Path,
+                                                                      fork_outcomes: list[cf.SceneOutcome]) -> None:
+    """Every listed vehicle is absent at every recorded step of its branch (not only the first one)."""
+    o = max(fork_outcomes, key=lambda o: o.num_agents)
+    loo = [r["removed_ids"][0] for r in o.rows if r["branch"] == "loo"]
+    assert len(loo) >= 3, "the grid's busiest scene has too few agents for this test"
+    (got,) = run(grid, [o.spec], cfg=dataclasses.replace(CF, record_agents=True),
+                 removal_sets={o.spec.scene_id: [("three", loo[:3])]})
+    ctrl = got.rows[0]
+    for branch in ("remove_all", "set:three"):
+        row = next(r for r in got.rows if r["branch"] == branch)
+        assert len(row["removed_ids"]) >= 3, (branch, row["removed_ids"])
+        for vid in row["removed_ids"]:
+            k = ctrl["agent_ids"].index(vid)
+            assert ctrl["agent_valid"][k].any(), (branch, vid)  # it is there in the control...
+            assert not row["agent_valid"][k].any(), (branch, vid)  # ...and nowhere in the branch
