@@ -297,3 +297,11 @@ def test_a_removal_set_and_remove_all_delete_every_vehicle_they_list(grid: Path,
             k = ctrl["agent_ids"].index(vid)
             assert ctrl["agent_valid"][k].any(), (branch, vid)  # it is there in the control...
             assert not row["agent_valid"][k].any(), (branch, vid)  # ...and nowhere in the branch
+
+
+def test_a_removal_set_naming_a_vehicle_not_there_fails_its_scene_with_the_reason(
+        grid: Path, fork_outcomes: list[cf.SceneOutcome]) -> None:
+    o = next(o for o in fork_outcomes if o.num_agents >= 1)
+    loo = [r["removed_ids"][0] for r in o.rows if r["branch"] == "loo"]
+    (got,) = run(grid, [o.spec], removal_sets={o.spec.scene_id: [("typo", [loo[0], "car-typo"])]})
+    assert got.rows == [] and "'car-typo'" in got.error and "removal set 'typo'" in got.error

@@ -323,6 +323,13 @@ def _run_scene(session: simmod.SumoSession, spec: SceneSpec, live: LiveScene, st
                fault: Fault | None, state_file: Path | None,
                on_start: Callable[[SceneSpec, int], None] | None,
                on_branch: Callable[[], None] | None, reach: float = 0.0) -> SceneOutcome:
+    present = set(session.vehicle_ids())
+    for name, ids in extra_sets:  # a typo in a removal set would read as "no effect": the scene fails instead
+        missing = [v for v in ids if v not in present]
+        if missing:
+            return SceneOutcome(spec, [], error=f"removal set {name!r} names vehicle {missing[0]!r}, which is not "
+                                                f"in the simulation at t0 = {spec.t0:g} s", placebo_id=live.placebo_id,
+                                num_agents=len(live.agent_ids))
     branches = scene_branches(live, cfg, extra_sets, spec.scene_id)
     if on_start:
         on_start(spec, len(branches))
