@@ -215,12 +215,18 @@ def test_evaluate_counterfactuals_scores_the_deletion_scene_against_the_simulate
     gt = np.column_stack([row["ego_x"], row["ego_y"]])[: sc.future_len]
     assert r["cf_ade1"] == pytest.approx(float(np.linalg.norm(top - gt, axis=-1).mean()), rel=1e-5)
     assert r["sim_delta"] == pytest.approx(float(row["sim_traj_delta"]))
-    # the factual ADE1 of the same scenes is the one evaluate reports for the model
+    # the factual ADE1 of each scene: the top mode of the whole scene against the ego's recorded future
     fac = rec.drop_duplicates("scene_id")
-    m = json.loads((out / "metrics.json").read_text())["predictors"]["model"]["ego"]["8s"]
-    allsc = [s for s in sh.load_dataset(study.dataset, split=split)]
-    if len(fac) == len(allsc):
-        assert fac["factual_ade1"].mean() == pytest.approx(m["ADE1"], rel=1e-4)
+    assert len(fac) >= 1
+    for _, f in fac.iterrows():
+        sc = study.factual[f["scene_id"]]
+        with torch.no_grad():
+            b = collate([sc])
+            o = model(b)
+        e = int(b.ego_index[0])
+        top = o.traj[e, int(o.mode_logits[e].argmax())].numpy().astype(np.float64)
+        want = float(np.linalg.norm(top - sc.fut_xy[0].astype(np.float64), axis=-1).mean())
+        assert f["factual_ade1"] == pytest.approx(want, rel=1e-5), f["scene_id"]
     assert main(["evaluate", "--checkpoint", str(tmp_path / "m.pt"), "--dataset", str(study.dataset), "--split",
                  split, "--counterfactuals", str(tmp_path), "--out", str(tmp_path / "ev2"), "--quiet"]) == 2
     err = capsys.readouterr().err.strip()

@@ -108,7 +108,7 @@ def test_a_read_only_folder_is_one_line_naming_it_and_nothing_is_written(world, 
     errs = error_lines(r)
     assert r.returncode == 1, r.stderr
     assert len(errs) == 1 and "Traceback" not in r.stderr, r.stderr
-    assert str(read_only) in errs[0] or "ro" in errs[0].split(":")[1], errs[0]
+    assert str(read_only) in errs[0], errs[0]  # the read-only folder itself is named
     assert "Permission denied" in errs[0]
     assert list(read_only.iterdir()) == []
 
