@@ -280,7 +280,7 @@ def test_drop_agents_keeps_the_ego_and_the_map() -> None:
 
 # ------------------------------------------------------------------------------ model side
 
-torch = pytest.importorskip("torch")
+torch = pytest.importorskip("torch", reason="torch is not installed (a dependency of attnimp-sumo)")
 from attnimp_sumo.common.config import ModelConfig  # noqa: E402
 from attnimp_sumo.model.batch import collate  # noqa: E402
 from attnimp_sumo.model.network import build_model  # noqa: E402

@@ -141,3 +141,29 @@ def test_report_over_an_earlier_report_refuses_files_a_user_added_to_its_folders
         rep.render_markdown = restore
     assert mine.read_text() == "mine"
     assert not [q for q in tmp_path.iterdir() if q.name.startswith(".r.")]
+
+
+def test_a_second_train_on_a_live_out_is_refused_naming_the_first(tmp_path, capsys, monkeypatch):
+    from attnimp_sumo.model import train as trainmod
+    from tests.test_train import write_synthetic_dataset
+
+    ds = write_synthetic_dataset(tmp_path / "ds", {"train": 2, "val": 1})
+    cfg = tmp_path / "t.toml"
+    cfg.write_text("[model]\nhidden = 16\nactor_channels = [8, 16]\nmapnet_blocks = 1\nm2m_blocks = 1\nheads = 2\n"
+                   "dilation_scales = [1, 2, 4]\n[train]\nepochs = 1\nbatch_size = 2\n")
+    argv = ["train", "--dataset", str(ds), "--out", str(tmp_path / "tr"), "--config", str(cfg), "--quiet"]
+    real, second = trainmod.fit, []
+
+    def fit_and_start_another(*a, **kw):
+        if not second:
+            second.append(main(argv))
+        return real(*a, **kw)
+
+    monkeypatch.setattr(trainmod, "fit", fit_and_start_another)
+    import attnimp_sumo.cli.train as cli_train  # noqa: F401 - it imports fit when it runs
+
+    assert main(argv) == 0
+    assert second == [2]
+    err = capsys.readouterr().err
+    assert "in use by a live run" in err and f"process {os.getpid()}" in err, err
+    assert (tmp_path / "tr" / "best.pt").is_file() and not (tmp_path / "tr" / ".lock").exists()

@@ -19,7 +19,7 @@ from attnimp_sumo.sim import runner
 from tests import test_runner as local
 from tests.test_runner import SETTINGS, comparable
 
-ray = pytest.importorskip("ray")
+ray = pytest.importorskip("ray", reason="Ray is not installed (pip install -e '.[distributed]'; CI installs it)")
 pytestmark = pytest.mark.ray
 
 TASK_TIMEOUT = 15.0  # [s] a task of two scenes of the grid takes about 1 s

@@ -10,7 +10,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-torch = pytest.importorskip("torch")
+torch = pytest.importorskip("torch", reason="torch is not installed (a dependency of attnimp-sumo)")
 
 from attnimp_sumo.cli import main  # noqa: E402
 from attnimp_sumo.common.config import ModelConfig  # noqa: E402

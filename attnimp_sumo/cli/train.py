@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -85,7 +86,11 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         refuse_occupied(out)
-    existing = sorted(q.name for q in out.iterdir()) if out.is_dir() else []
+    from attnimp_sumo.common.files import LOCK, lock_folder, refuse_held
+
+    if out.is_dir():
+        refuse_held(out)  # a live training run on this folder: refused naming its process
+    existing = sorted(q.name for q in out.iterdir() if q.name != LOCK) if out.is_dir() else []
     if args.resume:
         if not (out / "last.pt").is_file():
             raise ValueError(f"{out}: nothing to resume (no last.pt)")
@@ -125,10 +130,17 @@ def run(args: argparse.Namespace) -> int:
                          f"{model_cfg.history_steps} / {model_cfg.future_steps}")
     pool = load_pool(train_cfg.branch_datasets, split=train_cfg.train_split) if train_cfg.branch_datasets else None
     out.mkdir(parents=True, exist_ok=True)
+    lock = lock_folder(out)  # held until this process ends: a second `train` on this folder is refused
+    if not args.resume and any(q.name != LOCK for q in out.iterdir()):
+        refuse_occupied(out)  # another run started here meanwhile
     cfgmod.write_config(out / "config.toml", {"model": model_cfg, "train": train_cfg})
     print(f"train: {len(train)} train / {len(val)} val scenes from {train_cfg.dataset}; a2a_kind "
           f"{model_cfg.a2a_kind}; {train_cfg.epochs} epochs -> {out}", file=sys.stderr)
-    summary = fit(model_cfg, train_cfg, train, val, out, resume=args.resume, progress=not args.quiet, pool=pool)
+    try:
+        summary = fit(model_cfg, train_cfg, train, val, out, resume=args.resume, progress=not args.quiet, pool=pool)
+    finally:
+        (out / LOCK).unlink(missing_ok=True)
+        os.close(lock)
     last = summary["history"][-1] if summary["history"] else {}
     print(f"train: done in {summary['elapsed_s']:.0f} s, {summary['epochs_done']} epochs; best validation "
           f"score {summary['best']:.3f}; last {', '.join(f'{k}={v:.3f}' for k, v in last.items() if isinstance(v, float))}"
