@@ -76,7 +76,31 @@ def read_counterfactuals(dirs: list[str | Path]) -> pd.DataFrame:
         frames.append(df.assign(cf_source=str(d)))
     cf = pd.concat(frames, ignore_index=True)
     cf["removed_ids"] = cf["removed_ids"].map(lambda v: [] if v is None else [str(x) for x in v])
+    check_duplicates_agree(cf)
     return cf
+
+
+def check_duplicates_agree(cf: pd.DataFrame) -> None:
+    """A branch (scene, branch, removed ids) found in two counterfactuals folders must have the same
+    simulated ego there (``sim_traj_delta``, ``sim_final_disp``): the report keeps one of them, so two that
+    disagree (another config, another driver noise) are refused in one line naming both folders."""
+    if cf["cf_source"].nunique() < 2:
+        return
+    key = cf["scene_id"].astype(str) + "\x1f" + cf["branch"].astype(str) + "\x1f" + cf["removed_ids"].map(" ".join)
+    dup = key.duplicated(keep=False)
+    if not dup.any():
+        return
+    cols = [c for c in ("sim_traj_delta", "sim_final_disp") if c in cf.columns]
+    d = cf[dup].assign(_key=key[dup])
+    for _, g in d.groupby("_key", sort=False):
+        first = g.iloc[0]
+        for _, r in g.iloc[1:].iterrows():
+            for c in cols:
+                a, b = float(first[c]), float(r[c])
+                if not (a == b or (np.isnan(a) and np.isnan(b)) or abs(a - b) <= 1e-9 * max(1.0, abs(a))):
+                    raise ValueError(f"{r['cf_source']}: scene {first['scene_id']!r} branch {first['branch']!r} is also "
+                                     f"in {first['cf_source']} with another {c} ({b:.6g} vs {a:.6g} m); give "
+                                     f"counterfactuals folders that agree (made with one config)")
 
 
 def read_scores(paths: list[str | Path], cf_scenes: set[str], cf_desc: str) -> pd.DataFrame:

@@ -354,7 +354,7 @@ def test_the_mapped_rule_is_a_registered_rule_scorer() -> None:
 
     assert bl.MODEL_FREE_SCORERS["lane_relation_mapped"] is bl.score_lane_relation_mapped
     assert "lane_relation_mapped" in rule_scorers() and "lane_relation" in rule_scorers()
-    pytest.importorskip("torch")
+    pytest.importorskip("torch", reason="torch is not installed (a dependency of attnimp-sumo)")
     from attnimp_sumo.model import importance as imp
 
     table = imp.scorers("lanegcn")
@@ -404,7 +404,7 @@ def held_out_dataset() -> Path | None:
 def cross_dataset(tmp_path_factory) -> Path:
     """A real dataset: `attnimp simulate` of the tiny signalised cross (40 s, every turn, cars and trucks) and
     `attnimp dataset build` of it (as tests/test_scenes.py does)."""
-    pytest.importorskip("libsumo")
+    pytest.importorskip("libsumo", reason="libsumo is not installed (a dependency of attnimp-sumo)")
     from attnimp_sumo.cli import main as cli_main
 
     root = tmp_path_factory.mktemp("cross_mapped")
@@ -423,10 +423,35 @@ def test_on_a_real_tiny_cross_the_inferred_lanes_are_sumos(cross_dataset: Path) 
     assert m["top1_agreement"] >= 0.9, m
 
 
+@pytest.fixture(scope="module")
+def dense_grid_dataset(tmp_path_factory) -> Path:
+    """A dataset this test builds itself (a fresh clone has no outside data): a dense generated grid
+    (seed 3), 90 s, a branch point every 5 s from 30 s on (about 6 s of CPU)."""
+    pytest.importorskip("libsumo", reason="libsumo is not installed: no simulation to build the dataset from")
+    from attnimp_sumo.cli import main as cli_main
+
+    root = tmp_path_factory.mktemp("grid_mapped")
+    cfg = root / "sim.toml"
+    cfg.write_text("[sampling]\nwarmup = 30.0\nspacing = 5.0\nmin_ego_separation = 0.0\n")
+    assert cli_main(["scenarios", "generate", "--family", "grid", "--seed", "3", "--density", "dense", "--out",
+                     str(root / "grid")]) == 0
+    assert cli_main(["simulate", str(root / "grid"), "--seed", "1", "--end", "90", "--out", str(root / "run"),
+                     "--config", str(cfg), "--quiet"]) == 0
+    assert cli_main(["dataset", "build", str(root / "run"), "--out", str(root / "ds"), "--quiet"]) == 0
+    return root / "ds"
+
+
+def test_on_a_dense_generated_grid_the_inferred_lanes_agree_with_sumos(dense_grid_dataset: Path) -> None:
+    m = measure(sh.load_dataset(dense_grid_dataset))
+    assert m["scenes"] >= 30 and m["junction_agents"] >= 20, m
+    assert m["normal_agreement"] >= 0.99 and m["junction_agreement"] >= 0.93, m
+    assert m["top1_agreement"] >= 0.97, m
+
+
+@pytest.mark.skipif(held_out_dataset() is None, reason="no paper-scale dataset at /work/data/exp-det/dataset or "
+                    "/work/data/pilot/dataset (the dense-grid test above runs instead)")
 def test_on_the_held_out_dataset_the_inferred_lanes_agree_with_sumos() -> None:
     ds = held_out_dataset()
-    if ds is None:
-        pytest.skip("no held-out dataset at /work/data/exp-det/dataset or /work/data/pilot/dataset")
     scenes = [s for shard in sh.iter_shards(ds) for s in shard[::16]]  # a spread sample (every scenario)
     m = measure(scenes)
     assert m["junction_agents"] >= 50, m

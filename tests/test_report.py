@@ -516,3 +516,22 @@ def test_two_checkpoints_of_one_kind_are_reported_side_by_side_under_their_names
         p.with_name(f"{p.stem}.config.toml").unlink()
     with pytest.raises(ValueError, match="names no checkpoint"):
         build_report([sp, sp2], [cd], tmp_path / "rep2", ReportConfig(bootstrap=20, gallery=0))
+
+
+def test_two_counterfactual_folders_holding_one_branch_must_agree_on_it(tmp_path):
+    sp, cd, _ = write_synthetic(tmp_path / "in", n_scenes=6, seed=5)
+    cf = pd.read_parquet(cd / "counterfactuals.parquet")
+    same = tmp_path / "same"
+    same.mkdir()
+    cf.to_parquet(same / "counterfactuals.parquet", index=False)
+    (same / "summary.json").write_text("{}")
+    build_report([sp], [cd, same], tmp_path / "rep", ReportConfig(bootstrap=20, gallery=0))  # agreeing copies
+    other = tmp_path / "other"
+    other.mkdir()
+    i = cf.index[cf["branch"] == "loo"][0]
+    cf.loc[i, "sim_traj_delta"] = cf.loc[i, "sim_traj_delta"] + 0.5
+    cf.to_parquet(other / "counterfactuals.parquet", index=False)
+    (other / "summary.json").write_text("{}")
+    with pytest.raises(ValueError, match="with another sim_traj_delta") as e:
+        build_report([sp], [cd, other], tmp_path / "rep2", ReportConfig(bootstrap=20, gallery=0))
+    assert str(other) in str(e.value) and "\n" not in str(e.value)
