@@ -87,9 +87,18 @@ def settings_from(args: argparse.Namespace):  # noqa: ANN201 - cosim.CosimSettin
 
 
 def main(args: argparse.Namespace) -> int:
+    import math
+    import zipfile
+
     from attnimp_sumo.sim.cosim.run import ScorerDied, run_cosim
 
     st = settings_from(args)
+    if args.end is not None and (not math.isfinite(args.end) or args.end <= st.sampling.warmup):
+        raise ValueError(f"--end {args.end:g}: expected a time after [sampling] warmup ({st.sampling.warmup:g} s): no "
+                         f"branch point comes before it")
+    ck = Path(args.checkpoint)
+    if ck.is_file() and not zipfile.is_zipfile(ck):  # (a shipped name is resolved by the scorer process)
+        raise ValueError(f"{ck}: not a torch checkpoint (`attnimp train` writes one)")
     try:
         s = run_cosim(args.inputs, Path(args.out), st, args.checkpoint, seed=args.seed, end=args.end,
                       progress=not args.no_progress)

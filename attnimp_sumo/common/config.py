@@ -180,6 +180,10 @@ def read_toml(path: str | Path) -> dict[str, Any]:
             return tomllib.load(fh)
     except tomllib.TOMLDecodeError as e:
         raise ValueError(f"{p}: not valid TOML ({e})") from None
+    except RecursionError:
+        raise ValueError(f"{p}: nested too deeply to be a config") from None
+    except UnicodeDecodeError as e:
+        raise ValueError(f"{p}: not UTF-8 text ({e.reason} at byte {e.start})") from None
 
 
 def load_section(cls: type[T], data: dict[str, Any], section: str) -> T:
@@ -254,6 +258,9 @@ class CounterfactualConfig:
             raise ValueError("counterfactual.prune_reach must be > 0, prune_widen >= 0, prune_validate in [0, 1]")
         if self.prune and self.branching != "fork":
             raise ValueError("counterfactual.prune needs counterfactual.branching = 'fork'")
+        if self.prune_validate > 0 and not self.prune:
+            raise ValueError(f"counterfactual.prune_validate = {self.prune_validate:g} validates pruned scenes, but "
+                             f"counterfactual.prune is off (give --prune too)")
         if self.loo_nearest < 0 or not 0.0 <= self.loo_sample <= 1.0:
             raise ValueError(f"counterfactual.loo_nearest must be >= 0 and loo_sample in [0, 1], got "
                              f"{self.loo_nearest} and {self.loo_sample}")

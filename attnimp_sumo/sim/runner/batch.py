@@ -95,7 +95,7 @@ def _sources(inputs: Sequence[str | Path], seed: int | None, end: float | None, 
     """The inputs as sources, cut at ``end``; refuses a run folder of another [sim] and duplicates."""
     sources = [resolve_source(p, seed) for p in inputs]
     if end is not None:
-        if end <= 0:
+        if not math.isfinite(end) or end <= 0:
             raise ValueError(f"--end: expected a positive time [s], got {end}")
         sources = [dataclasses.replace(s, end=min(s.end, end)) for s in sources]
     for src in sources:
