@@ -599,16 +599,21 @@ def render_html(sections: list[Section], info: dict, fig_dir: Path) -> str:
     return _ENV.get_template("report.html.j2").render(sections=sections, info=info, data_uri=data_uri, parts=PARTS)
 
 
+def _md(text: str) -> str:
+    """Text for report.md: scenario names and ids are text, never markup (as the HTML page escapes them)."""
+    return text.replace("<", "&lt;").replace(">", "&gt;")
+
+
 def _md_section(s: Section, heading: bool = True) -> list[str]:
     lines = [f"## {s.title}", ""] if heading else []
     if s.lead:
-        lines += [f"*{s.lead}*", ""]
+        lines += [f"*{_md(s.lead)}*", ""]
     if s.text:
-        lines += [s.text, ""]
+        lines += [_md(s.text), ""]
     for t in s.tables:
         lines += [f"**{t.title}** (tables/{t.name}.csv)", "", t.to_markdown(), ""]
     for f, cap in s.figures:
-        lines += [f"![{cap}](figures/{f})", "", f"*{cap}*", ""]
+        lines += [f"![{_md(cap)}](figures/{f})", "", f"*{_md(cap)}*", ""]
     return lines
 
 
@@ -617,7 +622,7 @@ def render_markdown(sections: list[Section], info: dict) -> str:
     for s in sections:
         if s.part == "answer":  # the first screen: what it shows, the three sentences, the figure
             lines += [f"*{s.lead}*", "", " ".join(s.answer), ""]
-            lines += [x for f, cap in s.figures for x in (f"![{cap}](figures/{f})", "", f"*{cap}*", "")]
+            lines += [x for f, cap in s.figures for x in (f"![{_md(cap)}](figures/{f})", "", f"*{_md(cap)}*", "")]
             lines += _md_section(dataclasses.replace(s, figures=[], lead=""), heading=False)
     lines += [f"Generated {info['generated']} from {', '.join(info['scores'])} and {', '.join(info['counterfactuals'])}: "
               f"{info['scenes']} scenes, {info['agents']} scored agents; simulated truth: {info['truth']}. Intervals: "

@@ -58,8 +58,8 @@ class Table:
         return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
 
     def to_markdown(self) -> str:
-        def esc(s: str) -> str:
-            return s.replace("|", "\\|")
+        def esc(s: str) -> str:  # a scenario name is text, never markup: no raw HTML, no cell break
+            return s.replace("<", "&lt;").replace(">", "&gt;").replace("|", "\\|")
 
         lines = ["| " + " | ".join(esc(c) for c in self.columns) + " |",
                  "|" + "---|" * len(self.columns)]

@@ -535,3 +535,17 @@ def test_two_counterfactual_folders_holding_one_branch_must_agree_on_it(tmp_path
     with pytest.raises(ValueError, match="with another sim_traj_delta") as e:
         build_report([sp], [cd, other], tmp_path / "rep2", ReportConfig(bootstrap=20, gallery=0))
     assert str(other) in str(e.value) and "\n" not in str(e.value)
+
+
+def test_report_markdown_carries_scenario_names_as_text_not_markup(tmp_path):
+    sp, cd, _ = write_synthetic(tmp_path / "in", n_scenes=8, seed=6)
+    evil = "<img src=x onerror=alert(1)>|x"
+    sc, cf = pd.read_parquet(sp), pd.read_parquet(cd / "counterfactuals.parquet")
+    first = sorted(sc["scenario"].unique())[0]
+    for df, p in ((sc, sp), (cf, cd / "counterfactuals.parquet")):
+        df["scenario"] = df["scenario"].replace(first, evil)
+        df["scene_id"] = df["scene_id"].str.replace(first, evil, regex=False)
+        df.to_parquet(p, index=False)
+    build_report([sp], [cd], tmp_path / "rep", ReportConfig(bootstrap=20, gallery=1))
+    md = (tmp_path / "rep" / "report.md").read_text()
+    assert "&lt;img src=x onerror=alert(1)&gt;" in md and "<img" not in md
