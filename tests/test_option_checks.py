@@ -64,3 +64,18 @@ def test_counterfactual_end_nan_and_cosim_options_are_refused_in_one_line(tmp_pa
     assert "sampling.spacing" in _one_line(capsys, [*base, "--every", "inf"])
     assert "sampling.spacing" in _one_line(capsys, [*base, "--every", "nan"])
     assert not (tmp_path / "co").exists() and not (tmp_path / "cf").exists()
+
+
+def test_progress_bars_update_every_few_seconds_when_stderr_is_a_log_file(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    probe = ("from attnimp_sumo.cli import progress_for_logs; progress_for_logs(); "
+             "from tqdm import tqdm; print(tqdm(total=1, disable=False).mininterval)")
+    env = {k: v for k, v in os.environ.items() if k != "TQDM_MININTERVAL"}
+    env["PYTHONPATH"] = str(Path(__file__).resolve().parents[1])
+    with (tmp_path / "log").open("w") as log:
+        out = subprocess.run([sys.executable, "-c", probe], stdout=subprocess.PIPE, stderr=log, text=True, env=env,
+                             check=True)
+    assert float(out.stdout.strip()) >= 5.0  # a log file: one update every few seconds, not every 0.1 s

@@ -54,7 +54,22 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: Seconds between progress-bar updates when stderr is not a terminal (a log file gets a line every few
+#: seconds instead of thousands of carriage-return updates); tqdm reads TQDM_MININTERVAL.
+LOG_PROGRESS_SECONDS = 10
+
+
+def progress_for_logs() -> None:
+    """Progress bars of this process (and of the stages it starts) update every LOG_PROGRESS_SECONDS when
+    stderr is not a terminal; a TQDM_MININTERVAL the user set is kept."""
+    if not sys.stderr.isatty():
+        import os
+
+        os.environ.setdefault("TQDM_MININTERVAL", str(LOG_PROGRESS_SECONDS))
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    progress_for_logs()
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
