@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
+import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -305,3 +307,19 @@ def test_a_removal_set_naming_a_vehicle_not_there_fails_its_scene_with_the_reaso
     loo = [r["removed_ids"][0] for r in o.rows if r["branch"] == "loo"]
     (got,) = run(grid, [o.spec], removal_sets={o.spec.scene_id: [("typo", [loo[0], "car-typo"])]})
     assert got.rows == [] and "'car-typo'" in got.error and "removal set 'typo'" in got.error
+
+
+def test_a_killed_runs_temporary_folder_is_removed_by_the_next_run(grid: Path, grid_scenes: list[cf.SceneSpec],
+                                                                    tmp_path: Path, monkeypatch) -> None:
+    import tempfile
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    stale = tmp_path / f"attnimp-cf-{dead.pid}-abc"
+    stale.mkdir()
+    live = tmp_path / f"attnimp-cf-{os.getpid()}-other"  # a live process's: kept
+    live.mkdir()
+    run(grid, grid_scenes[:1], cfg=dataclasses.replace(CF, leave_one_out=False))
+    assert not stale.exists() and live.exists()
+    assert sorted(q.name for q in tmp_path.iterdir()) == [live.name]  # its own folder is gone too

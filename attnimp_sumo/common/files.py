@@ -63,6 +63,17 @@ def clean_stale(parent: str | Path, name: str | None = None) -> list[Path]:
     return removed
 
 
+def process_temp_dir(prefix: str) -> tempfile.TemporaryDirectory:
+    """A temporary folder ``<prefix><pid>-<random>`` in the system's temp folder, removed when closed; the
+    folders of this prefix whose process is dead (a kill -9 leaves them) are removed first."""
+    base = Path(tempfile.gettempdir())
+    for q in base.glob(f"{glob.escape(prefix)}*"):
+        pid = q.name[len(prefix):].split("-", 1)[0]
+        if q.is_dir() and not q.is_symlink() and pid.isdigit() and not alive(int(pid)):
+            shutil.rmtree(q, ignore_errors=True)
+    return tempfile.TemporaryDirectory(prefix=f"{prefix}{os.getpid()}-")
+
+
 def staging_dir(parent: str | Path, name: str) -> Path:
     """A new temporary folder ``.<name>.<pid>.*.tmp`` in ``parent`` (the umask's folder mode), to be renamed
     to ``name`` when complete; the leftovers of dead runs for ``name`` are removed first."""

@@ -40,7 +40,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import math
-import tempfile
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
@@ -276,7 +275,9 @@ def run_scenario(sumocfg: str | Path, seed: int, scenes: Sequence[SceneSpec], *,
     extra = simmod.EXACT_STATE_OPTIONS if load else ()
     outcomes: list[SceneOutcome] = []
     order = sorted(scenes, key=lambda s: (s.t0, s.ego_id))
-    with tempfile.TemporaryDirectory(prefix="attnimp-cf-") as tmp, \
+    from attnimp_sumo.common.files import process_temp_dir
+
+    with process_temp_dir("attnimp-cf-") as tmp, \
             simmod.SumoSession(sumocfg, seed=seed, sim=sim, extra=extra) as session:
         v_max = session.network_max_speed()
         reach = scene_cfg.radius + cfg.prune_reach * horizon_s * v_max  # the pruning bound R [m]
