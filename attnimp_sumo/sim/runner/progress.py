@@ -66,7 +66,8 @@ class ProgressWriter:
 
 
 class ProgressBar:
-    """The driver side: a tqdm bar of branches done over the estimated total of all tasks.
+    """The driver side: a tqdm bar of the scenes done over the scenes of all tasks (a count known from the
+    start, so the bar never runs backwards), the branches done and the estimated total in its postfix.
 
     ``tasks`` is the list of tasks submitted so far (a resubmitted task shares its first one's name and
     file); a task's branch count is estimated from its scenes started so far (20 a scene before any)."""
@@ -76,24 +77,32 @@ class ProgressBar:
 
         self.out = out
         self.tasks = tasks
-        self.bar = tqdm(total=sum(len(t.scenes) * 20 for t in tasks), unit="branch", desc="counterfactual",
-                        disable=not enabled, dynamic_ncols=True, smoothing=0.05)
+        self.bar = tqdm(total=max(1, self._scenes()), unit="scene", desc="counterfactual", disable=not enabled,
+                        dynamic_ncols=True, smoothing=0.05)
 
-    def update(self) -> None:
-        done = 0
-        total_est = 0.0
+    def _first(self) -> dict[str, Any]:
         first: dict[str, Any] = {}
         for t in self.tasks:
             first.setdefault(t.name, t)
-        for t in first.values():
+        return first
+
+    def _scenes(self) -> int:
+        return sum(len(t.scenes) for t in self._first().values())
+
+    def update(self) -> None:
+        done = scenes = 0
+        total_est = 0.0
+        for t in self._first().values():
             st = read_progress(self.out, t.name)
             d, k, sd = st.get("branches_done", 0), st.get("branches_known", 0), st.get("scenes_done", 0)
             done += d
+            scenes += sd
             started = sd + (1 if st.get("current") else 0)
             per = k / started if started else 20
             total_est += k + per * max(0, len(t.scenes) - started)
-        self.bar.total = max(int(total_est), done, 1)
-        self.bar.n = done
+        self.bar.total = max(1, self._scenes())
+        self.bar.n = max(self.bar.n, min(scenes, self.bar.total))  # never backwards
+        self.bar.set_postfix_str(f"{done}/~{max(int(total_est), done)} branches", refresh=False)
         self.bar.refresh()
 
     def close(self) -> None:
