@@ -143,6 +143,6 @@ def test_no_reader_of_the_package_unpickles_a_torch_file():
     root = Path(__file__).resolve().parents[1]
     files = [f for d in ("attnimp_sumo", "analysis") for f in (root / d).rglob("*.py")]
     assert [f.name for f in files if "weights_only=False" in f.read_text()] == []
-    loads = [str(f.relative_to(root)) for f in files for ln in f.read_text().splitlines()
+    loads = [(str(f.relative_to(root)), ln.strip()) for f in files for ln in f.read_text().splitlines()
              if "torch.load(" in ln and "``" not in ln]
-    assert loads == ["attnimp_sumo/model/checkpoints.py"]  # read_torch_file, the one reader
+    assert loads and all("weights_only=True" in ln for _, ln in loads), loads
