@@ -665,7 +665,21 @@ def _headline_attention(cfg: ReportConfig, hl: T.Headline) -> tuple[str, list[st
 
 
 def _prepare_out(out: Path) -> None:
-    refuse_occupied(out, own=REPORT_FILES)  # an earlier report in the folder is replaced whole
+    """Refuse an --out that holds anything but an earlier report, which is replaced whole: a file in its
+    figures/ or tables/ that its report.md / index.html does not name is a user's, refused in one line."""
+    refuse_occupied(out, own=REPORT_FILES)
+    if not out.is_dir():
+        return
+    text = "".join((out / n).read_text(encoding="utf-8", errors="replace") for n in ("report.md", "index.html")
+                   if (out / n).is_file())
+    for sub in ("figures", "tables"):
+        d = out / sub
+        if d.exists() and not d.is_dir():
+            raise ValueError(f"{out}: --out holds {sub} that is not a report's folder; give a new or empty folder")
+        for q in sorted(d.iterdir()) if d.is_dir() else []:
+            if q.is_dir() or f"{sub}/{q.name}" not in text:
+                raise ValueError(f"{out}: --out holds {sub}/{q.name}, which the earlier report there did not write; "
+                                 f"move it away or give a new --out (an earlier report is replaced whole)")
 
 
 def build_report(scores: list[str | Path], counterfactuals: list[str | Path], out: str | Path,
@@ -717,6 +731,7 @@ def build_report(scores: list[str | Path], counterfactuals: list[str | Path], ou
             **({"external": [str(Path(p).resolve()) for p in external], "export": str(Path(export).resolve())}
                if ext is not None else {})}})
         if out.exists():
+            _prepare_out(out)  # again: a file a user added while the report was built is not deleted
             old = out.with_name(f".{out.name}.old-{os.getpid()}")
             os.replace(out, old)
             os.replace(tmp, out)
@@ -740,16 +755,21 @@ def render_html(sections: list[Section], info: dict, fig_dir: Path) -> str:
     return _ENV.get_template("report.html.j2").render(sections=sections, info=info, data_uri=data_uri, parts=PARTS)
 
 
+def _md(text: str) -> str:
+    """Text for report.md: scenario names and ids are text, never markup (as the HTML page escapes them)."""
+    return text.replace("<", "&lt;").replace(">", "&gt;")
+
+
 def _md_section(s: Section, heading: bool = True) -> list[str]:
     lines = [f"## {s.title}", ""] if heading else []
     if s.lead:
-        lines += [f"*{s.lead}*", ""]
+        lines += [f"*{_md(s.lead)}*", ""]
     if s.text:
-        lines += [s.text, ""]
+        lines += [_md(s.text), ""]
     for t in s.tables:
         lines += [f"**{t.title}** (tables/{t.name}.csv)", "", t.to_markdown(), ""]
     for f, cap in s.figures:
-        lines += [f"![{cap}](figures/{f})", "", f"*{cap}*", ""]
+        lines += [f"![{_md(cap)}](figures/{f})", "", f"*{_md(cap)}*", ""]
     return lines
 
 
@@ -758,7 +778,7 @@ def render_markdown(sections: list[Section], info: dict) -> str:
     for s in sections:
         if s.part == "answer":  # the first screen: what it shows, the three sentences, the figure
             lines += [f"*{s.lead}*", "", " ".join(s.answer), ""]
-            lines += [x for f, cap in s.figures for x in (f"![{cap}](figures/{f})", "", f"*{cap}*", "")]
+            lines += [x for f, cap in s.figures for x in (f"![{_md(cap)}](figures/{f})", "", f"*{_md(cap)}*", "")]
             lines += _md_section(dataclasses.replace(s, figures=[], lead=""), heading=False)
     lines += [f"Generated {info['generated']} from {', '.join(info['scores'])} and {', '.join(info['counterfactuals'])}: "
               f"{info['scenes']} scenes, {info['agents']} scored agents; simulated truth: {info['truth']}. Intervals: "

@@ -661,9 +661,25 @@ def check_study(study: Study, train: bool = False) -> None:
         raise ValueError("study.external: the Argoverse 2 export needs every agent's future in every branch; add "
                          "[counterfactual] record_agents = true")
     if not train:
+        check_scorer_names(study.study.checkpoints)
         for c in study.study.checkpoints:
             checkpoint_path(c)
+    if study.study.supervised:
+        checkpoint_path(study.study.supervised)
     check_networks(study, train)
+
+
+def check_scorer_names(checkpoints: tuple[str, ...] | list[str]) -> None:
+    """A study's scorers are named after their checkpoints (the stem: ``lanegcn-cf`` for
+    ``lanegcn-cf.pt``), which name their scores files and the report's rows; two of one name are refused
+    in one line, before the first stage runs."""
+    seen: dict[str, str] = {}
+    for c in checkpoints:
+        name = Path(c).stem
+        if name in seen:
+            raise ValueError(f"study.checkpoints: {seen[name]!r} and {c!r} are both named {name!r} (a scorer, its "
+                             f"scores file and its rows in the report are named after the checkpoint); rename one")
+        seen[name] = c
 
 
 def entry_net_file(entry: ScenarioEntry) -> Path:
@@ -732,9 +748,12 @@ def run_study(study: Study, work: Path, *, train: bool = False, log: Callable[[s
 def _run_study(study: Study, work: Path, train: bool, log: Callable[[str], None]) -> Path:
     cfg = work / "study.toml"
     wanted = study_record(study)
+    rerun: set[str] = set()
     if cfg.exists():
-        if _without_empty_entries(read_toml(cfg)) != tomllib.loads(tomli_w.dumps(wanted)):
-            raise ValueError(f"{cfg}: this folder holds a study made with another config; use another --out")
+        have = _without_empty_entries(read_toml(cfg))
+        if have != tomllib.loads(tomli_w.dumps(wanted)):
+            rerun = _resumable_change(have, study, work, train, cfg)
+            write_config(cfg, wanted)  # the study this folder now holds
     else:
         write_config(cfg, wanted)
     _check_checkpoint_record(study, work, train)
@@ -745,7 +764,9 @@ def _run_study(study: Study, work: Path, train: bool, log: Callable[[str], None]
     times = StageTimes(work)
     log(stage_plan_text(study, train))
     _run_all(plan(study, work), at_once, work / "logs", log, times)
-    _run_all(later_stages(study, work, train), at_once, work / "logs", log, times)
+    later = [dataclasses.replace(st, resumes_itself=True) if st.name in rerun else st
+             for st in later_stages(study, work, train)]  # a report made with another config is made again
+    _run_all(later, at_once, work / "logs", log, times)
     atomic_write_bytes(work / "study-time.txt", f"{time.perf_counter() - t:.1f} s\n".encode())
     log(f"[times] CPU time of each stage (also in {times.path}):\n{times.table()}")
     return work / "report" / "index.html"
@@ -772,6 +793,58 @@ def stage_plan_text(study: Study, train: bool = False) -> str:
     ])
 
 
+#: Stages that are made again, rather than refused, when a changed config reaches them after they ran.
+REMADE_ON_CHANGE = ("report",)
+
+
+def stage_signatures(study: Study, work: Path, train: bool = False) -> dict[str, tuple[Path, str]]:
+    """Every stage of the study that can be planned now: name -> (its output, what it is made from: its
+    argv, its stage config's sections, its scenario entry). The later stages are left out while the
+    scenario folders they need are missing."""
+    work = work.resolve()
+    s = study.study
+    sigs: dict[str, tuple[Path, str]] = {}
+    entries = list(s.entries())
+    for st in plan(study, work):
+        made_of: Any = st.argv
+        if st.name != "scenarios" and entries:
+            made_of = [st.argv, to_dict(entries.pop(0))]
+        sigs[st.name] = (st.output, repr(made_of))
+    try:
+        later = later_stages(study, work, train)
+    except ValueError:
+        return sigs
+    cfgs = {str(work / "stage-configs" / f"{n}.toml"): n for n in STAGE_SECTIONS}
+    for st in later:
+        used = [to_dict(study.sections(*STAGE_SECTIONS[cfgs[a]])) for a in st.argv if a in cfgs]
+        sigs[st.name] = (st.output, repr([st.argv, used]))
+    return sigs
+
+
+def _resumable_change(have: dict[str, Any], study: Study, work: Path, train: bool, cfg: Path) -> set[str]:
+    """The stages to make again when ``study`` differs from the one recorded in ``cfg`` (``have``): a change
+    that reaches only stages not run yet, or the report, resumes; one that reaches a stage already run
+    (its output exists) is refused in one line naming that stage."""
+    try:
+        old = Study(**{f.name: from_dict(type(f.default), have.get(f.name, {}), f.name)
+                       for f in dataclasses.fields(Study)})
+    except (ValueError, TypeError) as e:
+        raise ValueError(f"{cfg}: this folder holds a study made with another config that this version cannot "
+                         f"read ({e}); use another --out") from None
+    before, now = stage_signatures(old, work, train), stage_signatures(study, work, train)
+    rerun = set()
+    for name, (output, made_of) in before.items():
+        if not output.exists() or now.get(name, (None, made_of))[1] == made_of:
+            continue
+        if name in REMADE_ON_CHANGE:
+            rerun.add(name)
+            continue
+        raise ValueError(f"{cfg}: this folder holds a study made with another config, and the change reaches "
+                         f"the stage {name!r}, which already ran ({output}); use another --out (a change that "
+                         f"reaches only stages not run yet, or the report, resumes)")
+    return rerun
+
+
 CHECKPOINTS_RECORD = "checkpoints.json"
 
 
@@ -791,11 +864,15 @@ def _check_checkpoint_record(study: Study, work: Path, train: bool) -> None:
         files[Path(s.supervised).stem] = checkpoint_path(s.supervised)
     now = checkpoint_shas(files)
     rec = work / CHECKPOINTS_RECORD
-    if rec.is_file():
-        check_recorded_checkpoints(json.loads(rec.read_text(encoding="utf-8")).get("sha256", {}), now, str(work))
-        return
     payload = {"attnimp_sumo": __version__, "commit": _git_commit(), "sha256": now,
                "files": {k: str(v) for k, v in files.items()}}
+    if rec.is_file():
+        old = json.loads(rec.read_text(encoding="utf-8"))
+        check_recorded_checkpoints(old.get("sha256", {}), now, str(work))
+        if set(now) <= set(old.get("sha256", {})):
+            return
+        payload = {**old, "sha256": {**old.get("sha256", {}), **now},  # a checkpoint added to a resumed study
+                   "files": {**old.get("files", {}), **payload["files"]}}
     atomic_write_bytes(rec, (json.dumps(payload, indent=1, sort_keys=True) + "\n").encode())
 
 

@@ -506,3 +506,53 @@ def test_second_truth_sets_both_headlines_side_by_side_and_names_each_truth(tmp_
     with pytest.raises(ValueError, match="no report folder"):
         build_report([sp], [cd], tmp_path / "rep2", FAST, second_truth=tmp_path / "in")
     assert not (tmp_path / "rep2").exists()
+
+
+def test_two_checkpoints_of_one_kind_are_reported_side_by_side_under_their_names(tmp_path):
+    sp, cd, _ = write_synthetic(tmp_path / "in", n_scenes=12, seed=2)
+    sp2 = tmp_path / "in" / "scores-cf.parquet"
+    df = pd.read_parquet(sp)
+    df.to_parquet(sp2, index=False)  # the same A2A kind (lanegcn), another checkpoint
+    for p, ck in ((sp, "lanegcn.pt"), (sp2, "lanegcn-cf.pt")):
+        p.with_name(f"{p.stem}.config.toml").write_text(f'[score]\ncheckpoint = "/x/{ck}"\na2a_kind = "lanegcn"\n')
+    build_report([sp, sp2], [cd], tmp_path / "rep", ReportConfig(bootstrap=20, gallery=0))
+    md = (tmp_path / "rep" / "report.md").read_text()
+    assert "lanegcn-cf" in md and "· lanegcn-cf" in md
+    # without the configs there is nothing to tell them apart: one line before any work
+    for p in (sp, sp2):
+        p.with_name(f"{p.stem}.config.toml").unlink()
+    with pytest.raises(ValueError, match="names no checkpoint"):
+        build_report([sp, sp2], [cd], tmp_path / "rep2", ReportConfig(bootstrap=20, gallery=0))
+
+
+def test_two_counterfactual_folders_holding_one_branch_must_agree_on_it(tmp_path):
+    sp, cd, _ = write_synthetic(tmp_path / "in", n_scenes=6, seed=5)
+    cf = pd.read_parquet(cd / "counterfactuals.parquet")
+    same = tmp_path / "same"
+    same.mkdir()
+    cf.to_parquet(same / "counterfactuals.parquet", index=False)
+    (same / "summary.json").write_text("{}")
+    build_report([sp], [cd, same], tmp_path / "rep", ReportConfig(bootstrap=20, gallery=0))  # agreeing copies
+    other = tmp_path / "other"
+    other.mkdir()
+    i = cf.index[cf["branch"] == "loo"][0]
+    cf.loc[i, "sim_traj_delta"] = cf.loc[i, "sim_traj_delta"] + 0.5
+    cf.to_parquet(other / "counterfactuals.parquet", index=False)
+    (other / "summary.json").write_text("{}")
+    with pytest.raises(ValueError, match="with another sim_traj_delta") as e:
+        build_report([sp], [cd, other], tmp_path / "rep2", ReportConfig(bootstrap=20, gallery=0))
+    assert str(other) in str(e.value) and "\n" not in str(e.value)
+
+
+def test_report_markdown_carries_scenario_names_as_text_not_markup(tmp_path):
+    sp, cd, _ = write_synthetic(tmp_path / "in", n_scenes=8, seed=6)
+    evil = "<img src=x onerror=alert(1)>|x"
+    sc, cf = pd.read_parquet(sp), pd.read_parquet(cd / "counterfactuals.parquet")
+    first = sorted(sc["scenario"].unique())[0]
+    for df, p in ((sc, sp), (cf, cd / "counterfactuals.parquet")):
+        df["scenario"] = df["scenario"].replace(first, evil)
+        df["scene_id"] = df["scene_id"].str.replace(first, evil, regex=False)
+        df.to_parquet(p, index=False)
+    build_report([sp], [cd], tmp_path / "rep", ReportConfig(bootstrap=20, gallery=1))
+    md = (tmp_path / "rep" / "report.md").read_text()
+    assert "&lt;img src=x onerror=alert(1)&gt;" in md and "<img" not in md

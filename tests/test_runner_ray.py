@@ -19,7 +19,7 @@ from attnimp_sumo.sim import runner
 from tests import test_runner as local
 from tests.test_runner import SETTINGS, comparable
 
-ray = pytest.importorskip("ray")
+ray = pytest.importorskip("ray", reason="Ray is not installed (pip install -e '.[distributed]'; CI installs it)")
 pytestmark = pytest.mark.ray
 
 TASK_TIMEOUT = 15.0  # [s] a task of two scenes of the grid takes about 1 s
@@ -30,7 +30,9 @@ reference = local.reference
 
 @pytest.fixture(scope="module", autouse=True)
 def ray_cluster():
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    from attnimp_sumo.sim.runner.ray_backend import start_local_ray
+
+    start_local_ray(2)  # on loopback, as the backend starts it
     yield
     ray.shutdown()
 
