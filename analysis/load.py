@@ -76,6 +76,7 @@ def read_counterfactuals(dirs: list[str | Path]) -> pd.DataFrame:
         frames.append(df.assign(cf_source=str(d)))
     cf = pd.concat(frames, ignore_index=True)
     cf["removed_ids"] = cf["removed_ids"].map(lambda v: [] if v is None else [str(x) for x in v])
+    check_duplicates_agree(cf)
     return cf
 
 
@@ -118,6 +119,29 @@ def variant_tag(model: dict, others: list[dict]) -> str:
 def seed_label(kind: str, seed: int) -> str:
     """The A2A label of one seed of a kind given with several seeds: ``transformer-seed2``."""
     return f"{kind}-seed{seed}"
+
+
+def check_duplicates_agree(cf: pd.DataFrame) -> None:
+    """A branch (scene, branch, removed ids) found in two counterfactuals folders must have the same
+    simulated ego there (``sim_traj_delta``, ``sim_final_disp``): the report keeps one of them, so two that
+    disagree (another config, another driver noise) are refused in one line naming both folders."""
+    if cf["cf_source"].nunique() < 2:
+        return
+    key = cf["scene_id"].astype(str) + "\x1f" + cf["branch"].astype(str) + "\x1f" + cf["removed_ids"].map(" ".join)
+    dup = key.duplicated(keep=False)
+    if not dup.any():
+        return
+    cols = [c for c in ("sim_traj_delta", "sim_final_disp") if c in cf.columns]
+    d = cf[dup].assign(_key=key[dup])
+    for _, g in d.groupby("_key", sort=False):
+        first = g.iloc[0]
+        for _, r in g.iloc[1:].iterrows():
+            for c in cols:
+                a, b = float(first[c]), float(r[c])
+                if not (a == b or (np.isnan(a) and np.isnan(b)) or abs(a - b) <= 1e-9 * max(1.0, abs(a))):
+                    raise ValueError(f"{r['cf_source']}: scene {first['scene_id']!r} branch {first['branch']!r} is also "
+                                     f"in {first['cf_source']} with another {c} ({b:.6g} vs {a:.6g} m); give "
+                                     f"counterfactuals folders that agree (made with one config)")
 
 
 def read_scores(paths: list[str | Path], cf_scenes: set[str], cf_desc: str) -> pd.DataFrame:
@@ -173,6 +197,7 @@ def read_scores(paths: list[str | Path], cf_scenes: set[str], cf_desc: str) -> p
                                  f"its A2A kind do; rescore it with attnimp score")
             f.loc[several, "a2a_kind"] = [seed_label(k, int(s)) for k, s in
                                           zip(f.loc[several, "a2a_base"], f.loc[several, "train_seed"], strict=True)]
+    frames = scorer_names(frames, [Path(p) for p in paths])  # two checkpoints of one kind and seed: by name
     sc = pd.concat(frames, ignore_index=True)
     dup = sc.duplicated(["a2a_kind", "scene_id", "row_kind", "agent_id"])
     if dup.any():
@@ -180,6 +205,43 @@ def read_scores(paths: list[str | Path], cf_scenes: set[str], cf_desc: str) -> p
         raise ValueError(f"{r['scores_source']}: scene {r['scene_id']!r} agent {r['agent_id']!r} "
                          f"({r['a2a_kind']}) is scored twice across the scores files")
     return sc
+
+
+def checkpoint_name(scores: Path) -> str:
+    """The stem of the checkpoint a scores file was made with (``score.checkpoint`` of the
+    ``<stem>.config.toml`` that ``attnimp score`` writes beside it; "" when there is none)."""
+    ck = read_toml_or_empty(scores.with_name(f"{scores.stem}.config.toml")).get("score", {}).get("checkpoint", "")
+    return Path(str(ck)).stem if ck else ""
+
+
+def scorer_names(frames: list[pd.DataFrame], paths: list[Path]) -> list[pd.DataFrame]:
+    """Scorers are keyed by the A2A kind (column ``a2a_kind``) while that names one scores file; the files
+    of two checkpoints of one kind (``lanegcn`` and ``lanegcn-cf``) are keyed by their checkpoint names
+    instead, so the report shows ``rollout · lanegcn-cf`` beside ``rollout · lanegcn``. Files that still
+    share a name are refused in one line naming both."""
+    kinds = [sorted(set(f["a2a_kind"].astype(str))) for f in frames]
+    count: dict[str, int] = {}
+    for ks in kinds:
+        for k in ks:
+            count[k] = count.get(k, 0) + 1
+    out, seen = [], {}
+    for f, p, ks in zip(frames, paths, kinds, strict=True):
+        if any(count[k] > 1 for k in ks):
+            name = checkpoint_name(p)
+            if not name:
+                raise ValueError(f"{p}: another scores file holds the A2A kind {ks[0]!r} too, and this one names no "
+                                 f"checkpoint ({p.stem}.config.toml beside it) to tell them apart")
+            f = f.assign(a2a_kind=name)
+            if "a2a_base" in f:  # another checkpoint, not another seed of the kind (analysis.seeds groups by base)
+                f = f.assign(a2a_base=name)
+            ks = [name]
+        for k in ks:
+            if k in seen:
+                raise ValueError(f"{p}: scorer {k!r} is also the scorer of {seen[k]}; give scores files of "
+                                 f"checkpoints with different names")
+            seen[k] = p
+        out.append(f)
+    return out
 
 
 def stack_futures(col: pd.Series, horizon: int, common: pd.Series | None = None) -> np.ndarray:

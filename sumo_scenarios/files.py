@@ -6,11 +6,13 @@ that exists is whole. A temporary name is ``.<name>.<pid>.<random>.tmp``; :func:
 of dead processes (what a killed run left). Outputs get the permissions the user's umask gives a new file
 or folder (``tempfile`` alone would make them private). Also here: hashes and gzip-aware reading of SUMO
 inputs. The rules of an attnimp ``--out`` folder (refusal, locks) are in ``attnimp_sumo.common.files``,
-which builds on this module.
+which builds on this module. Folder locks (:func:`lock_folder`, :func:`refuse_held`) are here too: a
+scenario folder being written is held like every other output.
 """
 
 from __future__ import annotations
 
+import fcntl
 import glob
 import gzip
 import hashlib
@@ -73,6 +75,17 @@ def clean_stale(parent: str | Path, name: str | None = None) -> list[Path]:
     return removed
 
 
+def process_temp_dir(prefix: str) -> tempfile.TemporaryDirectory:
+    """A temporary folder ``<prefix><pid>-<random>`` in the system's temp folder, removed when closed; the
+    folders of this prefix whose process is dead (a kill -9 leaves them) are removed first."""
+    base = Path(tempfile.gettempdir())
+    for q in base.glob(f"{glob.escape(prefix)}*"):
+        pid = q.name[len(prefix):].split("-", 1)[0]
+        if q.is_dir() and not q.is_symlink() and pid.isdigit() and not alive(int(pid)):
+            shutil.rmtree(q, ignore_errors=True)
+    return tempfile.TemporaryDirectory(prefix=f"{prefix}{os.getpid()}-")
+
+
 def staging_dir(parent: str | Path, name: str) -> Path:
     """A new temporary folder ``.<name>.<pid>.*.tmp`` in ``parent`` (the umask's folder mode), to be renamed
     to ``name`` when complete; the leftovers of dead runs for ``name`` are removed first."""
@@ -87,7 +100,7 @@ def stage_for(out: str | Path) -> Path:
     """The temporary folder in which to build output folder ``out``: beside it, or inside it when ``out``
     is an existing empty folder (so an empty writable ``--out`` under a read-only parent works)."""
     o = Path(out)
-    if o.is_dir() and not any(q for q in o.iterdir() if not _is_stale_of(q, o.name)):
+    if o.is_dir() and not any(q for q in o.iterdir() if not _is_stale_of(q, o.name) and q.name != LOCK):
         return staging_dir(o, o.name)
     return staging_dir(o.parent, o.name)
 
@@ -100,20 +113,26 @@ def _is_stale_of(q: Path, name: str) -> bool:
 
 def publish(tmp: Path, out: str | Path, last: tuple[str, ...] = ()) -> None:
     """Put the finished folder ``tmp`` (from :func:`stage_for`) in place as ``out``: one rename beside it,
-    or, staged inside ``out``, each entry renamed into ``out`` with the names in ``last`` (the files that
-    say a folder is complete) moved last."""
+    or, when ``out`` exists (staged inside it, or a folder that appeared during the run), each entry
+    renamed into ``out`` with the names in ``last`` (the files that say a folder is complete) moved last.
+
+    Nothing already in ``out`` is deleted or overwritten: files a user put there while the stage ran stay,
+    and an entry of ``tmp`` whose name is taken there is refused in one line before anything moves (the
+    finished output is then kept, visible, as ``<out>.unpublished-<pid>``)."""
     o = Path(out)
-    if tmp.parent == o:
-        entries = sorted(tmp.iterdir(), key=lambda q: (q.name in last, last.index(q.name) if q.name in last else 0))
-        for q in entries:
-            os.replace(q, o / q.name)
-        tmp.rmdir()
+    if not o.is_dir():
+        os.replace(tmp, o)
         return
-    if o.is_dir():
-        for q in o.iterdir():  # only leftovers of dead runs can be here (the caller refused anything else)
-            shutil.rmtree(q, ignore_errors=True) if q.is_dir() else q.unlink(missing_ok=True)
-        o.rmdir()
-    os.replace(tmp, o)
+    entries = sorted(tmp.iterdir(), key=lambda q: (q.name in last, last.index(q.name) if q.name in last else 0))
+    taken = [q.name for q in entries if os.path.lexists(o / q.name)]
+    if taken:
+        kept = o.with_name(f"{o.name}.unpublished-{os.getpid()}")
+        os.replace(tmp, kept)
+        raise ValueError(f"{o}: {taken[0]!r} appeared there while this stage ran; nothing there was replaced, "
+                         f"the finished output is in {kept}")
+    for q in entries:
+        os.replace(q, o / q.name)
+    tmp.rmdir()
 
 
 def atomic_write_bytes(path: str | Path, payload: bytes) -> None:
@@ -158,3 +177,46 @@ def read_input_bytes(path: str | Path) -> bytes:
     """The (decompressed) bytes of a SUMO input file (:func:`open_input`)."""
     with open_input(path) as fh:
         return fh.read()
+
+
+#: The lock file of a folder held by a live run (:func:`lock_folder`).
+LOCK = ".lock"
+
+
+def lock_folder(folder: str | Path) -> int:
+    """Hold ``folder`` (which must exist) for this process: an exclusive ``flock`` on ``folder/.lock``,
+    released by the OS when the process ends however it ends, so a killed run's lock is simply taken over.
+    Returns the file descriptor (close it to release). A folder held by a live process is refused in one
+    line naming that process's id."""
+    d = Path(folder)
+    fd = os.open(d / LOCK, os.O_RDWR | os.O_CREAT, umask_mode())
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+        os.close(fd)
+        raise ValueError(f"{d}: in use by a live run (process {holder}); wait for it to finish or use "
+                         f"another --out") from None
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+    return fd
+
+
+def refuse_held(folder: str | Path) -> None:
+    """Refuse, in the one line of :func:`lock_folder`, a folder held by a live run; a no-op otherwise
+    (no lock file, or one whose process is gone)."""
+    d = Path(folder)
+    if not (d / LOCK).is_file():
+        return
+    try:
+        fd = os.open(d / LOCK, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+        raise ValueError(f"{d}: in use by a live run (process {holder}); wait for it to finish or use "
+                         f"another --out") from None
+    finally:
+        os.close(fd)

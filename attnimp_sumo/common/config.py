@@ -22,20 +22,8 @@ from typing import Any
 import tomli_w
 
 from attnimp_sumo.common.files import atomic_write_bytes
-from attnimp_sumo.common.sections.base import T, from_dict, to_dict
-from attnimp_sumo.common.sections.model import EvaluateConfig, ImportanceConfig, ModelConfig, TrainConfig
-from attnimp_sumo.common.sections.report import ReportConfig
-from attnimp_sumo.common.sections.sim import (
-    CosimConfig,
-    CounterfactualConfig,
-    HorizonConfig,
-    RecordConfig,
-    RunnerConfig,
-    SamplingConfig,
-    SceneConfig,
-    SimConfig,
-)
-from attnimp_sumo.common.sections.study import StudyConfig
+from attnimp_sumo.common.sections import SECTIONS
+from attnimp_sumo.common.sections.base import T, check_fields, check_value, checked, from_dict, to_dict  # noqa: F401
 
 
 def read_toml(path: str | Path) -> dict[str, Any]:
@@ -48,6 +36,10 @@ def read_toml(path: str | Path) -> dict[str, Any]:
             return tomllib.load(fh)
     except tomllib.TOMLDecodeError as e:
         raise ValueError(f"{p}: not valid TOML ({e})") from None
+    except RecursionError:
+        raise ValueError(f"{p}: nested too deeply to be a config") from None
+    except UnicodeDecodeError as e:
+        raise ValueError(f"{p}: not UTF-8 text ({e.reason} at byte {e.start})") from None
 
 
 def load_section(cls: type[T], data: dict[str, Any], section: str) -> T:
@@ -65,19 +57,6 @@ def write_config(path: str | Path, sections: dict[str, Any]) -> None:
 
 # ------------------------------------------------------------------------------------- config sections
 
-#: Every section name a config file of this project can hold: the dataclass sections, and the sections
-#: that resolved config.toml files write for the record (``inputs``, the run's own inputs; ``dataset`` of
-#: ``dataset build``; ``score`` of ``attnimp score``).
-SECTIONS: dict[str, type | None] = {
-    "sim": SimConfig, "horizon": HorizonConfig, "sampling": SamplingConfig, "scene": SceneConfig,
-    "record": RecordConfig, "counterfactual": CounterfactualConfig, "runner": RunnerConfig,
-    "model": ModelConfig, "train": TrainConfig, "importance": ImportanceConfig, "cosim": CosimConfig,
-    "study": StudyConfig, "evaluate": EvaluateConfig, "report": ReportConfig,
-    "inputs": None, "dataset": None, "score": None,
-    # `attnimp train-scorer`: [supervised] (the MLP), [scene_scorer] (--kind scene; model.scene_scorer), and
-    # the [train_scorer] record of its inputs in OUT/config.toml
-    "supervised": None, "scene_scorer": None, "train_scorer": None,
-}
 
 
 def check_sections(data: dict[str, Any], path: str | Path | None, uses: tuple[str, ...] | list[str],
@@ -120,5 +99,19 @@ from attnimp_sumo.common.sections import (  # noqa: E402, F401
     EVAL_BASELINES,
     LR_SCHEDULES,
     PRECISIONS,
+    CosimConfig,
+    CounterfactualConfig,
+    EvaluateConfig,
+    HorizonConfig,
+    ImportanceConfig,
+    ModelConfig,
+    RecordConfig,
+    ReportConfig,
+    RunnerConfig,
+    SamplingConfig,
     ScenarioEntry,
+    SceneConfig,
+    SimConfig,
+    StudyConfig,
+    TrainConfig,
 )

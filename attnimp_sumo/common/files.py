@@ -9,7 +9,6 @@ holds anything but the stage's own files is refused (:func:`refuse_occupied`).
 
 from __future__ import annotations
 
-import fcntl
 import hashlib
 import os
 import tempfile
@@ -19,11 +18,15 @@ from pathlib import Path
 # The atomic primitives live in the bottom layer (sumo_scenarios writes its scenario folders with them);
 # they are re-exported here so that attnimp_sumo's modules have one place to import files from.
 from sumo_scenarios.files import (  # noqa: F401 - re-exported
+    LOCK,
     atomic_write_bytes,
     clean_stale,
+    lock_folder,
     open_input,
+    process_temp_dir,
     publish,
     read_input_bytes,
+    refuse_held,
     sha256_file,
     stage_for,
     staging_dir,
@@ -37,6 +40,7 @@ def short_hash(text: str, n: int = 20) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:n]
 
 
+
 def refuse_occupied(out: str | Path, own: Iterable[str] = (), hint: str = "") -> Path:
     """Refuse an output folder that exists and is not a folder, or holds anything but ``own`` names.
 
@@ -48,11 +52,13 @@ def refuse_occupied(out: str | Path, own: Iterable[str] = (), hint: str = "") ->
         return o
     if not o.is_dir():
         raise ValueError(f"{o}: --out exists and is not a folder")
+    refuse_held(o)
     clean_stale(o, o.name)  # what a killed run of this stage left inside
-    other = sorted({p.name for p in o.iterdir()} - set(own))
+    other = sorted({p.name for p in o.iterdir()} - set(own) - {LOCK})  # a lock alone holds nothing
     if other:
         raise ValueError(f"{o}: --out exists and holds other data ({other[0]!r}){hint}; give a new or empty folder")
     return o
+
 
 
 def check_writable(out: str | Path) -> None:
@@ -65,6 +71,7 @@ def check_writable(out: str | Path) -> None:
     fd, probe = tempfile.mkstemp(prefix=tmp_prefix(o.name), suffix=".tmp", dir=d)
     os.close(fd)
     os.unlink(probe)
+
 
 
 def describe_os_error(e: OSError) -> str:
@@ -82,26 +89,3 @@ def describe_os_error(e: OSError) -> str:
             if target[i].isdigit():
                 return f"{p.parent}: cannot write {'.'.join(target[:i])} there ({reason})"
     return f"{p}: {reason}"
-
-
-#: The lock file of a folder held by a live run (:func:`lock_folder`).
-LOCK = ".lock"
-
-
-def lock_folder(folder: str | Path) -> int:
-    """Hold ``folder`` (which must exist) for this process: an exclusive ``flock`` on ``folder/.lock``,
-    released by the OS when the process ends however it ends, so a killed run's lock is simply taken over.
-    Returns the file descriptor (close it to release). A folder held by a live process is refused in one
-    line naming that process's id."""
-    d = Path(folder)
-    fd = os.open(d / LOCK, os.O_RDWR | os.O_CREAT, umask_mode())
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
-        os.close(fd)
-        raise ValueError(f"{d}: in use by a live run (process {holder}); wait for it to finish or use "
-                         f"another --out") from None
-    os.ftruncate(fd, 0)
-    os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
-    return fd

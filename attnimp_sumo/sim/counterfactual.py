@@ -52,7 +52,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import math
-import tempfile
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
@@ -317,7 +316,9 @@ def run_scenario(sumocfg: str | Path, seed: int, scenes: Sequence[SceneSpec], *,
     extra = simmod.EXACT_STATE_OPTIONS if load else ()
     outcomes: list[SceneOutcome] = []
     order = sorted(scenes, key=lambda s: (s.t0, s.ego_id))
-    with tempfile.TemporaryDirectory(prefix="attnimp-cf-") as tmp, \
+    from attnimp_sumo.common.files import process_temp_dir
+
+    with process_temp_dir("attnimp-cf-") as tmp, \
             simmod.SumoSession(sumocfg, seed=seed, sim=sim, extra=extra) as session:
         v_max = session.network_max_speed()
         reach = scene_cfg.radius + cfg.prune_reach * horizon_s * v_max  # the pruning bound R [m]
@@ -364,6 +365,13 @@ def _run_scene(session: simmod.SumoSession, spec: SceneSpec, live: LiveScene, st
                fault: Fault | None, state_file: Path | None,
                on_start: Callable[[SceneSpec, int], None] | None,
                on_branch: Callable[[], None] | None, reach: float = 0.0, dt: float = 0.1) -> SceneOutcome:
+    present = set(session.vehicle_ids())
+    for name, ids in extra_sets:  # a typo in a removal set would read as "no effect": the scene fails instead
+        missing = [v for v in ids if v not in present]
+        if missing:
+            return SceneOutcome(spec, [], error=f"removal set {name!r} names vehicle {missing[0]!r}, which is not "
+                                                f"in the simulation at t0 = {spec.t0:g} s", placebo_id=live.placebo_id,
+                                num_agents=len(live.agent_ids))
     branches = scene_branches(live, cfg, extra_sets, spec.scene_id)
     if on_start:
         on_start(spec, len(branches))

@@ -39,7 +39,7 @@ def test_the_model_scorers_take_the_rules_from_the_one_registry_with_the_configs
 
 # ------------------------------------------------------------------------------ model side
 
-torch = pytest.importorskip("torch")
+torch = pytest.importorskip("torch", reason="torch is not installed (a dependency of attnimp-sumo)")
 
 SMALL = dict(hidden=16, actor_channels=(8, 16), num_modes=3, mapnet_blocks=1, m2m_blocks=1, heads=2,
              dilation_scales=(1, 2, 4))

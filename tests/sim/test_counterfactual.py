@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
+import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -379,3 +381,45 @@ def test_an_off_route_placebo_skips_vehicles_on_the_routes_ahead_of_the_ego_and_
     off = cf.live_scene(s, "ego", SCENE, 8.0, 14.0, off_route=True)
     assert off.placebo_id == "far_off"
     assert cf.placebo_blocked_edges(s, ("ego", "near")) == {"e0", "e1", "e_far"}
+
+
+def test_a_removal_set_and_remove_all_delete_every_vehicle_they_list(grid: Path,
+                                                                      fork_outcomes: list[cf.SceneOutcome]) -> None:
+    """Every listed vehicle is absent at every recorded step of its branch (not only the first one)."""
+    o = max(fork_outcomes, key=lambda o: o.num_agents)
+    loo = [r["removed_ids"][0] for r in o.rows if r["branch"] == "loo"]
+    assert len(loo) >= 3, "the grid's busiest scene has too few agents for this test"
+    (got,) = run(grid, [o.spec], cfg=dataclasses.replace(CF, record_agents=True),
+                 removal_sets={o.spec.scene_id: [("three", loo[:3])]})
+    ctrl = got.rows[0]
+    for branch in ("remove_all", "set:three"):
+        row = next(r for r in got.rows if r["branch"] == branch)
+        assert len(row["removed_ids"]) >= 3, (branch, row["removed_ids"])
+        for vid in row["removed_ids"]:
+            k = ctrl["agent_ids"].index(vid)
+            assert ctrl["agent_valid"][k].any(), (branch, vid)  # it is there in the control...
+            assert not row["agent_valid"][k].any(), (branch, vid)  # ...and nowhere in the branch
+
+
+def test_a_removal_set_naming_a_vehicle_not_there_fails_its_scene_with_the_reason(
+        grid: Path, fork_outcomes: list[cf.SceneOutcome]) -> None:
+    o = next(o for o in fork_outcomes if o.num_agents >= 1)
+    loo = [r["removed_ids"][0] for r in o.rows if r["branch"] == "loo"]
+    (got,) = run(grid, [o.spec], removal_sets={o.spec.scene_id: [("typo", [loo[0], "car-typo"])]})
+    assert got.rows == [] and "'car-typo'" in got.error and "removal set 'typo'" in got.error
+
+
+def test_a_killed_runs_temporary_folder_is_removed_by_the_next_run(grid: Path, grid_scenes: list[cf.SceneSpec],
+                                                                    tmp_path: Path, monkeypatch) -> None:
+    import tempfile
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    stale = tmp_path / f"attnimp-cf-{dead.pid}-abc"
+    stale.mkdir()
+    live = tmp_path / f"attnimp-cf-{os.getpid()}-other"  # a live process's: kept
+    live.mkdir()
+    run(grid, grid_scenes[:1], cfg=dataclasses.replace(CF, leave_one_out=False))
+    assert not stale.exists() and live.exists()
+    assert sorted(q.name for q in tmp_path.iterdir()) == [live.name]  # its own folder is gone too

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import dataclasses
 
+from attnimp_sumo.common.config import checked as _checked
+
 FORMAT = "attnimp-supervised-scorer"
 FORMAT_VERSION = 1
 #: Bumped whenever :func:`scene_features` changes what a column means (a cache of another version is rebuilt).
@@ -69,3 +71,6 @@ class SupervisedConfig:
             raise ValueError("supervised.lr must be > 0 and supervised.weight_decay >= 0")
         if not 0 < self.val_share < 1:
             raise ValueError(f"supervised.val_share: expected in (0, 1), got {self.val_share}")
+
+
+_checked("supervised")(SupervisedConfig)  # type and finiteness of every value first (common.config.checked)

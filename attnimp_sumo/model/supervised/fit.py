@@ -118,7 +118,9 @@ def fit(rows_fit: Rows, rows_val: Rows, floor: float, cfg: SupervisedConfig, sta
     history: list[dict[str, Any]] = []
     best, best_epoch, best_state, epoch0 = -math.inf, -1, None, 0
     if state_path is not None and state_path.is_file():
-        st = torch.load(state_path, map_location="cpu", weights_only=False)
+        from attnimp_sumo.model.checkpoints import read_torch_file
+
+        st = read_torch_file(state_path, "scorer training state")
         net.load_state_dict(st["net"])
         opt.load_state_dict(st["opt"])
         history, best, best_epoch, best_state, epoch0 = (st["history"], st["best"], st["best_epoch"], st["best_state"],

@@ -5,7 +5,6 @@ score --supervised`` uses it (:class:`SupervisedScorer`) and its checkpoint I/O 
 from __future__ import annotations
 
 import dataclasses
-import os
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -99,16 +98,9 @@ def save_scorer(path: str | Path, net: ScorerNet, cfg: SupervisedConfig, meta: d
 
 
 def _atomic_torch_save(obj: Any, p: Path) -> None:
-    from attnimp_sumo.common.files import tmp_prefix
+    from attnimp_sumo.model.checkpoints import save_plain
 
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(f"{tmp_prefix(p.name)}part.tmp")
-    try:
-        torch.save(obj, tmp)
-        os.replace(tmp, p)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    save_plain(obj, p)
 
 
 def load_scorer(path: str | Path) -> SupervisedScorer:
