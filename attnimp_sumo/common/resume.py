@@ -1,10 +1,11 @@
 """The one rule of a resumable ``--out``: a folder resumes only the run whose config it recorded.
 
 Every stage that resumes (``attnimp counterfactual`` and ``cosim`` through ``sim.runner.out_folder``,
-``attnimp train-scorer``, a study of ``attnimp demo`` / ``experiment``, a suite's runs) records what makes
-its results in the folder (``config.toml``, ``study.toml``, ``run.toml``) and, when the folder exists,
-compares that record with this run's: equal resumes, different is refused in one line naming the file, the
-first section that differs and its keys (:func:`check_same_config`). What counts (which sections, defaults
+``attnimp train-scorer``, a suite's runs) records what makes its results in the folder (``config.toml``,
+``run.toml``) and, when the folder exists, compares that record with this run's: equal resumes, different
+is refused in one line naming the file, the first section that differs and its keys
+(:func:`check_same_config`). A study (``attnimp demo`` / ``experiment``) goes further, per stage: a change
+that reaches only stages not run yet, or the report, resumes (``pipeline._resumable_change``). What counts (which sections, defaults
 of keys a later version added) is the caller's normalisation of both sides. No torch, no libsumo.
 """
 
