@@ -222,9 +222,9 @@ def test_a_killed_run_resumes_to_the_same_weights_without_recomputing_features(t
     def no_features(*a, **k):
         raise AssertionError("features recomputed on resume")
 
-    from attnimp_sumo.model.supervised import fit as sup_fit
+    from attnimp_sumo.model.supervised import training as sup_training
 
-    monkeypatch.setattr(sup_fit, "compute_features", no_features)  # where the training reads it
+    monkeypatch.setattr(sup_training, "compute_features", no_features)  # where the training reads it
     capsys.readouterr()
     assert main(args) == 0
     assert "resumed after epoch 6" in capsys.readouterr().err

@@ -39,7 +39,7 @@ any ``--checkpoint`` of ``attnimp score``.
 
 The package, one concept a module: ``config`` (SceneScorerConfig, the format), ``network`` (the trunk and
 head, the pair features), ``checkpoint`` (the scene settings it was trained on, its checkpoint I/O, the
-scorer as ``attnimp score`` uses it), ``labels`` (placebo rates, the labelled scenes) and ``fit`` (the loss,
+scorer as ``attnimp score`` uses it), ``labels`` (placebo rates, the labelled scenes) and ``training`` (the loss,
 the training loop and ``train_scene_scorer``). Everything is importable from here."""
 
 from __future__ import annotations
@@ -63,14 +63,6 @@ from attnimp_sumo.model.scene_scorer.config import (  # noqa: F401
     TRUNKS,
     SceneScorerConfig,
 )
-from attnimp_sumo.model.scene_scorer.fit import (  # noqa: F401
-    Log,
-    _batch,
-    batch_loss,
-    fit,
-    predict,
-    train_scene_scorer,
-)
 from attnimp_sumo.model.scene_scorer.labels import (  # noqa: F401
     Labelled,
     load_labelled,
@@ -82,4 +74,12 @@ from attnimp_sumo.model.scene_scorer.network import (  # noqa: F401
     build_net,
     num_parameters,
     pair_features,
+)
+from attnimp_sumo.model.scene_scorer.training import (  # noqa: F401
+    Log,
+    _batch,
+    batch_loss,
+    fit,
+    predict,
+    train_scene_scorer,
 )

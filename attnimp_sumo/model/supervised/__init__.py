@@ -50,7 +50,7 @@ another predictor, or a dataset without one of those features, is refused in one
 The package, one concept a module: ``config`` (SupervisedConfig, the checkpoint format), ``features``
 (what the scorer reads of a scene and its predictor), ``network`` (ScorerNet, the checkpoint I/O, the
 scorer as used by ``attnimp score``), ``labels`` (the leave-one-out labels, the floor, the scenario split)
-and ``fit`` (the loss, the training loop and ``train_scorer``, the whole command). Everything is importable
+and ``training`` (the loss, the training loop and ``train_scorer``, the whole command). Everything is importable
 from here."""
 
 from __future__ import annotations
@@ -74,15 +74,6 @@ from attnimp_sumo.model.supervised.features import (  # noqa: F401
     predictor_digest,
     scene_features,
 )
-from attnimp_sumo.model.supervised.fit import (  # noqa: F401
-    Rows,
-    _label_rows,
-    fit,
-    listnet_loss,
-    plan,
-    predict_rows,
-    train_scorer,
-)
 from attnimp_sumo.model.supervised.labels import (  # noqa: F401
     check_same_scene_config,
     read_counterfactuals,
@@ -96,5 +87,14 @@ from attnimp_sumo.model.supervised.network import (  # noqa: F401
     load_scorer,
     num_parameters,
     save_scorer,
+)
+from attnimp_sumo.model.supervised.training import (  # noqa: F401
+    Rows,
+    _label_rows,
+    fit,
+    listnet_loss,
+    plan,
+    predict_rows,
+    train_scorer,
 )
 from attnimp_sumo.scoring.ranking import ranking_summary, scene_metrics  # noqa: E402, F401 - the metrics
