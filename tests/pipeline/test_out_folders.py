@@ -15,6 +15,7 @@ import pytest
 from attnimp_sumo.cli import main
 from attnimp_sumo.common import files
 from attnimp_sumo.sim import recorder
+from sumo_scenarios import files as bottom_files
 
 TINY = Path(__file__).resolve().parents[2] / "sumo_scenarios" / "tiny"
 
@@ -70,7 +71,7 @@ def test_a_second_simulate_on_a_live_out_is_refused_and_the_first_run_is_kept(tm
 
 
 def test_simulate_files_follow_the_umask_and_a_finished_run_is_named_as_such(tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr(files, "_UMASK", 0o077)
+    monkeypatch.setattr(bottom_files, "_UMASK", 0o077)  # where umask_mode reads it (the bottom layer)
     out = tmp_path / "run"
     code, err = _simulate(capsys, out)
     assert code == 0, err
