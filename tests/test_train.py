@@ -239,3 +239,20 @@ def test_shipped_checkpoint_loads_strictly_and_reproduces_its_recorded_metrics(k
             for h in ("3s", "8s"):
                 for m in ("minADE", "minFDE", "ADE1", "FDE1", "miss"):
                     assert abs(got[name][group][h][m] - want[name][group][h][m]) <= 1e-3, (name, group, h, m)
+
+
+def test_a_trained_checkpoint_records_the_networks_of_its_training_and_validation_runs(tmp_path):
+    ds = write_synthetic_dataset(tmp_path / "ds", {"train": 4, "val": 2, "test": 2})
+    runs = [{"run": "r1", "split": "train", "net_sha256": "a" * 64}, {"run": "r2", "split": "train", "net_sha256": "b" * 64},
+            {"run": "r3", "split": "val", "net_sha256": "c" * 64}, {"run": "r4", "split": "test", "net_sha256": "d" * 64},
+            {"run": "r5", "split": "train", "net_sha256": ""}]
+    (ds / "build_report.json").write_text(json.dumps({"runs": runs}))
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(
+        "[model]\nhidden = 16\nactor_channels = [8, 16]\nmapnet_blocks = 1\nm2m_blocks = 1\nheads = 2\n"
+        "dilation_scales = [1, 2]\n[train]\nepochs = 1\nbatch_size = 2\n"
+    )
+    assert main(["train", "--config", str(cfg), "--dataset", str(ds), "--out", str(tmp_path / "run"), "--quiet"]) == 0
+    for name in ("best.pt", "last.pt"):
+        nets = read_checkpoint(tmp_path / "run" / name)[1]["networks"]
+        assert nets == {"training": ["a" * 64, "b" * 64], "validation": ["c" * 64]}, name

@@ -48,9 +48,12 @@ def config_dict(cfg: Any) -> dict[str, Any]:
 def save_checkpoint(path: str | Path, model: Predictor, train_cfg: TrainConfig | None = None,
                     optimizer: torch.optim.Optimizer | None = None, scheduler: Any = None, epoch: int = 0,
                     metrics: dict[str, Any] | None = None, best: float = math.inf,
-                    history: list[dict[str, Any]] | None = None, partial: dict[str, Any] | None = None) -> None:
+                    history: list[dict[str, Any]] | None = None, partial: dict[str, Any] | None = None,
+                    networks: dict[str, list[str]] | None = None) -> None:
     """Write a checkpoint atomically (temporary name, then rename). ``partial``: the progress of an epoch
-    saved before its end (steps done, running loss sums, elapsed time), for a mid-epoch resume."""
+    saved before its end (steps done, running loss sums, elapsed time), for a mid-epoch resume.
+    ``networks``: {"training": [...], "validation": [...]} network hashes of the maps it was trained and
+    validated on (:func:`dataset_networks`; the benchmark protocol, docs/DESIGN.md 4.12a)."""
     payload = {
         "format": FORMAT, "format_version": FORMAT_VERSION,
         "model_config": config_dict(model.cfg),
@@ -61,7 +64,24 @@ def save_checkpoint(path: str | Path, model: Predictor, train_cfg: TrainConfig |
         "epoch": epoch, "metrics": metrics or {}, "best": best, "history": history or [],
         "partial": partial,
     }
+    if networks is not None:
+        payload["networks"] = {k: sorted(v) for k, v in networks.items()}
     save_plain(payload, Path(path))
+
+
+def dataset_networks(dataset: str | Path, train_split: str = "train", val_split: str = "val") -> dict[str, list[str]]:
+    """The network hashes of a dataset's runs by role, from its ``build_report.json`` (each run's
+    ``net_sha256``; runs without one, e.g. of a gzipped net or of an older build, are left out)."""
+    import json
+
+    p = Path(dataset) / "build_report.json"
+    try:
+        runs = json.loads(p.read_text(encoding="utf-8")).get("runs", [])
+    except (OSError, ValueError):
+        return {"training": [], "validation": []}
+    pick = {"training": train_split, "validation": val_split}
+    return {role: sorted({str(r["net_sha256"]) for r in runs if r.get("split") == split and r.get("net_sha256")})
+            for role, split in pick.items()}
 
 
 def plain(obj: Any, where: str = "checkpoint") -> Any:

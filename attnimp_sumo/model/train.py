@@ -33,7 +33,7 @@ from attnimp_sumo.common import config as cfgmod
 from attnimp_sumo.common.config import ModelConfig, TrainConfig
 from attnimp_sumo.common.scene import Scene
 from attnimp_sumo.model.batch import Batch, collate
-from attnimp_sumo.model.checkpoints import read_checkpoint, save_checkpoint
+from attnimp_sumo.model.checkpoints import dataset_networks, read_checkpoint, save_checkpoint
 from attnimp_sumo.model.network import ModelOutput, Predictor, build_model
 from attnimp_sumo.model.pairs import BranchPool, pair_loss
 
@@ -192,6 +192,8 @@ def fit(model_cfg: ModelConfig, train_cfg: TrainConfig, train_scenes: Sequence[S
     if (train_cfg.branch_datasets or train_cfg.branch_groups) and pool is None:
         raise ValueError("train: [train] branch_datasets / branch_groups are set; fit needs their pool "
                          "(pairs.load_pool)")
+    nets = (dataset_networks(train_cfg.dataset, train_cfg.train_split, train_cfg.val_split)
+            if train_cfg.dataset else None)  # recorded in every checkpoint: the maps it saw
     torch.manual_seed(train_cfg.seed)
     model = build_model(model_cfg, seed=train_cfg.seed)
     if train_cfg.init_checkpoint and not resume:
@@ -256,7 +258,8 @@ def fit(model_cfg: ModelConfig, train_cfg: TrainConfig, train_scenes: Sequence[S
                     and s + 1 < steps:
                 save_checkpoint(out / "last.pt", model, train_cfg, opt, sched, epoch, history[-1] if history else {},
                                 best, history, partial={"step": s + 1, "sums": sums, "n": n,
-                                                        "elapsed_s": time.perf_counter() - t_start})
+                                                        "elapsed_s": time.perf_counter() - t_start},
+                                networks=nets)
                 saved_at = time.perf_counter()
         bar.close()
         rec: dict[str, Any] = {"epoch": epoch + 1, **{f"train_{k}": v / n for k, v in sums.items()},
@@ -279,9 +282,10 @@ def fit(model_cfg: ModelConfig, train_cfg: TrainConfig, train_scenes: Sequence[S
         stop = (timed_out or plateau) and epoch + 1 < train_cfg.epochs
         rec["stopped_early"] = stop
         rec["stop_reason"] = ("plateau" if plateau else "time_limit") if stop else ""
-        save_checkpoint(out / "last.pt", model, train_cfg, opt, sched, epoch + 1, rec, best, history)
+        save_checkpoint(out / "last.pt", model, train_cfg, opt, sched, epoch + 1, rec, best, history, networks=nets)
         if is_best:
-            save_checkpoint(out / "best.pt", model, train_cfg, None, None, epoch + 1, rec, best, history)
+            save_checkpoint(out / "best.pt", model, train_cfg, None, None, epoch + 1, rec, best, history,
+                            networks=nets)
         msg = " ".join(f"{k}={v:.4g}" for k, v in rec.items() if isinstance(v, float))
         tqdm.write(f"epoch {epoch + 1}: {msg}{' (best)' if is_best else ''}")
         if stop:
