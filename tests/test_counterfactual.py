@@ -33,12 +33,14 @@ _CACHE: dict[str, Path] = {}
 
 
 def make_grid(base: Path) -> Path:
-    """A 3x3 signalised grid with 150 s of medium demand (about 36 vehicles); made once per session."""
+    """A 3x3 signalised grid (even blocks, a traffic light at every junction) with 150 s of medium demand
+    (about 36 vehicles); made once per session."""
     if "grid" not in _CACHE:
         import sumo_scenarios
 
-        _CACHE["grid"] = Path(sumo_scenarios.generate("grid", 2, base / "grid", end=150.0, x_number=3, y_number=3,
-                                                      block_length=150.0, attach_length=60.0))
+        _CACHE["grid"] = Path(sumo_scenarios.generate("grid", 3, base / "grid", end=150.0, x_number=3, y_number=3,
+                                                      block_length=150.0, attach_length=60.0, block_jitter=0.0,
+                                                      tls_share=1.0, right_before_left_share=0.0))
     return _CACHE["grid"]
 
 

@@ -15,6 +15,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
+import sumo_scenarios
 from attnimp_sumo.cli import main as cli_main
 from attnimp_sumo.common.config import CounterfactualConfig, RunnerConfig
 from attnimp_sumo.sim import runner, sampler
@@ -206,7 +207,8 @@ def test_unknown_ego_in_scenes_file_fails_that_scene_with_one_line(grid: Path, t
                                                                    capsys: pytest.CaptureFixture[str]) -> None:
     f = tmp_path / "scenes.csv"
     name = runner.resolve_source(grid).scenario
-    pd.DataFrame([{"scene_id": f"{name}/s2/t0000300/ghost", "scenario": name, "seed": 2, "t0": 30.0,
+    seed = int(sumo_scenarios.read_manifest(grid)["scenario"]["seed"])  # a scenario folder runs with its own seed
+    pd.DataFrame([{"scene_id": f"{name}/s{seed}/t0000300/ghost", "scenario": name, "seed": seed, "t0": 30.0,
                    "ego_id": "ghost"}]).to_csv(f, index=False)
     rc = cli_main(["counterfactual", str(grid), "--scenes-file", str(f), "--out", str(tmp_path / "o"),
                    "--config", str(config_file), "--no-progress", "--workers", "1"])
