@@ -72,8 +72,9 @@ def test_which_scores_files_are_joined(tmp_path: Path) -> None:
     assert [p.name for p in study_scores(d)] == ["scores-lanegcn.parquet"]
     assert [Path(p).name for p in open_study(d).scores_paths] == ["scores-lanegcn.parquet"]
     assert [p.name for p in study_scores(d, ["other"])] == ["scores-other.parquet"]
-    # two files scoring the same scenes with the same kind do not join (one line naming the file)
-    with pytest.raises(ValueError, match="scored twice"):
+    # two files scoring the same scenes with the same kind and no checkpoint names to tell them apart do not
+    # join (one line naming the file)
+    with pytest.raises(ValueError, match="scores-other.parquet: another scores file holds the A2A kind 'lanegcn'"):
         open_study(d, ["other", "lanegcn"])
 
 

@@ -57,7 +57,8 @@ def test_a_study_folder_of_another_config_is_refused(tmp_path: Path) -> None:
     from attnimp_sumo.common.config import write_config
 
     write_config(out / "study.toml", PRESETS["demo"].sections())
-    with pytest.raises(ValueError, match="another config"):
+    (out / "scenarios" / "bologna-pasubio").mkdir(parents=True)  # demo's Pasubio import ran (0-420 s, not 0-200 s)
+    with pytest.raises(ValueError, match="another config, and the change reaches the stage 'import pasubio'"):
         run_study(PRESETS["smallest"], out)
 
 
