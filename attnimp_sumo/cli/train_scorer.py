@@ -250,12 +250,10 @@ def run_scene(args: argparse.Namespace) -> int:
         },
     }
     if (out / "config.toml").is_file():
-        old = cfgmod.read_toml(out / "config.toml")
-        if old != resolved:
-            diff = next((f"[{s}] {k}" for s in resolved for k in resolved[s]
-                         if old.get(s, {}).get(k) != resolved[s][k]), "a section")
-            raise ValueError(f"{out}/config.toml: made with another {diff}; rerun with the same options and inputs to "
-                             f"resume, or give a new --out")
+        from attnimp_sumo.common.resume import check_same_config
+
+        check_same_config(out / "config.toml", cfgmod.read_toml(out / "config.toml"), resolved, "a train-scorer run",
+                          hint="rerun with the same options and inputs to resume, or give a new --out")
         if (out / "scene_scorer.pt").is_file() and (out / "metrics.json").is_file():
             print(f"train-scorer: {out} is complete ({out / 'scene_scorer.pt'}); nothing to do", file=sys.stderr)
             return 0
