@@ -177,8 +177,10 @@ def plan(study: Study, work: Path) -> list[Stage]:
     scen = work / "scenarios"
     stages: list[Stage] = []
     if s.suite_preset:
+        # only the splits the study runs (a test-tier study generates no training map), two at a time
         stages.append(Stage("scenarios", scen / "suite", ["scenarios", "suite", "--preset", s.suite_preset, "--out",
-                                                           str(scen / "suite")]))
+                                                           str(scen / "suite"), "--splits", ",".join(s.splits),
+                                                           "--workers", str(s.workers or os.cpu_count() or 1)]))
     for i, e in enumerate(s.entries()):
         stages.append(entry_stage(e, scen / e.name, "pasubio" if s.pasubio and i == 0 else e.name))
     return stages

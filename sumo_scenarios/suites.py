@@ -36,6 +36,7 @@ import os
 import shutil
 import sys
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import tomli_w
@@ -116,15 +117,28 @@ def _folder_name(e: SuiteEntry) -> str:
 
 
 def suite(out_dir: str | Path, preset: str = "default", *, end: float | None = None,
-          density: str | None = None, progress: bool = False) -> Path:
+          density: str | None = None, splits: Sequence[str] | None = None, workers: int = 1,
+          progress: bool = False) -> Path:
     """Generate the scenarios of ``preset`` into ``out_dir/<name>/`` and write ``out_dir/suite.toml``.
 
     end [s] / density override the preset's (a density override is refused for a preset whose entries
-    carry their own densities, such as ``large``). The folder appears only when complete.
+    carry their own densities, such as ``large``). splits: only the entries of these splits (None: all;
+    a study of the test tier needs no training map). workers: scenarios generated at a time (SUMO's
+    tools run as subprocesses, so threads suffice). The folder appears only when complete.
     """
     if preset not in PRESETS:
         raise ValueError(f"--preset: expected one of {sorted(PRESETS)}, got {preset!r}")
     pre = PRESETS[preset]
+    entries = pre.entries
+    if splits is not None:
+        unknown = sorted(set(splits) - {"train", "val", "test"})
+        if unknown or not splits:
+            raise ValueError(f"--splits: expected some of train, val, test, got {', '.join(splits) or 'none'}")
+        entries = tuple(e for e in entries if e.split in set(splits))
+        if not entries:
+            raise ValueError(f"--splits: preset {preset!r} has no scenario in {', '.join(splits)}")
+    if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
+        raise ValueError(f"--workers: expected an integer >= 1, got {workers!r}")
     end = float(pre.end if end is None else end)
     own = sorted({e.density for e in pre.entries if e.density is not None})
     if density is not None and own:
@@ -145,27 +159,35 @@ def suite(out_dir: str | Path, preset: str = "default", *, end: float | None = N
         if progress:
             from tqdm import tqdm
 
-            bar = tqdm(total=len(pre.entries), desc="scenarios", unit="scn", file=sys.stderr)
-        for e in pre.entries:
-            folder_name = _folder_name(e)
-            d = parts / folder_name
+            bar = tqdm(total=len(entries), desc="scenarios", unit="scn", file=sys.stderr)
+
+        def make(e: SuiteEntry) -> SuiteEntry:
+            d = parts / _folder_name(e)
             if not _complete_part(d, e, end, e.density or density):
                 shutil.rmtree(d, ignore_errors=True)
                 generate(e.family, e.seed, d, e.density or density, end=end, split=e.split)
-            name = read_manifest(d)["scenario"]["name"]
-            row = {"name": name, "family": e.family, "seed": e.seed, "split": e.split, "dir": folder_name}
-            if e.density is not None:
-                row["density"] = e.density
-            rows.append(row)
-            if bar is not None:
-                bar.set_postfix_str(name)
-                bar.update(1)
+            return e
+
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            # in the preset's order whatever finishes first: suite.toml lists the entries as the preset does
+            for e in pool.map(make, entries):
+                folder_name = _folder_name(e)
+                name = read_manifest(parts / folder_name)["scenario"]["name"]
+                row = {"name": name, "family": e.family, "seed": e.seed, "split": e.split, "dir": folder_name}
+                if e.density is not None:
+                    row["density"] = e.density
+                rows.append(row)
+                if bar is not None:
+                    bar.set_postfix_str(name)
+                    bar.update(1)
         if bar is not None:
             bar.close()
         for r in rows:
             os.replace(parts / r["dir"], tmp / r["dir"])
-        head = {"suite": {"preset": preset, "density": "mixed" if own else density, "end": end,
-                          "sumo_version": _sumo.sumo_version()}}
+        head: dict = {"suite": {"preset": preset, "density": "mixed" if own else density, "end": end,
+                                "sumo_version": _sumo.sumo_version()}}
+        if splits is not None:
+            head["suite"]["splits"] = [s for s in ("train", "val", "test") if s in set(splits)]
         text = tomli_w.dumps(head) + "".join(f"\n[[scenario]]\n{tomli_w.dumps(r)}" for r in rows)
         (tmp / SUITE_FILE).write_text(text, encoding="utf-8")
     shutil.rmtree(parts, ignore_errors=True)

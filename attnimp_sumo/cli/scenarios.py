@@ -64,6 +64,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--density", default=None,
                    help="override the preset's density (not for a preset that mixes densities, like large)")
     s.add_argument("--config", type=Path, default=None, help="TOML with a [suite] table (preset, end, density)")
+    s.add_argument("--splits", default=None, metavar="SPLIT[,SPLIT]",
+                   help="only the scenarios of these splits, comma-separated (default: all; e.g. test for a "
+                        "study of the test tier)")
+    s.add_argument("--workers", type=int, default=1, help="scenarios generated at a time (default 1)")
     s.set_defaults(func=_suite)
 
     m = ssub.add_parser("measure", help="write the measured density of a suite's scenes into its suite.toml",
@@ -157,7 +161,9 @@ def _suite(a: argparse.Namespace) -> int:
     cfg = read_toml(a.config).get("suite", {}) if a.config else {}
     out = sumo_scenarios.suite(a.out, a.preset if a.preset != "default" else cfg.get("preset", "default"),
                                end=a.end if a.end is not None else cfg.get("end"),
-                               density=a.density or cfg.get("density"), progress=True)
+                               density=a.density or cfg.get("density"),
+                               splits=[x.strip() for x in a.splits.split(",")] if a.splits is not None else None,
+                               workers=a.workers, progress=True)
     rows = sumo_scenarios.read_suite(out)
     counts = {s: sum(r["split"] == s for r in rows) for s in ("train", "val", "test")}
     print(f"{len(rows)} scenarios ({', '.join(f'{k} {v}' for k, v in counts.items())}): {out / 'suite.toml'}")
