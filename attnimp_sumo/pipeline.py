@@ -35,6 +35,7 @@ import tomli_w
 from attnimp_sumo.common.config import (
     CounterfactualConfig,
     HorizonConfig,
+    ReportConfig,
     SamplingConfig,
     ScenarioEntry,
     SceneConfig,
@@ -71,6 +72,7 @@ class Study:
     sampling: SamplingConfig = SamplingConfig()
     scene: SceneConfig = SceneConfig()
     counterfactual: CounterfactualConfig = CounterfactualConfig()
+    report: ReportConfig = ReportConfig()  # the report stage's [report] (headline attention chosen on val, ...)
 
     def sections(self, *names: str) -> dict[str, object]:
         """The named sections (all by default), ready for ``write_config``."""
@@ -82,6 +84,7 @@ STAGE_SECTIONS: dict[str, tuple[str, ...]] = {
     "simulate": ("sim", "horizon", "sampling"),
     "dataset": ("horizon", "scene"),
     "counterfactual": ("sim", "horizon", "scene", "sampling", "counterfactual"),
+    "report": ("report",),
 }
 
 
@@ -101,7 +104,8 @@ PRESETS: dict[str, Study] = {
 
 
 def load_study(path: str | Path) -> Study:
-    """A study TOML: [study] (with its [[study.scenario]] entries) [sim] [horizon] [sampling] [scene] [counterfactual]; a
+    """A study TOML: [study] (with its [[study.scenario]] entries) [sim] [horizon] [sampling] [scene] [counterfactual]
+    [report]; a
     preset name is also accepted. Entry paths are relative to the TOML's folder (resolved here), and every
     entry is checked (:func:`check_scenarios`): a bad one is one ValueError line."""
     if str(path) in PRESETS:
@@ -222,7 +226,8 @@ def later_stages(study: Study, work: Path, train: bool = False) -> list[Stage]:
             argv += ["--end", repr(float(end))]
         stages.append(Stage(f"simulate {name}", run, argv, group="simulate"))
     judged = work / JUDGED_FILE
-    if s.readouts != "all":  # the scenes the counterfactual stage judges get every read-out, the rest s.readouts
+    if s.readouts != "all" or s.score_scenes == "judged":
+        # the scenes the counterfactual stage judges get every read-out, the rest s.readouts (or no score)
         stages.append(Stage("judged scenes", judged, ["(in process) write", str(judged)],
                             action=lambda: write_judged(judged, run_dirs, s.scenes_per_run)))
     cf = work / "counterfactuals"
@@ -250,13 +255,15 @@ def later_stages(study: Study, work: Path, train: bool = False) -> list[Stage]:
         out = work / f"scores-{name}.parquet"
         scores.append(out)
         extra = ["--supervised", str(checkpoint_path(s.supervised))] if s.supervised and i == 0 and not train else []
-        if s.readouts != "all":
+        if s.score_scenes == "judged":
+            extra += ["--scenes-file", str(judged)]
+        elif s.readouts != "all":
             extra += ["--readouts", s.readouts, "--judged", str(judged)]
         stages.append(Stage(f"score {name}", out, ["score", "--checkpoint", str(ck), "--dataset", str(dataset),
                                                     "--out", str(out), "--threads", "1", *extra], group="score"))
     report = work / "report"
     rep_argv = ["report", "--counterfactuals", str(cf), "--out", str(report), "--bootstrap", str(s.bootstrap),
-                "--dataset", str(dataset)]
+                "--dataset", str(dataset), "--config", str(cfgs["report"])]
     for sc in scores:
         rep_argv += ["--scores", str(sc)]
     if s.external:  # docs/av2.md: the export, every predictor on it (shipped and external), into the report
@@ -416,7 +423,8 @@ def stage_plan_text(study: Study, train: bool = False) -> str:
         f"[plan]   counterfactual: re-simulates {per_run} ({'all' if not s.scenes_per_run else 'the judged'} "
         f"scenes) as soon as the runs exist, beside the dataset and score stages",
         "[plan]   dataset: one scene per branch point of every run",
-        f"[plan]   score ({', '.join(ckpts)}): {readouts_plan(s.readouts, per_run)}",
+        f"[plan]   score ({', '.join(ckpts)}): " + (f"only the judged scenes ({per_run}), every read-out"
+                                                     if s.score_scenes == "judged" else readouts_plan(s.readouts, per_run)),
         "[plan]   report: when the scores and the counterfactuals are both done",
     ])
 
@@ -525,23 +533,19 @@ def study_record(study: Study) -> dict[str, Any]:
     return _without_empty_entries(to_dict(study.sections()))
 
 
+#: [study] options added after the first studies ran, at their defaults: not written to a study's
+#: record, so folders made before each option existed still resume.
+_LATER_STUDY_DEFAULTS: dict[str, Any] = {"scenario": [], "supervised": "", "readouts": "report", "external": [],
+                                         "shared_maps": False, "score_scenes": "all"}
+
+
 def _without_empty_entries(data: dict[str, Any]) -> dict[str, Any]:
-    # A default [counterfactual] is not written either: folders made before the section existed still resume.
-    if data.get("counterfactual") in (None, to_dict(CounterfactualConfig())):
-        data = {k: v for k, v in data.items() if k != "counterfactual"}
+    # A default [counterfactual] or [report] is not written either, for the same reason.
+    for name, default in (("counterfactual", CounterfactualConfig()), ("report", ReportConfig())):
+        if data.get(name) in (None, to_dict(default)):
+            data = {k: v for k, v in data.items() if k != name}
     sec = data.get("study")
-    if isinstance(sec, dict) and sec.get("scenario") == []:
-        sec = {k: v for k, v in sec.items() if k != "scenario"}
+    if isinstance(sec, dict):
+        sec = {k: v for k, v in sec.items() if k not in _LATER_STUDY_DEFAULTS or v != _LATER_STUDY_DEFAULTS[k]}
         data = {**data, "study": sec}
-    if isinstance(sec, dict) and sec.get("supervised") == "":  # folders made before the option existed resume
-        sec = {k: v for k, v in sec.items() if k != "supervised"}
-        data = {**data, "study": sec}
-    if isinstance(sec, dict) and sec.get("readouts") == "report":  # the default: folders made before it resume
-        sec = {k: v for k, v in sec.items() if k != "readouts"}
-        data = {**data, "study": sec}
-    if isinstance(sec, dict) and sec.get("external") == []:  # likewise for [study] external
-        sec = {k: v for k, v in sec.items() if k != "external"}
-        data = {**data, "study": sec}
-    if isinstance(sec, dict) and sec.get("shared_maps") is False:  # likewise for [study] shared_maps
-        data = {**data, "study": {k: v for k, v in sec.items() if k != "shared_maps"}}
     return data

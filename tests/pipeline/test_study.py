@@ -5,6 +5,7 @@ refused in one line before anything is written; the presets plan exactly the sta
 from __future__ import annotations
 
 import dataclasses
+import os
 import hashlib
 import shutil
 import tomllib
@@ -24,6 +25,7 @@ from attnimp_sumo.pipeline import (
     later_stages,
     load_study,
     plan,
+    stage_plan_text,
     run_study,
     study_record,
 )
@@ -365,7 +367,8 @@ def test_the_smallest_preset_plans_the_stages_it_always_planned(tmp_path: Path) 
     sim = ["--config", str(cfgs / "simulate.toml")]
     assert got == [
         ("scenarios", w / "scenarios" / "suite", ["scenarios", "suite", "--preset", "demo", "--out",
-                                                  str(w / "scenarios" / "suite")], False, ""),
+                                                  str(w / "scenarios" / "suite"), "--splits", "test", "--workers",
+                                                  str(os.cpu_count() or 1)], False, ""),
         ("import pasubio", w / "scenarios" / "bologna-pasubio", [
             "scenarios", "import", str(builtin_scenario_cfg("bologna-pasubio")), "--out",
             str(w / "scenarios" / "bologna-pasubio"), "--name", "bologna-pasubio", "--begin", "0.0", "--end", "200.0"],
@@ -388,7 +391,8 @@ def test_the_smallest_preset_plans_the_stages_it_always_planned(tmp_path: Path) 
             str(w / "judged-scenes.parquet")], False, "score"),
         ("report", w / "report" / "index.html", [
             "report", "--counterfactuals", str(w / "counterfactuals"), "--out", str(w / "report"), "--bootstrap", "50",
-            "--dataset", str(w / "dataset"), "--scores", str(w / "scores-lanegcn.parquet")], False, ""),
+            "--dataset", str(w / "dataset"), "--config", str(cfgs / "report.toml"), "--scores",
+            str(w / "scores-lanegcn.parquet")], False, ""),
     ]
     stages = later_stages(study, w, train=False)
     assert [st.name for st in stages if st.background] == ["counterfactual"]
@@ -401,6 +405,15 @@ def test_the_smallest_preset_plans_the_stages_it_always_planned(tmp_path: Path) 
     argv = {st.name: st.argv for st in later_stages(every, w, train=False)}  # as before the option existed
     assert "judged scenes" not in argv and "--readouts" not in argv["score lanegcn"]
     assert "readouts" not in study_record(study)["study"] and study_record(every)["study"]["readouts"] == "all"
+    judged_only = dataclasses.replace(study, study=dataclasses.replace(study.study, score_scenes="judged"))
+    argv = {st.name: st.argv for st in later_stages(judged_only, w, train=False)}
+    assert argv["score lanegcn"][-2:] == ["--scenes-file", str(w / "judged-scenes.parquet")]
+    assert "--readouts" not in argv["score lanegcn"] and "judged scenes" in argv
+    assert "only the judged scenes (2 per run)" in stage_plan_text(judged_only)
+    assert "score_scenes" not in study_record(study)["study"]
+    assert study_record(judged_only)["study"]["score_scenes"] == "judged"
+    with pytest.raises(ValueError, match="study.score_scenes"):
+        dataclasses.replace(study.study, score_scenes="some")
 
 
 def test_a_supervised_scorer_is_scored_with_the_first_checkpoint_only(tmp_path: Path) -> None:

@@ -255,3 +255,21 @@ def test_measure_writes_rows_per_family_and_density_and_is_idempotent(
     assert cli_main(["scenarios", "measure", str(suite), "--runs", str(suite_runs["runs"]), "--dataset", str(ds)]) == 0
     assert (suite / "suite.toml").read_text() == first
     assert [r["name"] for r in sumo_scenarios.read_suite(suite)] == ["arterial-s1", "arterial-s2-dense", "grid-s1-heavy"]
+
+
+def test_a_suite_of_some_splits_generates_only_their_scenarios_in_the_presets_order_with_two_workers(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    three = suite_mod.Preset((suite_mod.SuiteEntry("arterial", 1, "train"), suite_mod.SuiteEntry("arterial", 2, "test"),
+                              suite_mod.SuiteEntry("arterial", 3, "val"), suite_mod.SuiteEntry("arterial", 4, "test")),
+                             end=60.0)
+    monkeypatch.setitem(suite_mod.PRESETS, "three_splits", three)
+    out = sumo_scenarios.suite(tmp_path / "t", preset="three_splits", splits=["test", "val"], workers=2)
+    rows = sumo_scenarios.read_suite(out)
+    assert [(r["name"], r["split"]) for r in rows] == [("arterial-s2", "test"), ("arterial-s3", "val"),
+                                                     ("arterial-s4", "test")]
+    assert sorted(p.name for p in out.iterdir() if p.is_dir()) == ["arterial-s2", "arterial-s3", "arterial-s4"]
+    assert tomllib.loads((out / "suite.toml").read_text())["suite"]["splits"] == ["val", "test"]
+    with pytest.raises(ValueError, match="--splits: expected some of train, val, test, got tset"):
+        sumo_scenarios.suite(tmp_path / "u", preset="three_splits", splits=["tset"])
+    with pytest.raises(ValueError, match="--workers"):
+        sumo_scenarios.suite(tmp_path / "w", preset="three_splits", workers=0)

@@ -110,6 +110,10 @@ class StudyConfig:
         every single model-side removal, all the report reads of them), "paper" (attention, baselines and the
         paper's top-k removals only: Table 1's pooled row and Table 1 as ranks then cover the judged scenes),
         "all" (saliency and the supervised scorer on every scene too, as before the option existed).
+    score_scenes: which scenes the score stages read: "all" (default: the model-side tables, Tables 1-3,
+        cover every scene of the study) or "judged" (only the scenes the counterfactual stage re-simulates,
+        ``attnimp score --scenes-file``: a study with many runs and a few judged scenes each scores a few
+        percent of its scenes; the model-side tables then cover the judged scenes).
     supervised: a supervised importance scorer (``attnimp train-scorer``: a shipped name such as
         "supervised", or a path; "" = none), added to the scores of the *first* checkpoint, the predictor it
         was trained with (``attnimp score --supervised``; another predictor is refused).
@@ -141,6 +145,7 @@ class StudyConfig:
     bootstrap: int = 1000
     supervised: str = ""
     readouts: str = "report"
+    score_scenes: str = "all"
     external: tuple[str, ...] = ()
     shared_maps: bool = False
     scenario: tuple[ScenarioEntry, ...] = ()
@@ -155,6 +160,8 @@ class StudyConfig:
             raise ValueError("study: scenes_per_run and workers must be >= 0, bootstrap >= 10")
         if not self.checkpoints:
             raise ValueError("study.checkpoints: expected at least one checkpoint")
+        if self.score_scenes not in ("all", "judged"):
+            raise ValueError(f"study.score_scenes: expected \"all\" or \"judged\", got {self.score_scenes!r}")
         if self.readouts not in ("paper", "report", "all"):
             raise ValueError(f"study.readouts: expected \"paper\", \"report\" or \"all\", got {self.readouts!r}")
         from sumo_scenarios.suites import PRESETS as SUITE_PRESETS
