@@ -56,7 +56,7 @@ from attnimp_sumo.entries import (
     entry_source,
     set_split,
 )
-from attnimp_sumo.stages import Stage, StageFailed, _run_all, _slug  # noqa: F401 - StageFailed: the study's error
+from attnimp_sumo.stages import Stage, StageFailed, _run_all, _slug, output_complete  # noqa: F401 - StageFailed: the study's error
 from attnimp_sumo.study_stages import JUDGED_FILE, StageTimes, readouts_plan, write_judged
 
 SHIPPED_CHECKPOINTS = Path(__file__).parent / "checkpoints"
@@ -470,7 +470,7 @@ def _resumable_change(have: dict[str, Any], study: Study, work: Path, train: boo
     before, now = stage_signatures(old, work, train), stage_signatures(study, work, train)
     rerun = set()
     for name, (output, made_of) in before.items():
-        if not output.exists() or now.get(name, (None, made_of))[1] == made_of:
+        if not output_complete(output) or now.get(name, (None, made_of))[1] == made_of:
             continue
         if name in REMADE_ON_CHANGE:
             rerun.add(name)

@@ -51,8 +51,17 @@ class Stage:
             raise ValueError(f"stage {self.name!r}: a stage with an action or a finish step cannot be grouped")
 
 
+def output_complete(path: Path) -> bool:
+    """Whether a stage's output is there: a file, or a folder holding something besides hidden entries. A
+    stage killed with -9 can leave its output folder holding only its hidden staging folder and lock
+    (``sumo_scenarios.folder.StagingDir``): that stage has not finished, and runs again."""
+    if path.is_dir():
+        return any(not p.name.startswith(".") for p in path.iterdir())
+    return path.exists()
+
+
 def _run(stage: Stage, log: Callable[[str], None], times: StageTimes | None = None) -> None:
-    if stage.output.exists() and not stage.resumes_itself:
+    if output_complete(stage.output) and not stage.resumes_itself:
         log(f"[skip] {stage.name}: {stage.output} exists")
     elif stage.action is not None:
         log(f"[run ] {stage.name}: {' '.join(stage.argv)}")
@@ -93,7 +102,7 @@ def _run_side_by_side(stages: list[Stage], at_once: int, logs: Path, log: Callab
     fails the others still finish (their outputs stay valid), then StageFailed names it with its last words."""
     todo = []
     for st in stages:
-        if st.output.exists() and not st.resumes_itself:
+        if output_complete(st.output) and not st.resumes_itself:
             log(f"[skip] {st.name}: {st.output} exists")
         else:
             todo.append(st)
@@ -163,7 +172,7 @@ def _run_all(stages: list[Stage], at_once: int, logs: Path, log: Callable[[str],
                 _wait_background(background, log, times)
             if stages[i].background:
                 st = stages[i]
-                if st.output.exists() and not st.resumes_itself:
+                if output_complete(st.output) and not st.resumes_itself:
                     log(f"[skip] {st.name}: {st.output} exists")
                 else:
                     logs.mkdir(parents=True, exist_ok=True)

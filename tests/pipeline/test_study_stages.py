@@ -115,3 +115,20 @@ def test_the_stage_plan_states_the_read_outs_of_each_stage() -> None:
     text = pipeline.stage_plan_text(pipeline.PRESETS["demo"])
     assert "counterfactual: re-simulates 20 per run" in text
     assert "every read-out" in text and "judged" in text and "report: when the scores and the counterfactuals" in text
+
+
+def test_a_stage_killed_inside_its_staging_folder_runs_again_on_the_rerun(tmp_path: Path, monkeypatch) -> None:
+    # kill -9 of `scenarios suite` leaves OUT/ holding only its hidden staging folder (and maybe a lock);
+    # the rerun used to skip the stage ("exists") and the study went on with no scenarios at all
+    _stand_in_python(tmp_path, monkeypatch)
+    out = tmp_path / "suite"
+    (out / ".suite.stage-123").mkdir(parents=True)
+    (out / ".lock").touch()
+    made = f"import pathlib\npathlib.Path({str(out / 'suite.toml')!r}).write_text('x')\n"
+    stages = [pipeline.Stage("scenarios", out, _py(tmp_path, "gen", made))]
+    lines: list[str] = []
+    pipeline._run_all(stages, 1, tmp_path / "logs", lines.append)
+    assert (out / "suite.toml").is_file() and not any(line.startswith("[skip]") for line in lines)
+    lines.clear()
+    pipeline._run_all(stages, 1, tmp_path / "logs", lines.append)  # now complete: skipped
+    assert lines[0].startswith("[skip] scenarios")
