@@ -34,3 +34,35 @@ def test_load_mode_tasks_on_one_worker_equal_fork_mode(tmp_path) -> None:
     assert list(a.branch) == list(b.branch)
     same = [bool((x == y).all()) if len(x) == len(y) else False for x, y in zip(a.ego_x, b.ego_x, strict=True)]
     assert all(same), f"{same.count(False)} of {len(same)} load-mode branches differ from fork mode"
+
+
+_BURN = '''
+import resource, sys, time
+from attnimp_sumo.sim.runner.local import LocalExecutor
+
+def burn(seconds):
+    t = time.process_time()
+    while time.process_time() - t < seconds:
+        pass
+    return time.process_time()
+
+if __name__ == "__main__":
+    ex = LocalExecutor(1, timeout=60.0)
+    used = ex.submit(burn, 0.5).result()
+    ex.close()
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    print(used, r.ru_utime + r.ru_stime)
+'''
+
+
+def test_the_local_pools_worker_cpu_counts_among_this_processs_children_after_close(tmp_path) -> None:
+    # the workers are children of the forkserver: unless the forkserver is waited for, their CPU time is lost
+    # to the study's stage-times.json (os.wait4 of the counterfactual stage counted the parent only)
+    import subprocess
+    import sys
+
+    script = tmp_path / "burn.py"
+    script.write_text(_BURN)
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120, check=True)
+    worker_cpu, children_cpu = map(float, out.stdout.split())
+    assert worker_cpu >= 0.5 and children_cpu >= 0.9 * worker_cpu, out.stdout

@@ -39,3 +39,21 @@ class LocalExecutor(Executor):
     def close(self) -> None:
         self.pool.stop()
         self.pool.join()
+        stop_forkserver()
+
+
+def stop_forkserver() -> None:
+    """End the forkserver that started the workers and wait for it. The workers are its children, and it
+    reaps them; only once this process has waited for the forkserver itself does their CPU time appear in
+    this process's children's usage (``getrusage(RUSAGE_CHILDREN)``, ``os.wait4`` of a study stage), so a
+    study's stage-times.json counts the workers' CPU, not just the parent's. A pool started later starts a
+    new forkserver."""
+    from multiprocessing import forkserver
+
+    server = getattr(forkserver, "_forkserver", None)
+    stop = getattr(server, "_stop", None)  # CPython 3.8+: close the alive pipe, then waitpid
+    if callable(stop):
+        try:
+            stop()
+        except (OSError, ChildProcessError):
+            pass
