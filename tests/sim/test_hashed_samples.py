@@ -1,6 +1,7 @@
 """The hashed samples (the leave-one-out sample ``loo_sample`` and the pruning validation ``prune_validate``)
 are the same in every process: checked in fresh interpreters with different ``PYTHONHASHSEED`` (Python's
-salted ``hash()`` would pass a test of two calls in one process, and fail here)."""
+salted ``hash()`` would pass a test of two calls in one process, and fail here), and end to end: two
+``attnimp counterfactual`` runs with ``loo_sample = 0.5``, chunked differently, run the same branches."""
 
 from __future__ import annotations
 
@@ -36,3 +37,50 @@ def test_the_hashed_samples_are_the_same_in_fresh_processes_of_other_hash_seeds(
     # and they are samples: some agents and scenes in, some out
     sizes = {len(x) for x in a["loo"]}
     assert min(sizes) < 40 and max(sizes) > 1 and 0 < sum(a["val"]) < len(a["val"])
+
+
+LOO_CONFIG = """
+[horizon]
+future_steps = 30
+[scene]
+radius = 50.0
+max_agents = 8
+[sampling]
+warmup = 30.0
+spacing = 20.0
+egos_per_t0 = 2
+min_ego_separation = 100.0
+[counterfactual]
+loo_sample = 0.5
+control2 = false
+placebo = false
+remove_all = false
+record_agents = true
+"""
+
+
+def _loo_branches(grid: Path, out: Path, hashseed: str, *chunking: str) -> tuple[set, set, set]:
+    """(scene, removed id) of every leave-one-out branch, (scene, agent) of every agent and the scenes,
+    from `attnimp counterfactual` run in a fresh process with ``hashseed`` and ``chunking`` options."""
+    import pandas as pd
+
+    cfg = out.parent / "loo.toml"
+    cfg.write_text(LOO_CONFIG)
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "PYTHONHASHSEED": hashseed}
+    r = subprocess.run([sys.executable, "-m", "attnimp_sumo", "counterfactual", str(grid), "--scenes", "4",
+                        "--out", str(out), "--config", str(cfg), "--no-progress", *chunking],
+                       capture_output=True, text=True, env=env)
+    assert r.returncode == 0, r.stderr
+    df = pd.read_parquet(out / "counterfactuals.parquet")
+    loo = {(s, ids[0]) for s, b, ids in zip(df.scene_id, df.branch, df.removed_ids) if b == "loo"}
+    agents = {(s, a) for s, ids in zip(df.scene_id, df.agent_ids) for a in ids}
+    return loo, agents, set(df.scene_id)
+
+
+def test_loo_sample_chooses_the_same_branches_in_every_chunking_and_process(grid: Path, tmp_path: Path) -> None:
+    one, agents, scenes = _loo_branches(grid, tmp_path / "one-task", "1", "--workers", "1", "--chunk-scenes", "0")
+    split, agents2, scenes2 = _loo_branches(grid, tmp_path / "one-scene-per-task", "2", "--workers", "2",
+                                   "--chunk-scenes", "1")
+    assert scenes == scenes2 and len(scenes) == 4 and agents == agents2
+    assert one == split
+    assert 0 < len(one) < len(agents) and one <= agents  # a sample: some agents, not all
