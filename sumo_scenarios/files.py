@@ -75,14 +75,20 @@ def clean_stale(parent: str | Path, name: str | None = None) -> list[Path]:
     return removed
 
 
-def process_temp_dir(prefix: str) -> tempfile.TemporaryDirectory:
-    """A temporary folder ``<prefix><pid>-<random>`` in the system's temp folder, removed when closed; the
-    folders of this prefix whose process is dead (a kill -9 leaves them) are removed first."""
+def sweep_process_temp(prefix: str) -> None:
+    """Remove the folders ``<prefix><pid>-<random>`` of the system's temp folder whose process is dead
+    (a kill -9 leaves them), with everything inside."""
     base = Path(tempfile.gettempdir())
     for q in base.glob(f"{glob.escape(prefix)}*"):
         pid = q.name[len(prefix):].split("-", 1)[0]
         if q.is_dir() and not q.is_symlink() and pid.isdigit() and not alive(int(pid)):
             shutil.rmtree(q, ignore_errors=True)
+
+
+def process_temp_dir(prefix: str) -> tempfile.TemporaryDirectory:
+    """A temporary folder ``<prefix><pid>-<random>`` in the system's temp folder, removed when closed; the
+    folders of this prefix whose process is dead are removed first (:func:`sweep_process_temp`)."""
+    sweep_process_temp(prefix)
     return tempfile.TemporaryDirectory(prefix=f"{prefix}{os.getpid()}-")
 
 

@@ -30,6 +30,7 @@ from sumo_scenarios.files import (  # noqa: F401 - re-exported
     sha256_file,
     stage_for,
     staging_dir,
+    sweep_process_temp,
     tmp_prefix,
     umask_mode,
 )

@@ -12,7 +12,7 @@ import os
 from collections.abc import Callable
 from typing import Any
 
-from attnimp_sumo.common.processes import watch_process
+from attnimp_sumo.common.processes import pool_temp_dir, watch_process
 from attnimp_sumo.sim.runner.executors import Executor
 
 
@@ -30,6 +30,9 @@ class LocalExecutor(Executor):
         # worker holds one libsumo simulation at a time.
         # Each worker ends itself when this process is gone (a kill -9 of the command leaves no worker
         # simulating on); its branch children die with it.
+        # The fork server's socket folder (pymp-*) goes inside an attnimp-cf-<pid>-* folder, which the
+        # counterfactual's stale-folder sweep removes after a kill -9 of this process.
+        pool_temp_dir("attnimp-cf-")
         self.pool = ProcessPool(max_workers=workers, max_tasks=max_tasks, context=multiprocessing.get_context("forkserver"),
                                 initializer=watch_process, initargs=(os.getpid(),))
 
