@@ -12,6 +12,7 @@ scenario folder being written is held like every other output.
 
 from __future__ import annotations
 
+import errno
 import fcntl
 import glob
 import gzip
@@ -32,6 +33,10 @@ def alive(pid: int) -> bool:
     except PermissionError:
         return True
     return True
+
+
+#: The errors of a write that cannot go on: a full disk, a quota, a read-only file system, a file size limit.
+WRITE_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EFBIG})
 
 
 def _read_umask() -> int:
@@ -151,6 +156,11 @@ def atomic_write_bytes(path: str | Path, payload: bytes) -> None:
         with os.fdopen(fd, "wb") as fh:
             fh.write(payload)
         os.replace(tmp, p)
+    except OSError as e:
+        Path(tmp).unlink(missing_ok=True)
+        if e.filename is None:  # a write's error names no file: name the one being written
+            raise OSError(e.errno, e.strerror or str(e), str(p)) from e
+        raise
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise

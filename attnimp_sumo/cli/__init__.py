@@ -76,7 +76,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except OSError as e:  # permission denied, disk full, read-only file system: the path and the OS's reason
         from attnimp_sumo.common.files import describe_os_error
 
-        print(f"attnimp {args.command}: error: {describe_os_error(e)}", file=sys.stderr)
+        print(f"attnimp {args.command}: error: {describe_os_error(e, getattr(args, 'out', None))}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print(f"attnimp {args.command}: interrupted", file=sys.stderr)

@@ -19,6 +19,7 @@ from pathlib import Path
 # they are re-exported here so that attnimp_sumo's modules have one place to import files from.
 from sumo_scenarios.files import (  # noqa: F401 - re-exported
     LOCK,
+    WRITE_ERRNOS,
     atomic_write_bytes,
     clean_stale,
     lock_folder,
@@ -75,18 +76,35 @@ def check_writable(out: str | Path) -> None:
 
 
 
-def describe_os_error(e: OSError) -> str:
-    """One line for an OS error: the path the user gave (a stage's temporary name is reported as the
-    output it was for) and the OS's reason."""
-    reason = e.strerror or type(e).__name__
-    if e.filename is None:
-        return reason
-    p = Path(str(e.filename))
-    name = p.name
-    if name.startswith(".") and name.endswith(".tmp") and name.count(".") >= 3:
-        target = name[1:].split(".")
-        # .<name>.<pid>.<random>.tmp -> <name> (the name itself may hold dots)
-        for i in range(len(target) - 1, 0, -1):
-            if target[i].isdigit():
-                return f"{p.parent}: cannot write {'.'.join(target[:i])} there ({reason})"
+def describe_os_error(e: OSError, out: str | Path | None = None) -> str:
+    """One line for an OS error: the path the user gave and the OS's reason. A path inside a stage's
+    temporary (``.<name>.<pid>.<random>.tmp``) is reported as the output it was for; a full disk (or
+    quota, read-only file system, file size limit) names the file being written (a copy's destination,
+    not its source) or, when the OS named none (pyarrow's writers), ``out``: the command's output."""
+    reason = (str(e.strerror).splitlines() or [""])[0] if e.strerror else type(e).__name__
+    name = e.filename2 if e.errno in WRITE_ERRNOS and e.filename2 is not None else e.filename
+    if name is None:
+        return f"{out}: cannot write there ({reason})" if out is not None and e.errno in WRITE_ERRNOS else reason
+    p = Path(os.fsdecode(name))
+    for i, part in enumerate(p.parts):
+        target = _temp_target(part)
+        if target is None:
+            continue
+        parent = Path(*p.parts[:i])
+        rest = Path(*p.parts[i + 1:]).as_posix() if i + 1 < len(p.parts) else ""
+        if not rest:
+            return f"{parent}: cannot write {target} there ({reason})"
+        output = parent if parent.name == target else parent / target  # staged inside the output or beside
+        return f"{output}: cannot write {rest} there ({reason})"
     return f"{p}: {reason}"
+
+
+def _temp_target(part: str) -> str | None:
+    """``<name>`` of a temporary's name ``.<name>.<pid>.<random>.tmp`` (the name itself may hold dots)."""
+    if not (part.startswith(".") and part.endswith(".tmp") and part.count(".") >= 3):
+        return None
+    pieces = part[1:].split(".")
+    for i in range(len(pieces) - 1, 0, -1):
+        if pieces[i].isdigit():
+            return ".".join(pieces[:i])
+    return None

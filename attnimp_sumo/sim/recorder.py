@@ -50,6 +50,7 @@ applied to the recorded table after the run; see the function.
 from __future__ import annotations
 
 import dataclasses
+import errno
 import itertools
 import math
 import sys
@@ -425,7 +426,10 @@ def _raw_from_fcd(path: Path, dt: float) -> Iterator[dict[str, pa.Array]]:
     """SUMO's FCD Parquet file -> raw column batches (time relabelled to libsumo's clock)."""
     if not path.is_file():
         return
-    f = pq.ParquetFile(path)
+    try:
+        f = pq.ParquetFile(path)
+    except (pa.ArrowInvalid, OSError):  # SUMO goes on when a write of its output fails (a full disk)
+        raise OSError(errno.EIO, "SUMO's FCD output is incomplete: is the disk full?", str(path)) from None
     if f.metadata.num_rows == 0:
         return
     if "vehicle_x" not in f.schema_arrow.names:

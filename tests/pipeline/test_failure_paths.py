@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import gzip
 import os
+import resource
 import shutil
 import stat
 import subprocess
@@ -37,14 +38,22 @@ NO_DAC = ["setpriv", "--inh-caps=-dac_override,-dac_read_search", "--bounding-se
 
 
 def attnimp(*args: str, cwd: Path, unprivileged: bool = False, umask: int | None = None,
-            timeout: float = 300) -> subprocess.CompletedProcess:
+            timeout: float = 300, max_file_bytes: int | None = None) -> subprocess.CompletedProcess:
+    """Run the command; ``max_file_bytes``: every file it writes fails (EFBIG, as on a full disk) past this
+    size (RLIMIT_FSIZE: Python ignores SIGXFSZ, so the write itself fails, in pyarrow and SUMO alike)."""
     cmd = [*ATTNIMP, *map(str, args)]
     if unprivileged and os.geteuid() == 0:
         if shutil.which("setpriv") is None:
             pytest.skip("running as root without setpriv: file permissions cannot be tested")
         cmd = NO_DAC + cmd
-    return subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=timeout,
-                          preexec_fn=(lambda: os.umask(umask)) if umask is not None else None)
+
+    def limits() -> None:
+        if umask is not None:
+            os.umask(umask)
+        if max_file_bytes is not None:
+            resource.setrlimit(resource.RLIMIT_FSIZE, (max_file_bytes, resource.RLIM_INFINITY))
+
+    return subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=timeout, preexec_fn=limits)
 
 
 def error_lines(r: subprocess.CompletedProcess) -> list[str]:
@@ -111,6 +120,26 @@ def test_a_read_only_folder_is_one_line_naming_it_and_nothing_is_written(world, 
     assert str(read_only) in errs[0], errs[0]  # the read-only folder itself is named
     assert "Permission denied" in errs[0]
     assert list(read_only.iterdir()) == []
+
+
+# the file size at which each command's writes fail: past its small files (config.toml, the lock), before
+# its outputs (scenarios import: past SUMO's option template, which SUMO writes to a temporary folder)
+DISK_FULL_AT = {"simulate": 20_000, "score": 2_000, "report": 2_000, "counterfactual": 2_000,
+                "scenarios import": 1_000_000}
+
+
+@pytest.mark.parametrize("stage", sorted(DISK_FULL_AT))
+def test_a_full_disk_is_one_line_naming_the_output(world, tmp_path, stage) -> None:
+    out = tmp_path / "full"
+    args = [a.replace("{ro}/x", str(out)) for a in STAGES[stage]]
+    r = attnimp(*args, cwd=world["dir"], max_file_bytes=DISK_FULL_AT[stage])
+    errs = error_lines(r)
+    assert r.returncode == 1, r.stderr
+    assert len(errs) == 1 and "Traceback" not in r.stderr, r.stderr
+    # the output, and the OS's reason (SUMO goes on when its FCD output cannot be written: no reason to pass on)
+    reason = "is the disk full?" if stage == "simulate" else "File too large"
+    assert str(out) in errs[0] and reason in errs[0], errs[0]
+    assert str(PASUBIO_CFG.parent) not in errs[0], errs[0]  # not the input
 
 
 @pytest.mark.parametrize("stage", ["simulate", "dataset build"])

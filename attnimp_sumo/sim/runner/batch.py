@@ -27,7 +27,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from attnimp_sumo.common.files import atomic_write_bytes, sha256_file
+from attnimp_sumo.common.files import WRITE_ERRNOS, atomic_write_bytes, sha256_file
 from attnimp_sumo.sim.randomness import randomness_record
 from attnimp_sumo.sim.runner.backends import check_backend, make_executor
 from attnimp_sumo.sim.runner.executors import Executor, describe_failure
@@ -202,6 +202,10 @@ def _execute(executor: Executor, tasks: list[Task], settings: Settings, out: Pat
                 try:
                     fut.result()
                     continue
+                except OSError as e:
+                    if e.errno in WRITE_ERRNOS:  # a full disk: every other scene would fail the same way
+                        raise OSError(e.errno, e.strerror, e.filename, None, e.filename2) from None
+                    err = describe_failure(e, settings.runner.task_timeout)
                 except Exception as e:  # noqa: BLE001 - a dead or timed-out worker becomes a record
                     err = describe_failure(e, settings.runner.task_timeout)
                 retry = _after_failure(task, err, attempts, settings.runner.task_retries, out, sets)
