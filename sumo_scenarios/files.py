@@ -53,6 +53,21 @@ def umask_mode(folder: bool = False) -> int:
     return (0o777 if folder else 0o666) & ~_UMASK
 
 
+def printable_path(path: str | Path) -> str:
+    """``path`` as text that prints anywhere: bytes that are not UTF-8 shown as ``\\xff``."""
+    return os.fsencode(path).decode("utf-8", "backslashreplace")
+
+
+def check_utf8_path(path: str | Path) -> None:
+    """Refuse, in one line naming it, a path whose bytes are not UTF-8 (Linux allows any bytes in a name;
+    SUMO and the configs and tables that record paths take UTF-8 text only)."""
+    try:
+        os.fsencode(path).decode("utf-8")
+    except UnicodeDecodeError:
+        raise ValueError(f"{printable_path(path)}: path is not valid UTF-8; rename it (SUMO and the recorded "
+                         f"configs need UTF-8 paths)") from None
+
+
 def tmp_prefix(name: str) -> str:
     """The prefix of this process's temporary files for ``name``: ``.<name>.<pid>.`` (see :func:`clean_stale`)."""
     return f".{name}.{os.getpid()}."

@@ -21,7 +21,7 @@ from xml.sax.saxutils import quoteattr
 import tomli_w
 
 from . import _sumo
-from .files import LOCK, clean_stale, lock_folder, publish, refuse_held, sha256_file, stage_for
+from .files import LOCK, check_utf8_path, clean_stale, lock_folder, publish, refuse_held, sha256_file, stage_for
 
 SPLITS = ("train", "val", "test")
 SUMOCFG = "scenario.sumocfg"
@@ -90,7 +90,9 @@ def read_manifest(folder: str | Path) -> dict[str, Any]:
 
 def check_out_dir(out_dir: Path, locked: bool = False) -> None:
     """Refuse an output folder that exists and holds other data, or a dangling symbolic link (one line);
-    leftovers of a killed run of the same output are removed first (a lone ``.lock`` holds nothing)."""
+    leftovers of a killed run of the same output are removed first (a lone ``.lock`` holds nothing). A path
+    that is not UTF-8 is refused (:func:`check_utf8_path`)."""
+    check_utf8_path(out_dir)
     if out_dir.is_symlink() and not out_dir.exists():
         raise ValueError(f"{out_dir}: --out is a symbolic link to {os.readlink(out_dir)}, which does not exist")
     if out_dir.is_dir() and not locked:  # ``locked``: this process holds it

@@ -53,7 +53,7 @@ from typing import Any
 from xml.sax.saxutils import escape, unescape
 
 from . import _sumo
-from .files import open_input
+from .files import check_utf8_path, open_input
 from .folder import MANIFEST, SUMOCFG, StagingDir, write_manifest, write_sumocfg
 
 #: File options whose files are copied into the folder (in this order; the first three are the inputs).
@@ -429,6 +429,8 @@ def import_scenario(sumocfg: str | Path, out_dir: str | Path, name: str | None =
     or a scenario SUMO refuses (with SUMO's reason); nothing is written then.
     """
     cfg = Path(sumocfg).absolute()
+    check_utf8_path(cfg)  # SUMO takes UTF-8 paths only
+    check_utf8_path(Path(out_dir).absolute())
     pc = parse_sumocfg(cfg)
     reason = _sumo_refusal(["-c", str(cfg), "--save-configuration", "{tmp}/parsed.sumocfg"])
     if reason is not None:

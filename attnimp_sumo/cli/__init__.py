@@ -69,6 +69,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         return int(args.func(args) or 0)
+    except UnicodeError as e:  # a path or name that is not UTF-8 met a writer of UTF-8 text
+        print(f"attnimp {args.command}: error: not valid UTF-8: {_unicode_context(e)}", file=sys.stderr)
+        return 2
     except (ValueError, FileNotFoundError, FileExistsError) as e:
         msg = str(e).splitlines()[0] if str(e) else type(e).__name__
         print(f"attnimp {args.command}: error: {msg}", file=sys.stderr)
@@ -81,6 +84,23 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"attnimp {args.command}: interrupted", file=sys.stderr)
         return 130
+
+
+def _unicode_context(e: UnicodeError) -> str:
+    """The line around a UnicodeError's bad characters (at most 60 on each side), printable: bytes that
+    are not UTF-8 shown as ``\\xff``."""
+    obj, start = getattr(e, "object", None), int(getattr(e, "start", 0))
+    if not isinstance(obj, (str, bytes)):
+        return str(e)
+    nl = "\n" if isinstance(obj, str) else b"\n"
+    lo = max(obj.rfind(nl, 0, start) + 1, start - 60)  # type: ignore[arg-type]
+    hi = obj.find(nl, start)  # type: ignore[arg-type]
+    part = obj[lo:hi if 0 <= hi < start + 60 else start + 60]
+    if isinstance(part, str):
+        part = part.encode("utf-8", "surrogateescape") if all(
+            not "\ud800" <= c < "\udc80" and not "\udd00" <= c <= "\udfff" for c in part) else part.encode(
+            "utf-8", "backslashreplace")
+    return part.decode("utf-8", "backslashreplace").strip()
 
 
 if __name__ == "__main__":

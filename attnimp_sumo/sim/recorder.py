@@ -66,7 +66,7 @@ import pyarrow.parquet as pq
 
 from attnimp_sumo.common import schemas
 from attnimp_sumo.common.config import HorizonConfig, RecordConfig, SamplingConfig, SimConfig
-from attnimp_sumo.common.files import open_input, refuse_occupied, umask_mode
+from attnimp_sumo.common.files import check_utf8_path, open_input, refuse_occupied, umask_mode
 from attnimp_sumo.common.geometry import sumo_angle_to_yaw
 from attnimp_sumo.common.sampling import candidate_steps, pick_egos, step_time, time_ms
 from attnimp_sumo.common.scene import make_scene_id
@@ -312,6 +312,8 @@ def simulate(scenario_dir: str | Path, seed: int, out: str | Path, *, end: float
     sim, horizon = sim or SimConfig(), horizon or HorizonConfig()
     sampling, rec = sampling or SamplingConfig(), rec or RecordConfig()
     folder = Path(scenario_dir).absolute()
+    check_utf8_path(folder)  # SUMO takes UTF-8 paths only
+    check_utf8_path(Path(out).absolute())
     if folder.suffix == ".sumocfg":
         raise ValueError(f"{folder}: expected a scenario folder; make one with `attnimp scenarios import "
                          f"{folder} --out DIR`")

@@ -424,3 +424,32 @@ def test_killing_the_demo_stops_its_stages(tmp_path) -> None:
             demo.kill()
         for pid in _stage_processes(out):
             os.kill(pid, 9)
+
+
+NON_UTF8 = {
+    "simulate --out": ["simulate", str(CROSS), "--seed", "0", "--end", "95", "--out", "{bad}", "--quiet"],
+    "simulate scenario": ["simulate", "{bad}", "--seed", "0", "--end", "95", "--out", "x", "--quiet"],
+    "scenarios import --out": ["scenarios", "import", str(PASUBIO_CFG), "--out", "{bad}", "--end", "60"],
+    "score --out": ["score", "--checkpoint", "ck.pt", "--dataset", "data", "--out", "{bad}.parquet", "--quiet"],
+    "report --out": ["report", "--scores", "scores.parquet", "--counterfactuals", "cf", "--out", "{bad}",
+                     "--bootstrap", "20"],
+    "counterfactual --out": ["counterfactual", "run", "--scenes", "1", "--out", "{bad}", "--no-progress"],
+    "counterfactual scenario": ["counterfactual", "{bad}", "--scenes", "1", "--end", "95", "--out", "x",
+                                "--no-progress"],
+}
+
+
+@pytest.mark.parametrize("case", sorted(NON_UTF8))
+def test_a_path_that_is_not_utf8_works_or_is_one_line_naming_it(world, tmp_path, case) -> None:
+    bad = tmp_path / os.fsdecode(b"out-\xff")  # Linux allows any bytes in a name
+    if case.endswith(" scenario"):
+        shutil.copytree(CROSS, bad)
+    args = [os.fsencode(a.replace("{bad}", str(bad))) for a in NON_UTF8[case]]
+    r = subprocess.run([*ATTNIMP, *args], cwd=world["dir"], capture_output=True, text=True, errors="replace",
+                       timeout=300)
+    assert "Traceback" not in r.stderr, r.stderr
+    if r.returncode != 0:
+        errs = error_lines(r)
+        assert r.returncode == 2 and len(errs) == 1, r.stderr
+        assert "out-\\xff" in errs[0] and "not valid UTF-8" in errs[0], errs[0]  # the path, printably
+        assert not (tmp_path / "x").exists() and not (world["dir"] / "x").exists()

@@ -17,6 +17,7 @@ from typing import Any
 import pandas as pd
 
 from attnimp_sumo.common.config import SimConfig, read_toml, to_dict
+from attnimp_sumo.common.files import check_utf8_path
 
 
 @dataclasses.dataclass(frozen=True)
@@ -38,6 +39,7 @@ def resolve_source(path: str | Path, seed: int | None = None) -> Source:
     ``--scenes N`` or ``--scenes-file``. Raises ValueError naming the path and what was expected.
     """
     p = Path(path)
+    check_utf8_path(p.absolute())  # SUMO takes UTF-8 paths only
     if not p.is_dir():
         raise ValueError(f"{p}: not a folder (expected a scenario folder or a run folder)")
     if (p / "run.toml").is_file():

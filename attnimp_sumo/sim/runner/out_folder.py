@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from attnimp_sumo.common.config import SECTIONS, read_toml, to_dict, write_config
-from attnimp_sumo.common.files import LOCK, clean_stale, lock_folder
+from attnimp_sumo.common.files import LOCK, check_utf8_path, clean_stale, lock_folder
 from attnimp_sumo.common.resume import check_same_config
 
 #: What a run creates in its --out before its first scene (taken back when the start fails).
@@ -88,6 +88,7 @@ def _has_work(out: Path) -> bool:
 def claim_out(out: Path, sections: Mapping[str, Any]) -> Iterator[Path]:
     """Hold ``out`` for this run: :func:`check_out`, the lock, then :func:`prepare_out`. If the run fails
     before any scene is written, what it created is removed (the folder too, when it made it)."""
+    check_utf8_path(out.absolute())
     existed = out.exists()
     check_out(out, sections)
     out.mkdir(parents=True, exist_ok=True)
