@@ -21,7 +21,16 @@ from xml.sax.saxutils import quoteattr
 import tomli_w
 
 from . import _sumo
-from .files import LOCK, check_utf8_path, clean_stale, lock_folder, publish, refuse_held, sha256_file, stage_for
+from .files import (
+    LOCK,
+    check_utf8_path,
+    clean_stale,
+    lock_folder,
+    publish,
+    refuse_held,
+    sha256_file,
+    stage_for,
+)
 
 SPLITS = ("train", "val", "test")
 SUMOCFG = "scenario.sumocfg"

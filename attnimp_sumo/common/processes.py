@@ -18,8 +18,10 @@ import threading
 import time
 from pathlib import Path
 
-from sumo_scenarios.files import alive  # noqa: F401 - re-exported (defined at the bottom layer)
-from sumo_scenarios.files import sweep_process_temp
+from sumo_scenarios.files import (
+    alive,  # noqa: F401 - re-exported (defined at the bottom layer)
+    sweep_process_temp,
+)
 
 
 def die_with_parent() -> None:

@@ -72,8 +72,8 @@ def _loo_branches(grid: Path, out: Path, hashseed: str, *chunking: str) -> tuple
                        capture_output=True, text=True, env=env)
     assert r.returncode == 0, r.stderr
     df = pd.read_parquet(out / "counterfactuals.parquet")
-    loo = {(s, ids[0]) for s, b, ids in zip(df.scene_id, df.branch, df.removed_ids) if b == "loo"}
-    agents = {(s, a) for s, ids in zip(df.scene_id, df.agent_ids) for a in ids}
+    loo = {(s, ids[0]) for s, b, ids in zip(df.scene_id, df.branch, df.removed_ids, strict=True) if b == "loo"}
+    agents = {(s, a) for s, ids in zip(df.scene_id, df.agent_ids, strict=True) for a in ids}
     return loo, agents, set(df.scene_id)
 
 
