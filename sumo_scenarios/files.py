@@ -12,6 +12,7 @@ scenario folder being written is held like every other output.
 
 from __future__ import annotations
 
+import errno
 import fcntl
 import glob
 import gzip
@@ -34,6 +35,10 @@ def alive(pid: int) -> bool:
     return True
 
 
+#: The errors of a write that cannot go on: a full disk, a quota, a read-only file system, a file size limit.
+WRITE_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EFBIG})
+
+
 def _read_umask() -> int:
     mask = os.umask(0)  # the only way to read it is to set it: done once, at import, before any thread
     os.umask(mask)
@@ -46,6 +51,21 @@ _UMASK = _read_umask()
 def umask_mode(folder: bool = False) -> int:
     """The mode a new file (0o666) or folder (0o777) gets under the process's umask (as it was at import)."""
     return (0o777 if folder else 0o666) & ~_UMASK
+
+
+def printable_path(path: str | Path) -> str:
+    """``path`` as text that prints anywhere: bytes that are not UTF-8 shown as ``\\xff``."""
+    return os.fsencode(path).decode("utf-8", "backslashreplace")
+
+
+def check_utf8_path(path: str | Path) -> None:
+    """Refuse, in one line naming it, a path whose bytes are not UTF-8 (Linux allows any bytes in a name;
+    SUMO and the configs and tables that record paths take UTF-8 text only)."""
+    try:
+        os.fsencode(path).decode("utf-8")
+    except UnicodeDecodeError:
+        raise ValueError(f"{printable_path(path)}: path is not valid UTF-8; rename it (SUMO and the recorded "
+                         f"configs need UTF-8 paths)") from None
 
 
 def tmp_prefix(name: str) -> str:
@@ -75,14 +95,20 @@ def clean_stale(parent: str | Path, name: str | None = None) -> list[Path]:
     return removed
 
 
-def process_temp_dir(prefix: str) -> tempfile.TemporaryDirectory:
-    """A temporary folder ``<prefix><pid>-<random>`` in the system's temp folder, removed when closed; the
-    folders of this prefix whose process is dead (a kill -9 leaves them) are removed first."""
+def sweep_process_temp(prefix: str) -> None:
+    """Remove the folders ``<prefix><pid>-<random>`` of the system's temp folder whose process is dead
+    (a kill -9 leaves them), with everything inside."""
     base = Path(tempfile.gettempdir())
     for q in base.glob(f"{glob.escape(prefix)}*"):
         pid = q.name[len(prefix):].split("-", 1)[0]
         if q.is_dir() and not q.is_symlink() and pid.isdigit() and not alive(int(pid)):
             shutil.rmtree(q, ignore_errors=True)
+
+
+def process_temp_dir(prefix: str) -> tempfile.TemporaryDirectory:
+    """A temporary folder ``<prefix><pid>-<random>`` in the system's temp folder, removed when closed; the
+    folders of this prefix whose process is dead are removed first (:func:`sweep_process_temp`)."""
+    sweep_process_temp(prefix)
     return tempfile.TemporaryDirectory(prefix=f"{prefix}{os.getpid()}-")
 
 
@@ -145,6 +171,11 @@ def atomic_write_bytes(path: str | Path, payload: bytes) -> None:
         with os.fdopen(fd, "wb") as fh:
             fh.write(payload)
         os.replace(tmp, p)
+    except OSError as e:
+        Path(tmp).unlink(missing_ok=True)
+        if e.filename is None:  # a write's error names no file: name the one being written
+            raise OSError(e.errno, e.strerror or str(e), str(p)) from e
+        raise
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise

@@ -50,6 +50,7 @@ applied to the recorded table after the run; see the function.
 from __future__ import annotations
 
 import dataclasses
+import errno
 import itertools
 import math
 import sys
@@ -65,7 +66,7 @@ import pyarrow.parquet as pq
 
 from attnimp_sumo.common import schemas
 from attnimp_sumo.common.config import HorizonConfig, RecordConfig, SamplingConfig, SimConfig
-from attnimp_sumo.common.files import open_input, refuse_occupied, umask_mode
+from attnimp_sumo.common.files import check_utf8_path, open_input, refuse_occupied, umask_mode
 from attnimp_sumo.common.geometry import sumo_angle_to_yaw
 from attnimp_sumo.common.sampling import candidate_steps, pick_egos, step_time, time_ms
 from attnimp_sumo.common.scene import make_scene_id
@@ -311,6 +312,8 @@ def simulate(scenario_dir: str | Path, seed: int, out: str | Path, *, end: float
     sim, horizon = sim or SimConfig(), horizon or HorizonConfig()
     sampling, rec = sampling or SamplingConfig(), rec or RecordConfig()
     folder = Path(scenario_dir).absolute()
+    check_utf8_path(folder)  # SUMO takes UTF-8 paths only
+    check_utf8_path(Path(out).absolute())
     if folder.suffix == ".sumocfg":
         raise ValueError(f"{folder}: expected a scenario folder; make one with `attnimp scenarios import "
                          f"{folder} --out DIR`")
@@ -425,7 +428,10 @@ def _raw_from_fcd(path: Path, dt: float) -> Iterator[dict[str, pa.Array]]:
     """SUMO's FCD Parquet file -> raw column batches (time relabelled to libsumo's clock)."""
     if not path.is_file():
         return
-    f = pq.ParquetFile(path)
+    try:
+        f = pq.ParquetFile(path)
+    except (pa.ArrowInvalid, OSError):  # SUMO goes on when a write of its output fails (a full disk)
+        raise OSError(errno.EIO, "SUMO's FCD output is incomplete: is the disk full?", str(path)) from None
     if f.metadata.num_rows == 0:
         return
     if "vehicle_x" not in f.schema_arrow.names:
