@@ -5,8 +5,8 @@ refused in one line before anything is written; the presets plan exactly the sta
 from __future__ import annotations
 
 import dataclasses
-import os
 import hashlib
+import os
 import shutil
 import tomllib
 from pathlib import Path
@@ -25,8 +25,8 @@ from attnimp_sumo.pipeline import (
     later_stages,
     load_study,
     plan,
-    stage_plan_text,
     run_study,
+    stage_plan_text,
     study_record,
 )
 

@@ -8,6 +8,7 @@ makes its task's future raise ``ProcessExpired`` and is replaced too.
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import os
 from collections.abc import Callable
 from typing import Any
@@ -56,7 +57,5 @@ def stop_forkserver() -> None:
     server = getattr(forkserver, "_forkserver", None)
     stop = getattr(server, "_stop", None)  # CPython 3.8+: close the alive pipe, then waitpid
     if callable(stop):
-        try:
+        with contextlib.suppress(OSError):  # ChildProcessError is an OSError
             stop()
-        except (OSError, ChildProcessError):
-            pass
