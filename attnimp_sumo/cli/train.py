@@ -59,6 +59,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def native_bfloat16(cpuinfo: str = "/proc/cpuinfo") -> bool:
+    """Whether this CPU computes bfloat16 natively (AVX512-BF16 or AMX): the first line of flags of
+    ``cpuinfo`` says. True where it cannot be read (not Linux): no warning without evidence."""
+    try:
+        with open(cpuinfo, encoding="utf-8", errors="replace") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    flags = set(line.partition(":")[2].split())
+                    return bool(flags & {"avx512_bf16", "amx_bf16"})
+    except OSError:
+        return True
+    return True
+
+
 def run(args: argparse.Namespace) -> int:
     import dataclasses
 
@@ -104,6 +118,11 @@ def run(args: argparse.Namespace) -> int:
     if args.threads < 1:
         raise ValueError(f"--threads: expected >= 1, got {args.threads}")
     torch.set_num_threads(args.threads)
+    if train_cfg.precision == "bfloat16" and not native_bfloat16():
+        print("train: warning: [train] precision = \"bfloat16\" on a CPU without native bfloat16 (no avx512_bf16 "
+              "or amx_bf16 in /proc/cpuinfo): autocast then trains several times slower than float32 (8x on an "
+              "AVX2 CPU, `attnimp bench model --precision float32` measures it); set precision = \"float32\"",
+              file=sys.stderr)
 
     index = read_index(train_cfg.dataset)
     check_inputs(model_cfg, train_cfg.dataset)

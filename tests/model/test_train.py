@@ -256,3 +256,17 @@ def test_a_trained_checkpoint_records_the_networks_of_its_training_and_validatio
     for name in ("best.pt", "last.pt"):
         nets = read_checkpoint(tmp_path / "run" / name)[1]["networks"]
         assert nets == {"training": ["a" * 64, "b" * 64], "validation": ["c" * 64]}, name
+
+
+def test_native_bfloat16_reads_the_cpu_flags(tmp_path) -> None:
+    from attnimp_sumo.cli.train import native_bfloat16
+
+    avx2 = tmp_path / "avx2"
+    avx2.write_text("processor\t: 0\nflags\t\t: fpu sse2 avx avx2 fma\n\nprocessor\t: 1\nflags\t\t: fpu avx2\n")
+    bf16 = tmp_path / "bf16"
+    bf16.write_text("processor\t: 0\nflags\t\t: fpu avx2 avx512f avx512_bf16\n")
+    amx = tmp_path / "amx"
+    amx.write_text("flags\t: avx2 amx_tile amx_bf16\n")
+    assert not native_bfloat16(str(avx2))
+    assert native_bfloat16(str(bf16)) and native_bfloat16(str(amx))
+    assert native_bfloat16(str(tmp_path / "missing"))  # no evidence, no warning
