@@ -124,6 +124,11 @@ def _diffs(paired: list[dict], pop: str, only: tuple[str, str] | None = None, ki
                      f"{r['scenes']} scenes" for r in diffs)
 
 
+#: The benchmark issue's target for later work, stated in every report: a scorer that finds the vehicle that
+#: mattered most beyond the leader in at least this share of the judged scenes.
+TARGET_BEYOND = 0.6
+
+
 def lead_sentences(h, paired: list[dict], attention: str, split_text: str, secondary: list[str],
                    only: list[str] | None = None) -> list[str]:
     """The first sentences of the answer, beyond the leader first: the best scorer there against its random
@@ -159,6 +164,10 @@ def lead_sentences(h, paired: list[dict], attention: str, split_text: str, secon
         d = _diffs(paired, BEYOND, kinds=only)
         if d:
             s += " Paired on the same scenes, the differences of precision@1 are " + d + "."
+        gap = best["precision@1"].value - TARGET_BEYOND
+        s += (f" The target for later work (the benchmark issue), precision@1 ≥ {TARGET_BEYOND:.1f} beyond the leader, is "
+              + (f"met by {best['scorer']} (by {gap:+.2f})." if gap >= 0 else f"missed: the best, {best['scorer']}, "
+                 f"is {-gap:.2f} short."))
         out = [s]
     rows, att, rule = pick(LEADER)
     if rows:

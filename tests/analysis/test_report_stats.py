@@ -136,6 +136,14 @@ def test_the_report_leads_with_beyond_the_leader_and_refuses_an_unknown_headline
     answer = md.split("\n\n")[2]
     assert answer.startswith("Beyond the leader (") and "rollout − lane_relation = " in answer
     assert answer.index("Beyond the leader") < answer.index("On the leader") < answer.index("Over the ")
+    best = pd.read_csv(tmp_path / "rep" / "tables" / "headline.csv")
+    head_beyond = best[(best["population"] == P.BEYOND) & (best["scorer"] != "random")]
+    top = head_beyond.loc[head_beyond["precision@1"].idxmax()]
+    target = "precision@1 ≥ 0.6 beyond the leader, is "
+    assert target in answer and answer.index(target) < answer.index("On the leader")
+    gap = top["precision@1"] - 0.6
+    assert (f"met by {top['scorer']} (by {gap:+.2f})" if gap >= 0 else f"missed: the best, {top['scorer']}, "
+            f"is {-gap:.2f} short") in answer
     assert "secondary" in answer and "attention_last" in answer.split("secondary")[1]
     # the all-scenes sentences compare scorers by paired differences too, not by overlapping intervals
     assert "by a paired difference of " in answer and "the best rule (paired difference " in answer
