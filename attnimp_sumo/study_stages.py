@@ -117,9 +117,6 @@ class StageTimes:
         sim = by_kind.get("simulation", 0.0) + by_kind.get("re-simulation", 0.0)
         lines.append(f"simulation + re-simulation: {100 * sim / total:.1f}% of the study's CPU time (CPU of each "
                      f"stage's processes, so stages side by side are not double-counted)")
-        if "counterfactual" in self.rows:  # measured: 4.7 s CPU for 1,090 s wall and 604 branches of a real city
-            lines.append("note: the counterfactual stage's CPU is a lower bound: its pool's worker processes are "
-                         "not children it waits for, so their CPU (the branches) is not counted; see its wall time")
         return "\n".join(lines)
 
 
