@@ -279,7 +279,8 @@ def headline(h) -> bytes:
     # the paper's protocol
     ax = axes[2]
     kinds = list(dict.fromkeys(r["A2A"] for r in h.protocol))
-    marks = dict(zip(kinds, "os^vP", strict=False))
+    # one marker per kind, repeating past the list (nine seeds of three arms are nine kinds)
+    marks = {k: "os^vPXD*<>ph"[i % 12] for i, k in enumerate(kinds)}
     pops = [p for p, n in h.populations if n > 0]
     step = 0.35 / max(1, len(kinds))
     any_ok = False

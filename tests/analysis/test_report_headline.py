@@ -199,3 +199,19 @@ def test_no_deletion_above_the_floor_gives_sentences_not_nan(tmp_path):
     for s in sentences:
         assert not re.search(r"\bnan\b", s, re.IGNORECASE)
     assert not any(r["precision@1"].ok or r["Spearman"].ok for r in h.rows)
+
+
+def test_the_headline_figure_draws_more_kinds_than_it_has_distinct_markers():
+    # nine seed-study checkpoints are nine A2A kinds in the paper's-protocol panel (it had five markers)
+    from analysis import figures
+    from analysis.stats import Stat
+
+    kinds = [f"{arm}-seed{s}" for arm in ("transformer", "transformer-no-lanes", "lanegcn") for s in range(3)]
+    protocol = [{"population": "all scenes", "A2A": k, "Pearson vs pred traj delta (the paper's protocol)": Stat(0.1, 0.0, 0.2, 30),
+                 "Pearson vs sim traj delta": Stat(0.2, 0.1, 0.3, 30)} for k in kinds]
+    rows = [{"population": "all scenes", "scorer": "random", "A2A": "any", "role": "random", "scenes": 30,
+             "precision@1": Stat(0.2, 0.1, 0.3, 30), "Spearman": Stat(0.0, -0.1, 0.1, 30)}]
+    h = H.Headline(populations=[("all scenes", 30)], judged={"all scenes": 30}, rows=rows, scorers=["random"],
+                   protocol=protocol)
+    png = figures.headline(h)
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"
