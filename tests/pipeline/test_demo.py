@@ -58,6 +58,7 @@ def test_a_study_folder_of_another_config_is_refused(tmp_path: Path) -> None:
 
     write_config(out / "study.toml", PRESETS["demo"].sections())
     (out / "scenarios" / "bologna-pasubio").mkdir(parents=True)  # demo's Pasubio import ran (0-420 s, not 0-200 s)
+    (out / "scenarios" / "bologna-pasubio" / "scenario.toml").write_text("[scenario]\n")
     with pytest.raises(ValueError, match="another config, and the change reaches the stage 'import pasubio'"):
         run_study(PRESETS["smallest"], out)
 

@@ -464,8 +464,9 @@ def _faked_study(tmp_path: Path, study: Study) -> Path:
         if st.output.suffix:
             st.output.parent.mkdir(parents=True, exist_ok=True)
             st.output.write_text("done")
-        else:
+        else:  # a finished stage's folder holds something (an empty one is a stage killed before it wrote)
             st.output.mkdir(parents=True, exist_ok=True)
+            (st.output / "done").write_text("done")
     return w
 
 
