@@ -11,6 +11,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from tests.sim.test_runner import CONFIG_TOML
+
 ROOT = Path(__file__).resolve().parents[2]
 PROBE = """
 import json
@@ -39,17 +41,7 @@ def test_the_hashed_samples_are_the_same_in_fresh_processes_of_other_hash_seeds(
     assert min(sizes) < 40 and max(sizes) > 1 and 0 < sum(a["val"]) < len(a["val"])
 
 
-LOO_CONFIG = """
-[horizon]
-future_steps = 30
-[scene]
-radius = 50.0
-max_agents = 8
-[sampling]
-warmup = 30.0
-spacing = 20.0
-egos_per_t0 = 2
-min_ego_separation = 100.0
+LOO_CONFIG = CONFIG_TOML + """
 [counterfactual]
 loo_sample = 0.5
 control2 = false
