@@ -44,7 +44,7 @@ import tomli_w
 from . import _sumo
 from .demand import DENSITIES
 from .families import FAMILIES
-from .folder import StagingDir, read_manifest
+from .folder import SPLITS, StagingDir, read_manifest
 from .generate import generate, scenario_name
 
 SUITE_FILE = "suite.toml"
@@ -131,7 +131,7 @@ def suite(out_dir: str | Path, preset: str = "default", *, end: float | None = N
     pre = PRESETS[preset]
     entries = pre.entries
     if splits is not None:
-        unknown = sorted(set(splits) - {"train", "val", "test"})
+        unknown = sorted(set(splits) - set(SPLITS))
         if unknown or not splits:
             raise ValueError(f"--splits: expected some of train, val, test, got {', '.join(splits) or 'none'}")
         entries = tuple(e for e in entries if e.split in set(splits))
@@ -187,7 +187,7 @@ def suite(out_dir: str | Path, preset: str = "default", *, end: float | None = N
         head: dict = {"suite": {"preset": preset, "density": "mixed" if own else density, "end": end,
                                 "sumo_version": _sumo.sumo_version()}}
         if splits is not None:
-            head["suite"]["splits"] = [s for s in ("train", "val", "test") if s in set(splits)]
+            head["suite"]["splits"] = [s for s in SPLITS if s in set(splits)]
         text = tomli_w.dumps(head) + "".join(f"\n[[scenario]]\n{tomli_w.dumps(r)}" for r in rows)
         (tmp / SUITE_FILE).write_text(text, encoding="utf-8")
     shutil.rmtree(parts, ignore_errors=True)
