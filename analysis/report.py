@@ -465,6 +465,8 @@ def build_report(scores: list[str | Path], counterfactuals: list[str | Path], ou
                 "scores": list(inputs.scores_paths), "counterfactuals": list(inputs.cf_dirs),
                 "bootstrap": cfg.bootstrap, "seed": cfg.seed, **meta}
         info["notes"] = list(inputs.notes) + info.pop("extra_notes")
+        if pinned := truths.pinned_note(inputs.cf_dirs):
+            info["notes"].append(pinned)
         (tmp / "index.html").write_text(render_html(sections, info, tmp / "figures"), encoding="utf-8")
         (tmp / "report.md").write_text(render_markdown(sections, info), encoding="utf-8")
         write_config(tmp / "config.toml", {"report": cfg, "inputs": {

@@ -14,6 +14,7 @@ comparison needs no second pass over the raw tables.
 
 from __future__ import annotations
 
+import json
 import math
 import re
 import tomllib
@@ -41,6 +42,25 @@ def truth_label(cf_dirs: list[str] | tuple[str, ...]) -> str:
     if len(seen) > 1:
         return "mixed"
     return "deterministic drivers" if seen.pop() else "driver noise (SUMO's default sigma)"
+
+
+def pinned_note(cf_dirs: list[str] | tuple[str, ...]) -> str:
+    """One sentence listing the randomness sources the counterfactual folders pinned (their summary.json
+    ``randomness.pinned``), per distinct list; "" when no folder records one."""
+    lists: dict[tuple[str, ...], list[str]] = {}
+    for d in cf_dirs:
+        f = Path(d) / "summary.json"
+        try:
+            pinned = json.loads(f.read_text())["randomness"]["pinned"]
+        except (OSError, ValueError, KeyError, TypeError):
+            continue
+        if isinstance(pinned, list) and pinned:
+            lists.setdefault(tuple(str(p) for p in pinned), []).append(Path(d).name)
+    if not lists:
+        return ""
+    if len(lists) == 1:
+        return "Randomness pinned in every branch (counterfactuals' summary.json): " + "; ".join(next(iter(lists))) + "."
+    return " ".join(f"Randomness pinned in {', '.join(names)}: " + "; ".join(p) + "." for p, names in lists.items())
 
 
 def read_second_truth(report_dir: str | Path) -> tuple[pd.DataFrame, pd.DataFrame, str]:

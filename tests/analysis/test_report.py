@@ -556,3 +556,22 @@ def test_report_markdown_carries_scenario_names_as_text_not_markup(tmp_path):
     build_report([sp], [cd], tmp_path / "rep", ReportConfig(bootstrap=20, gallery=1))
     md = (tmp_path / "rep" / "report.md").read_text()
     assert "&lt;img src=x onerror=alert(1)&gt;" in md and "<img" not in md
+
+
+def test_report_lists_the_pinned_randomness_sources_of_its_counterfactuals(tmp_path):
+    from analysis.truths import pinned_note
+
+    sp, cd, _ = write_synthetic(tmp_path / "in", n_scenes=20, seed=4)
+    assert pinned_note([str(cd)]) == ""  # the synthetic summary.json records none
+    summary = json.loads((cd / "summary.json").read_text())
+    summary["randomness"] = {"pinned": ["--threads 1 (a fixed update order)", "no random departure offset"]}
+    (cd / "summary.json").write_text(json.dumps(summary))
+    build_report([sp], [cd], tmp_path / "rep", FAST)
+    md = (tmp_path / "rep" / "report.md").read_text()
+    assert "Randomness pinned in every branch" in md
+    assert "--threads 1 (a fixed update order); no random departure offset." in md
+    other = tmp_path / "cf2"
+    other.mkdir()
+    (other / "summary.json").write_text(json.dumps({"randomness": {"pinned": ["--threads 1 (a fixed update order)"]}}))
+    two = pinned_note([str(cd), str(other)])
+    assert two.startswith(f"Randomness pinned in {cd.name}:") and "Randomness pinned in cf2: --threads 1" in two
