@@ -156,7 +156,9 @@ def model_vs_sim_rows(ps: pd.DataFrame, floor: float, n_boot: int, rng: st.Resam
         ok = np.isfinite(sim) & np.isfinite(p)
         sim, p, sid = sim[ok], p[ok], sid[ok]
         if not sim.size:
-            rows.append({"predictor": pred, "comparison": "every comparison", "value": Stat.na("no leave-one-out predicted")})
+            rows.append({"predictor": pred, "comparison": "every comparison", "value": Stat.na(
+                "no leave-one-out predicted (a study predicts the robustness scenarios only with a shipped "
+                "checkpoint: its own deletion effects are in the scorer tables, from attnimp score)")})
             continue
         p1 = []
         for s in np.unique(sid):

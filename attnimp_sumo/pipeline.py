@@ -277,7 +277,8 @@ def later_stages(study: Study, work: Path, train: bool = False) -> list[Stage]:
             files.append(ext / f"predict-{name}.parquet")
             stages.append(Stage(f"predict-av2 {name}", files[-1], ["predict-av2", str(export), "--checkpoint", str(ck),
                                                                    "--name", name, "--out", str(files[-1]),
-                                                                   "--no-progress"], group="predict"))
+                                                                   "--kinds", "robustness", "--no-progress"],
+                                group="predict"))
         for i, spec in enumerate(s.external):
             files.append(ext / f"external-{i}-{_slug(spec.rpartition(':')[2])}.parquet")
             stages.append(Stage(f"run-external {spec}", files[-1], ["run-external", str(export), "--model", spec,

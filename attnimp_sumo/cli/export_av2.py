@@ -49,6 +49,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--name", default=None, help="the predictor's name in the table (default: the checkpoint's stem)")
     q.add_argument("--out", required=True, metavar="FILE", help="the predictions table (.parquet)")
     q.add_argument("--threads", type=args_.positive_int, default=1, help="torch threads (default 1)")
+    q.add_argument("--kinds", default="all", metavar="K[,K...]",
+                   help="only these scenario kinds: factual, remove_noncausal, remove_causal, loo, or robustness "
+                        "(the first three: what the robustness table reads; the shipped predictors' own deletion "
+                        "effects come from `attnimp score`, so a study predicts no loo scenario with them); "
+                        "default all")
     q.add_argument("--no-progress", action="store_true", help="no progress bar")
     q.set_defaults(func=run_predict)
     register_run(sub)
@@ -71,11 +76,13 @@ def run_predict(args: argparse.Namespace) -> int:
 
     import torch
 
-    from attnimp_sumo.model.predict_av2 import predict_export
+    from attnimp_sumo.model.predict_av2 import KINDS, ROBUSTNESS_KINDS, predict_export
 
     torch.set_num_threads(args.threads)
     name = args.name or Path(args.checkpoint).stem
-    n = predict_export(args.export, args.checkpoint, args.out, name, progress=not args.no_progress)
+    kinds = {"all": KINDS, "robustness": ROBUSTNESS_KINDS}.get(args.kinds) or tuple(
+        k.strip() for k in args.kinds.split(",") if k.strip())
+    n = predict_export(args.export, args.checkpoint, args.out, name, progress=not args.no_progress, kinds=kinds)
     print(f"predict-av2: {n} scenarios predicted by {name} -> {args.out}")
     return 0
 

@@ -25,14 +25,26 @@ from attnimp_sumo.model.batch import collate
 from attnimp_sumo.model.checkpoints import load_checkpoint
 
 
-def export_scenes(export: str | Path) -> tuple[pd.DataFrame, dict]:
-    """(the export's index, {scene_id: Scene}) for every scenario of an export folder."""
+#: The scenario kinds of an export's index.parquet (docs/av2.md).
+KINDS = ("factual", "remove_noncausal", "remove_causal", "loo")
+#: What the robustness table reads: the shipped predictors' own deletion effects come from `attnimp score`.
+ROBUSTNESS_KINDS = ("factual", "remove_noncausal", "remove_causal")
+
+
+def export_scenes(export: str | Path, kinds: tuple[str, ...] = KINDS) -> tuple[pd.DataFrame, dict]:
+    """(the export's index, {scene_id: Scene}) for every scenario of an export folder whose kind is in
+    ``kinds``."""
     from attnimp_sumo.scenes.shards import load_dataset
 
     ex = Path(export)
     if not (ex / "index.parquet").is_file():
         raise ValueError(f"{ex}: not an export-av2 folder (no index.parquet)")
+    bad = [k for k in kinds if k not in KINDS]
+    if bad or not kinds:
+        raise ValueError(f"predict-av2 --kinds: unknown kind {bad[0]!r}; expected some of {', '.join(KINDS)}" if bad
+                         else f"predict-av2 --kinds: give at least one of {', '.join(KINDS)}")
     index = pd.read_parquet(ex / "index.parquet")
+    index = index[index["kind"].isin(kinds)].reset_index(drop=True)
     ds = Path(read_toml(ex / "export.toml").get("inputs", {}).get("dataset", ""))
     want = set(index["scene_id"].astype(str))
     scenes = {s.scene_id: s for s in load_dataset(ds) if s.scene_id in want}
@@ -46,12 +58,12 @@ def export_scenes(export: str | Path) -> tuple[pd.DataFrame, dict]:
 
 @torch.no_grad()
 def predict_export(export: str | Path, checkpoint: str | Path, out: str | Path, name: str, *, batch_size: int = 16,
-                   progress: bool = True) -> int:
-    """Write the predictions table of ``checkpoint`` on every scenario of ``export`` to ``out``; returns the
-    number of scenarios."""
+                   progress: bool = True, kinds: tuple[str, ...] = KINDS) -> int:
+    """Write the predictions table of ``checkpoint`` on every scenario of ``export`` whose kind is in
+    ``kinds`` to ``out``; returns the number of scenarios."""
     from tqdm import tqdm
 
-    index, scenes = export_scenes(export)
+    index, scenes = export_scenes(export, kinds)
     model = load_checkpoint(checkpoint)
     sids = index["scene_id"].astype(str).tolist()
     av2_ids = index["scenario_id"].astype(str).tolist()

@@ -219,3 +219,19 @@ def test_a_study_naming_an_external_model_without_agent_tracks_is_refused_before
     toml.write_text(STUDY.replace('"examples/constant_velocity.py:Distance"', '"no-colon"'))
     with pytest.raises(ValueError, match=r"study.external: expected module:attribute"):
         load_study(toml)
+
+
+def test_predict_av2_kinds_limits_the_scenarios_and_a_bad_kind_is_one_line(
+        exported: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    study, ex = exported
+    index = pd.read_parquet(ex / "index.parquet").set_index("scenario_id")
+    # the study predicted the shipped checkpoint on the robustness scenarios only
+    shipped = pd.read_parquet(study / "external" / "predict-lanegcn.parquet")
+    assert set(index.loc[shipped["scenario_id"].unique(), "kind"]) == {"factual", "remove_noncausal", "remove_causal"}
+    out = tmp_path / "p.parquet"
+    ck = ROOT / "attnimp_sumo" / "checkpoints" / "lanegcn.pt"
+    cli("predict-av2", ex, "--checkpoint", ck, "--out", out, "--kinds", "loo,factual", "--no-progress")
+    got = pd.read_parquet(out)
+    assert sorted(got["scenario_id"].unique()) == sorted(index.index[index["kind"].isin(["loo", "factual"])])
+    err = _one_line(capsys, "predict-av2", ex, "--checkpoint", ck, "--out", out, "--kinds", "factual,loos")
+    assert "unknown kind 'loos'" in err
