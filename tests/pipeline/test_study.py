@@ -22,6 +22,7 @@ from attnimp_sumo.pipeline import (
     PRESETS,
     SHIPPED_CHECKPOINTS,
     Study,
+    check_study,
     later_stages,
     load_study,
     plan,
@@ -414,6 +415,17 @@ def test_the_smallest_preset_plans_the_stages_it_always_planned(tmp_path: Path) 
     assert study_record(judged_only)["study"]["score_scenes"] == "judged"
     with pytest.raises(ValueError, match="study.score_scenes"):
         dataclasses.replace(study.study, score_scenes="some")
+    # robustness = true: the export and the shipped checkpoints on its robustness scenarios, with no external model
+    robust = dataclasses.replace(study, study=dataclasses.replace(study.study, robustness=True),
+                                 counterfactual=dataclasses.replace(study.counterfactual, record_agents=True))
+    argv = {st.name: st.argv for st in later_stages(robust, w, train=False)}
+    assert argv["export-av2"][:2] == ["export-av2", str(w)]
+    assert argv["predict-av2 lanegcn"][-3:] == ["--kinds", "robustness", "--no-progress"]
+    assert argv["report"][-4:] == ["--export", str(w / "export"), "--external", str(w / "external" / "predict-lanegcn.parquet")]
+    assert "export-av2" not in {st.name for st in stages} and "robustness" not in study_record(study)["study"]
+    assert "predict-av2 (lanegcn) on the factual and perturbed scenarios" in stage_plan_text(robust)
+    with pytest.raises(ValueError, match=r"study.robustness: .*record_agents = true"):
+        check_study(dataclasses.replace(robust, counterfactual=study.counterfactual))
 
 
 def test_a_supervised_scorer_is_scored_with_the_first_checkpoint_only(tmp_path: Path) -> None:

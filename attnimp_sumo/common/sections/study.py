@@ -126,6 +126,10 @@ class StudyConfig:
         (``attnimp export-av2`` into ``export/``), runs the shipped checkpoints (``attnimp predict-av2``) and each
         of these (``attnimp run-external``) on the export into ``external/``, and reports them all with
         ``--external`` (docs/av2.md). Needs ``[counterfactual] record_agents = true``.
+    robustness: export the study and predict its perturbation sets with the shipped checkpoints (``attnimp
+        export-av2``, ``attnimp predict-av2 --kinds robustness``) even with no external model, so the report
+        holds the robustness table (CausalAgents, exact) of the shipped predictors (default false; implied by
+        ``external``). Needs ``[counterfactual] record_agents = true``.
     scenario: scenario entries (``[[study.scenario]]`` tables, :class:`ScenarioEntry`): a user's own
         ``.sumocfg`` or scenario folders, each imported into the study and simulated per seed. Entry
         names are unique (the Pasubio shorthand's ``bologna-pasubio`` included), and so are their run
@@ -147,6 +151,7 @@ class StudyConfig:
     readouts: str = "report"
     score_scenes: str = "all"
     external: tuple[str, ...] = ()
+    robustness: bool = False
     shared_maps: bool = False
     scenario: tuple[ScenarioEntry, ...] = ()
 
