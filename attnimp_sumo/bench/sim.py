@@ -8,6 +8,8 @@ taken from the bare libsumo run.
 
 Runs:
   binary     the ``sumo`` binary alone (subprocess)                       - the anchor
+  binary-fcd the ``sumo`` binary writing the recorder's FCD Parquet itself (same attributes and compression):
+             SUMO's own cost of the output the recorder converts; ``fcd`` cannot be faster than this
   libsumo    libsumo stepping in Python, no queries
   fcd        the recorder, method "fcd": SUMO writes FCD Parquet, converted to vehicles.parquet
              (and the traffic lights' states polled every step into tls.parquet)
@@ -36,10 +38,11 @@ from typing import Any
 
 from attnimp_sumo.common.config import RecordConfig, SimConfig, load_section, read_config
 
-RUNS = ("binary", "libsumo", "fcd", "poll", "fcd-notls", "poll-notls", "subscribe", "naive")
+RUNS = ("binary", "binary-fcd", "libsumo", "fcd", "poll", "fcd-notls", "poll-notls", "subscribe", "naive")
 _RECORDER_RUNS = ("fcd", "poll", "fcd-notls", "poll-notls")
 _ABOUT = {
     "binary": "sumo binary (subprocess)",
+    "binary-fcd": "sumo binary writing the same FCD",
     "libsumo": "libsumo stepping, no queries",
     "fcd": "recorder: SUMO FCD parquet",
     "poll": "recorder: libsumo polling",
@@ -79,8 +82,11 @@ def _measure(kind: str, sumocfg: str, seed: int, end: float, sim: SimConfig, rec
              tmp: str) -> dict[str, float]:
     from attnimp_sumo.sim import session as simmod
 
-    if kind == "binary":
-        cmd = simmod.sumo_command(sumocfg, seed, sim, ["--end", repr(end)])
+    if kind in ("binary", "binary-fcd"):
+        from attnimp_sumo.sim.recorder import fcd_options
+
+        extra = fcd_options(Path(tmp) / "binary-fcd.parquet", rec.compression) if kind == "binary-fcd" else []
+        cmd = simmod.sumo_command(sumocfg, seed, sim, ["--end", repr(end), *extra])
         cmd[0] = simmod.sumo_binary()
         env = dict(os.environ, SUMO_HOME=str(Path(cmd[0]).parent.parent))
         r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -183,6 +189,15 @@ def _bench(args: argparse.Namespace) -> int:
         if kind in best:
             m = best[kind]
             print(f"{kind}: SUMO run {m['sim_wall']:.2f} s + conversion to vehicles.parquet {m['convert_wall']:.2f} s")
+    if "binary-fcd" in best and anchor:
+        bf = best["binary-fcd"]
+        print(f"SUMO's own FCD writing: the binary with the recorder's FCD output runs at "
+              f"{anchor['wall'] / bf['wall']:.2f}x the bare binary (wall; {anchor['cpu'] / max(bf['cpu'], 1e-9):.2f}x cpu)")
+        if "fcd" in best:
+            m = best["fcd"]
+            print(f"recorder fcd against the binary writing the same FCD: {bf['wall'] / m['wall']:.2f}x wall, "
+                  f"{bf['cpu'] / max(m['cpu'], 1e-9):.2f}x cpu (the rest: libsumo in Python, the traffic "
+                  f"lights, the conversion to vehicles.parquet)")
     for kind in ("fcd", "poll"):
         if kind in best and f"{kind}-notls" in best:
             on, off = best[kind], best[f"{kind}-notls"]
