@@ -42,6 +42,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--scenes", type=args_.positive_int, metavar="N", help="scenes per input, evenly spread over time: sampled "
                    "from a scenario folder by the rule of `attnimp simulate`, or taken from a run folder's")
     g.add_argument("--scenes-file", metavar="FILE", help="scenes.parquet/csv: scene_id, scenario, seed, t0, ego_id")
+    p.add_argument("--wave", type=args_.non_negative_int, metavar="K",
+                   help="with --scenes N on run folders: instead of N scenes spread over time, wave K of the run's "
+                        "scenes in the order of a hash of their scene id (ranks K*N to (K+1)*N-1): waves 0, 1, ... "
+                        "are disjoint, so labels grow wave by wave, each into its own --out")
     p.add_argument("--out", required=True, metavar="DIR", help="results folder (resumed when it exists)")
     p.add_argument("--seed", type=args_.seed, help="simulation seed for scenario folders (default: the scenario's)")
     p.add_argument("--end", type=float, metavar="S", help="sample scenes of scenario folders before this time [s] "
@@ -92,7 +96,8 @@ def main(args: argparse.Namespace) -> int:
 
     settings = settings_from(args)
     summary = run_batch(args.inputs, Path(args.out), settings, scenes_n=args.scenes, scenes_file=args.scenes_file,
-                        removal_sets_file=args.removal_sets, seed=args.seed, end=args.end, progress=not args.no_progress)
+                        removal_sets_file=args.removal_sets, seed=args.seed, end=args.end, progress=not args.no_progress,
+                        wave=args.wave)
     c2 = summary["control_pairs_bit_identical"]
     pl = summary["placebo_ego_changed"]
     print(f"{summary['scenes_done']}/{summary['scenes_total']} scenes, {summary['branches']} branches -> "

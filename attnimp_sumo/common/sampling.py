@@ -17,7 +17,7 @@ from ``numpy.random.default_rng([seed, round(t0 * 10)])``; one is taken if it is
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import TypeVar
 
 import numpy as np
@@ -73,3 +73,15 @@ def spread(scenes: Sequence[T], n: int | None) -> list[T]:
         return list(scenes)
     idx = np.unique(np.round(np.linspace(0, len(scenes) - 1, n)).astype(int))
     return [scenes[i] for i in idx]
+
+
+def hashed_wave(scenes: Sequence[T], n: int, wave: int, key: Callable[[T], str]) -> list[T]:
+    """Wave ``wave`` of ``n`` scenes: ``scenes`` in the order of the sha256 of their scene id (``key``), ranks
+    ``wave * n`` to ``(wave + 1) * n - 1``, returned in their given order. Waves 0, 1, ... are disjoint
+    samples of a run, so labels can grow wave by wave (``attnimp counterfactual --scenes N --wave K``)."""
+    import hashlib
+
+    ranked = sorted(range(len(scenes)), key=lambda i: hashlib.sha256(key(scenes[i]).encode()).hexdigest())
+    keep = set(ranked[wave * n:(wave + 1) * n])
+    return [x for i, x in enumerate(scenes) if i in keep]
+

@@ -76,3 +76,43 @@ def test_loo_sample_chooses_the_same_branches_in_every_chunking_and_process(grid
     assert scenes == scenes2 and len(scenes) == 4 and agents == agents2
     assert one == split
     assert 0 < len(one) < len(agents) and one <= agents  # a sample: some agents, not all
+
+
+def test_hashed_waves_are_disjoint_cover_the_run_and_keep_time_order() -> None:
+    from attnimp_sumo.common.sampling import hashed_wave
+
+    scenes = [f"cross/s1/t{t:07d}/car{t % 7}" for t in range(0, 3000, 50)]  # 60, in time order
+    waves = [hashed_wave(scenes, 25, k, str) for k in range(3)]
+    assert [len(w) for w in waves] == [25, 25, 10]
+    assert sorted(x for w in waves for x in w) == sorted(scenes)
+    assert all(w == sorted(w, key=scenes.index) for w in waves)
+    assert hashed_wave(scenes, 25, 0, str) != scenes[:25]  # a hash order, not the time order
+    assert hashed_wave(scenes, 25, 3, str) == []
+
+
+def test_counterfactual_wave_runs_disjoint_scenes_of_a_run_folder(tmp_path: Path, capsys) -> None:
+    import pandas as pd
+
+    from attnimp_sumo.cli import main
+
+    cross = ROOT / "sumo_scenarios" / "tiny" / "cross"
+    cfg = tmp_path / "cf.toml"
+    cfg.write_text("[sampling]\nwarmup = 10.0\nspacing = 5.0\negos_per_t0 = 1\n[scene]\nradius = 40.0\nmax_agents = 3\n"
+                   "[counterfactual]\nleave_one_out = false\nremove_all = false\ncontrol2 = false\n")
+    assert main(["simulate", str(cross), "--seed", "1", "--end", "60", "--out", str(tmp_path / "run"),
+                 "--config", str(cfg), "--quiet"]) == 0
+    run_scenes = set(pd.read_parquet(tmp_path / "run" / "scenes.parquet")["scene_id"])
+    got = []
+    for k in (0, 1):
+        out = tmp_path / f"w{k}"
+        assert main(["counterfactual", str(tmp_path / "run"), "--scenes", "2", "--wave", str(k), "--out", str(out),
+                     "--config", str(cfg), "--workers", "1", "--no-progress"]) == 0
+        got.append(set(pd.read_parquet(out / "counterfactuals.parquet")["scene_id"]))
+    assert len(got[0]) == len(got[1]) == 2 and not got[0] & got[1] and got[0] | got[1] <= run_scenes
+    capsys.readouterr()
+    assert main(["counterfactual", str(tmp_path / "run"), "--wave", "1", "--out", str(tmp_path / "x"),
+                 "--config", str(cfg), "--no-progress"]) == 2
+    assert "--wave K needs --scenes N" in capsys.readouterr().err
+    assert main(["counterfactual", str(cross), "--scenes", "2", "--wave", "0", "--out", str(tmp_path / "y"),
+                 "--config", str(cfg), "--no-progress"]) == 2
+    assert "--wave takes the scenes of run folders" in capsys.readouterr().err

@@ -54,12 +54,13 @@ from attnimp_sumo.sim.runner.tasks import Settings, Task, run_task, sample_task
 def run_batch(inputs: Sequence[str | Path], out: str | Path, settings: Settings, *,
               scenes_n: int | None = None, scenes_file: str | Path | None = None,
               removal_sets_file: str | Path | None = None, seed: int | None = None, end: float | None = None,
-              progress: bool = True, fault: Mapping[str, Any] | None = None) -> dict[str, Any]:
+              progress: bool = True, fault: Mapping[str, Any] | None = None, wave: int | None = None) -> dict[str, Any]:
     """Run (or resume) the counterfactuals of ``inputs`` into ``out``; returns the summary.
 
     ``inputs``: scenario folders and/or run folders. Scenes: a run folder's own, or ``scenes_file``
     (rows of each input's scenario and seed), or ``scenes_n`` sampled per scenario folder (before
-    ``end`` [s] when given, else the scenario's end; a run folder's ``scenes_n`` are spread over its own).
+    ``end`` [s] when given, else the scenario's end; a run folder's ``scenes_n`` are spread over its own, or
+    with ``wave`` K its wave K of ``scenes_n`` in hash order, :func:`common.sampling.hashed_wave`).
     ``fault`` is a test hook (see counterfactual.Fault, and tasks.WORKER_FAULTS: ``worker_exit`` kills
     the task's worker, ``worker_hang`` makes it hang until ``runner.task_timeout``).
     """
@@ -70,17 +71,20 @@ def run_batch(inputs: Sequence[str | Path], out: str | Path, settings: Settings,
         raise ValueError("no scenario or run folder given")
     if scenes_n is not None and scenes_n < 1:
         raise ValueError(f"--scenes: expected a positive count, got {scenes_n}")
+    if wave is not None and (scenes_n is None or wave < 0):
+        raise ValueError("--wave: expected a wave >= 0 together with --scenes N" if scenes_n is not None
+                         else "--wave K needs --scenes N (wave K = the run's scenes K*N to (K+1)*N-1 in hash order)")
     sources = _sources(inputs, seed, end, settings)
     file_specs = read_scenes_file(scenes_file) if scenes_file else None
     sets = read_removal_sets(removal_sets_file) if removal_sets_file else {}
     sections = {"sim": settings.sim, "horizon": settings.horizon, "scene": settings.scene,
                 "sampling": settings.sampling, "counterfactual": settings.counterfactual,
                 "runner": settings.runner,
-                "inputs": _inputs_section(sources, scenes_n, scenes_file, removal_sets_file)}
+                "inputs": _inputs_section(sources, scenes_n, scenes_file, removal_sets_file, wave)}
     with claim_out(out, sections):
         executor = make_executor(settings.runner, fresh_workers=settings.counterfactual.branching == "load")
         try:
-            specs_by_source = _scenes_of(sources, file_specs, scenes_n, settings, executor, out)
+            specs_by_source = _scenes_of(sources, file_specs, scenes_n, settings, executor, out, wave)
             all_specs = [s for v in specs_by_source for s in v]
             unknown = sorted(set(sets) - {s.scene_id for s in all_specs})
             if unknown:
@@ -110,9 +114,10 @@ def _sources(inputs: Sequence[str | Path], seed: int | None, end: float | None, 
 
 
 def _inputs_section(sources: Sequence[Source], scenes_n: int | None, scenes_file: str | Path | None,
-                    removal_sets_file: str | Path | None) -> dict[str, Any]:
-    """The ``[inputs]`` of config.toml: what the results are of (a different one refuses ``--out``)."""
-    return {
+                    removal_sets_file: str | Path | None, wave: int | None = None) -> dict[str, Any]:
+    """The ``[inputs]`` of config.toml: what the results are of (a different one refuses ``--out``); ``wave``
+    only when given, so folders made before the option resume."""
+    return ({"wave": wave} if wave is not None else {}) | {
         "paths": [s.path for s in sources], "seeds": [s.seed for s in sources], "ends": [s.end for s in sources],
         "scenes_n": scenes_n if scenes_n is not None else -1,
         "scenes_file_sha256": sha256_file(scenes_file), "removal_sets_sha256": sha256_file(removal_sets_file),
@@ -120,7 +125,7 @@ def _inputs_section(sources: Sequence[Source], scenes_n: int | None, scenes_file
 
 
 def _scenes_of(sources: Sequence[Source], file_specs: list[Any] | None, scenes_n: int | None,
-               settings: Settings, executor: Executor, out: Path) -> list[list[Any]]:
+               settings: Settings, executor: Executor, out: Path, wave: int | None = None) -> list[list[Any]]:
     """The scenes of each source: from the scenes file, the run folder, or sampled (cached in plans/)."""
     from attnimp_sumo.sim.counterfactual import SceneSpec
 
@@ -130,9 +135,15 @@ def _scenes_of(sources: Sequence[Source], file_specs: list[Any] | None, scenes_n
         if file_specs is not None:
             result[i] = [x for x in file_specs if (x.scenario, x.seed) == (s.scenario, s.seed)]
         elif s.scenes is not None:
+            from attnimp_sumo.common.sampling import hashed_wave
             from attnimp_sumo.sim.sampler import spread
 
-            result[i] = spread(sorted(s.scenes, key=lambda x: (x.t0, x.ego_id)), scenes_n)
+            ordered = sorted(s.scenes, key=lambda x: (x.t0, x.ego_id))
+            result[i] = (spread(ordered, scenes_n) if wave is None or scenes_n is None
+                         else hashed_wave(ordered, scenes_n, wave, lambda x: x.scene_id))
+        elif wave is not None:
+            raise ValueError(f"{s.path}: --wave takes the scenes of run folders (`attnimp simulate`); this is a "
+                             "scenario folder")
         elif scenes_n is None:
             raise ValueError(f"{s.path}: a scenario folder needs --scenes N or --scenes-file")
         else:
