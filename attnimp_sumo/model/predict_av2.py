@@ -24,7 +24,6 @@ from attnimp_sumo.common.files import atomic_write_bytes
 from attnimp_sumo.model.batch import collate
 from attnimp_sumo.model.checkpoints import load_checkpoint
 
-
 #: The scenario kinds of an export's index.parquet (docs/av2.md).
 KINDS = ("factual", "remove_noncausal", "remove_causal", "loo")
 #: What the robustness table reads: the shipped predictors' own deletion effects come from `attnimp score`.
