@@ -155,10 +155,7 @@ def model_vs_sim_rows(ps: pd.DataFrame, floor: float, n_boot: int, rng: st.Resam
         sid = loo["factual_scenario_id"].to_numpy(dtype=object)
         ok = np.isfinite(sim) & np.isfinite(p)
         sim, p, sid = sim[ok], p[ok], sid[ok]
-        if not sim.size:
-            rows.append({"predictor": pred, "comparison": "every comparison", "value": Stat.na(
-                "no leave-one-out predicted (a study predicts the robustness scenarios only with a shipped "
-                "checkpoint: its own deletion effects are in the scorer tables, from attnimp score)")})
+        if not sim.size:  # e.g. a study's own checkpoints (predict-av2 --kinds robustness): no row for them
             continue
         p1 = []
         for s in np.unique(sid):
@@ -187,7 +184,10 @@ def tables(ext: External, floor: float, n_boot: int, rng: st.Resampler) -> list[
     return [T.Table("robustness", "Robustness to deleted vehicles (CausalAgents, exact labels)", cols, rob,
                     empty="no predictions table among the --external files"),
             T.Table("model_vs_sim_external", "Predictors' own deletion effect against the simulation (export)",
-                    ["predictor", "comparison", "value"], mvs, empty="no predictions table among the --external files")]
+                    ["predictor", "comparison", "value"], mvs,
+                    empty="no predictor with leave-one-out predictions among the --external files (a study predicts "
+                          "only the robustness scenarios with its own checkpoints: their deletion effects are in the "
+                          "scorer tables, from attnimp score)")]
 
 
 def robustness_section(ext: External, inputs, cfg):  # noqa: ANN001, ANN201 - analysis.report types (no cycle)

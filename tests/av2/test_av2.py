@@ -146,6 +146,9 @@ def _check_report(rep: Path, predictors: set[str]) -> None:
 def test_study_toml_runs_the_example_end_to_end_export_example_report(exported: tuple[Path, Path]) -> None:
     study, _ = exported
     _check_report(study / "report", {"constant_velocity", "lanegcn"})
+    # the study's own checkpoint is predicted on the robustness scenarios only: no model-vs-sim row of its own
+    mvs = pd.read_csv(study / "report" / "tables" / "model_vs_sim_external.csv")
+    assert set(mvs["predictor"]) == {"constant_velocity"}
 
 
 def test_example_round_trip_by_hand_with_a_csv(exported: tuple[Path, Path], tmp_path: Path) -> None:

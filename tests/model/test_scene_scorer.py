@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -265,3 +266,11 @@ def test_the_loss_prefers_the_planted_order(trained) -> None:
     bad = ss.batch_loss(Fixed(-1.0), lab, [k0], -3.0, TINY)[0]
     assert float(good) < float(bad)
     del pred
+
+
+def test_a_shipped_scorer_name_resolves_to_the_packaged_checkpoint() -> None:
+    from attnimp_sumo.model.scene_scorer import load_any_scorer
+
+    scorer = load_any_scorer("supervised")  # `attnimp score --supervised supervised`
+    packaged = Path(__file__).resolve().parents[2] / "attnimp_sumo" / "checkpoints" / "supervised.pt"
+    assert scorer.name == "supervised" and Path(scorer.path).resolve() == packaged

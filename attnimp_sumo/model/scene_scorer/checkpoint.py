@@ -159,7 +159,7 @@ def load_any_scorer(path: str | Path) -> Any:
     attnimp_sumo/checkpoints/<name>.pt."""
     p = Path(path)
     if not p.exists() and "/" not in str(path):
-        shipped = Path(__file__).resolve().parent.parent / "checkpoints" / f"{str(path).removesuffix('.pt')}.pt"
+        shipped = Path(__file__).resolve().parents[2] / "checkpoints" / f"{str(path).removesuffix('.pt')}.pt"
         if shipped.is_file():
             p = shipped
     if p.is_file():
