@@ -46,10 +46,17 @@ from attnimp_sumo.sim.branching import Branch, BranchFailed, BranchTrack, Fault,
 AGREE_M = 1e-3  # [m] a pruned delta within this of the full one agrees
 
 
+#: Salts the validation sample's hash, so it is independent of every other sample drawn by a hash of the
+#: scene id (``counterfactual --wave`` orders a run's scenes by the unsalted sha256 of their ids: unsalted,
+#: wave 0 — the smallest hashes — was 45 % validated at a share of 2 %).
+VALIDATE_SALT = "prune-validate\x1f"
+
+
 def validated(scene_id: str, share: float) -> bool:
-    """Whether a scene is in the validation sample: the first 8 hex digits of the sha256 of its id, as a
-    fraction of 16**8, below ``share`` (the same scenes whatever the chunking, and on a resume)."""
-    return share > 0 and int(hashlib.sha256(scene_id.encode()).hexdigest()[:8], 16) / 16**8 < share
+    """Whether a scene is in the validation sample: the first 8 hex digits of the sha256 of the salted id,
+    as a fraction of 16**8, below ``share`` (the same scenes whatever the chunking, and on a resume)."""
+    h = hashlib.sha256((VALIDATE_SALT + scene_id).encode()).hexdigest()
+    return share > 0 and int(h[:8], 16) / 16**8 < share
 
 
 def _same(a: BranchTrack, b: BranchTrack) -> bool:

@@ -116,3 +116,14 @@ def test_counterfactual_wave_runs_disjoint_scenes_of_a_run_folder(tmp_path: Path
     assert main(["counterfactual", str(cross), "--scenes", "2", "--wave", "0", "--out", str(tmp_path / "y"),
                  "--config", str(cfg), "--no-progress"]) == 2
     assert "--wave takes the scenes of run folders" in capsys.readouterr().err
+
+
+def test_the_pruning_validation_sample_is_independent_of_the_waves() -> None:
+    from attnimp_sumo.common.sampling import hashed_wave
+    from attnimp_sumo.sim.pruning import validated
+
+    runs = [[f"grid-s{r}/s1/t{t:07d}/car{t % 11}" for t in range(600, 6000, 25)] for r in range(100)]
+    wave0 = [s for run in runs for s in hashed_wave(run, 20, 0, str)]  # the smallest unsalted hashes per run
+    assert len(wave0) == 2000
+    share = sum(validated(s, 0.02) for s in wave0) / len(wave0)
+    assert share < 0.04, share  # 2 % expected; the unsalted hash gave ~45 % here
