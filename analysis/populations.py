@@ -69,9 +69,11 @@ def column_of(metrics: dict[str, pd.DataFrame], name: str) -> str | None:
 
 def comparisons(attention: str) -> list[tuple[str, str]]:
     """The pairs (A, B) the answer compares, B - A: each model scorer against the lane rule, then
-    attention against the supervised scorer and against the model's own leave-one-out."""
+    attention against the supervised scorer and against the model's own leave-one-out, then the scene
+    scorer (``supervised_scene``) against the rule and the MLP scorer (pairs a scores file lacks are
+    left out)."""
     return [(RULE, attention), (RULE, "supervised"), (RULE, "model_loo"), ("supervised", attention),
-            ("model_loo", attention)]
+            ("model_loo", attention), (RULE, "supervised_scene"), ("supervised", "supervised_scene")]
 
 
 def paired_rows(metrics_by_kind: dict[str, dict[str, pd.DataFrame]], pops: list[tuple[str, set]],

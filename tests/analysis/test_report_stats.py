@@ -126,6 +126,10 @@ def test_paired_differences_are_means_of_per_scene_differences(synthetic):
     same = P.paired_rows({"lanegcn": {"score_rollout": m_b, "score_lane_relation": m_b}}, pops, "rollout", 100,
                          st.Resampler(0, 30.0, True))
     assert all(x["B − A"].value == 0 and x["B − A"].lo == x["B − A"].hi == 0 for x in same if x["B − A"].ok)
+    # the scene scorer, when a scores file has it, against the rule and the MLP scorer
+    both = {"score_lane_relation": m_a, "score_supervised": m_a, "score_supervised_scene": m_b}
+    got = {x["comparison"] for x in P.paired_rows({"lanegcn": both}, pops, "rollout", 50, st.Resampler(0, 30.0, True))}
+    assert {"supervised_scene − lane_relation", "supervised_scene − supervised"} <= got
 
 
 def test_the_report_leads_with_beyond_the_leader_and_refuses_an_unknown_headline_attention(synthetic, tmp_path):
