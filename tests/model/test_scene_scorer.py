@@ -274,3 +274,14 @@ def test_a_shipped_scorer_name_resolves_to_the_packaged_checkpoint() -> None:
     scorer = load_any_scorer("supervised")  # `attnimp score --supervised supervised`
     packaged = Path(__file__).resolve().parents[2] / "attnimp_sumo" / "checkpoints" / "supervised.pt"
     assert scorer.name == "supervised" and Path(scorer.path).resolve() == packaged
+
+
+def test_the_shipped_scene_scorer_loads_by_name_with_the_benchmark_scene_settings() -> None:
+    from attnimp_sumo.model.scene_scorer import load_any_scorer
+
+    scorer = load_any_scorer("scene_scorer")  # `attnimp score --supervised scene_scorer`, no training by the user
+    assert scorer.name == "supervised_scene"
+    assert scorer.meta["scene"]["horizon"] == {"history_steps": 20, "future_steps": 80}
+    assert scorer.meta["scene"]["scene"]["radius"] == 100.0
+    assert set(scorer.meta["scene"]["inputs"]) == {"tl_state", "signals", "lanes"}
+    assert scorer.meta["training"]["scenes"] == 3457
