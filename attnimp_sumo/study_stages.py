@@ -28,7 +28,9 @@ JUDGED_FILE = "judged-scenes.parquet"
 TIMES_FILE = "stage-times.json"
 #: Stage name prefixes -> the kind of work a study's CPU goes to.
 KINDS = (("simulate", "simulation"), ("counterfactual", "re-simulation"), ("score", "scoring"),
-         ("dataset", "dataset"), ("train", "training"), ("report", "report"))
+         ("dataset", "dataset"), ("train", "training"), ("report", "report"),
+         ("export-av2", "export (re-simulates the removal sets)"), ("predict-av2", "scoring"),
+         ("run-external", "scoring (external)"))
 
 
 def judged_scene_ids(run_dirs: Sequence[Path], scenes_per_run: int) -> list[str]:

@@ -57,6 +57,7 @@ def test_stage_times_keep_every_stage_and_state_the_simulation_share(tmp_path: P
     assert "score lanegcn" in table and "41.7%" in table  # 50 of 120 s
     assert "simulation + re-simulation: 58.3%" in table
     assert kind_of("counterfactual") == "re-simulation" and kind_of("judged scenes") == "other"
+    assert kind_of("export-av2").startswith("export") and kind_of("predict-av2 lanegcn") == "scoring"
 
 
 def _stand_in_python(tmp_path: Path, monkeypatch) -> None:
