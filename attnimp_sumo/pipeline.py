@@ -266,7 +266,7 @@ def later_stages(study: Study, work: Path, train: bool = False) -> list[Stage]:
                 "--dataset", str(dataset), "--config", str(cfgs["report"])]
     for sc in scores:
         rep_argv += ["--scores", str(sc)]
-    if s.external or s.robustness:  # docs/av2.md: the export, every predictor on it (shipped and external), into the report
+    if s.exports:  # docs/av2.md: the export, every predictor on it (shipped and external), into the report
         export, ext = work / "export", work / "external"
         ex_argv = ["export-av2", str(work), "--out", str(export), "--no-progress"]
         # it reads the study's counterfactuals too: it waits for the background counterfactual stage
@@ -293,7 +293,7 @@ def check_study(study: Study, train: bool = False) -> None:
     (:func:`check_scenarios`), without ``train`` every checkpoint, and the benchmark protocol's map rule
     (:func:`check_networks`). One ValueError line each."""
     check_scenarios(study)
-    if (study.study.external or study.study.robustness) and not study.counterfactual.record_agents:
+    if study.study.exports and not study.counterfactual.record_agents:
         key = "study.external" if study.study.external else "study.robustness"
         raise ValueError(f"{key}: the Argoverse 2 export needs every agent's future in every branch; add "
                          "[counterfactual] record_agents = true")
@@ -430,7 +430,7 @@ def stage_plan_text(study: Study, train: bool = False) -> str:
         *(["[plan]   export-av2: every judged scene and its perturbation sets (the removal sets re-simulated), "
            f"then predict-av2 ({', '.join(ckpts)}) on the factual and perturbed scenarios"
            + (f" and {len(s.external)} external model(s) on all of them" if s.external else "")]
-          if s.external or s.robustness else []),
+          if s.exports else []),
         "[plan]   report: when the scores and the counterfactuals are both done",
     ])
 

@@ -155,6 +155,11 @@ class StudyConfig:
     shared_maps: bool = False
     scenario: tuple[ScenarioEntry, ...] = ()
 
+    @property
+    def exports(self) -> bool:
+        """Whether the study exports itself as Argoverse 2 and predicts it (``external`` or ``robustness``)."""
+        return bool(self.external) or self.robustness
+
     def __post_init__(self) -> None:
         bad_ext = [x for x in self.external if not isinstance(x, str) or ":" not in x.strip(":")]
         if bad_ext:

@@ -139,7 +139,7 @@ def _scenes_of(sources: Sequence[Source], file_specs: list[Any] | None, scenes_n
             from attnimp_sumo.sim.sampler import spread
 
             ordered = sorted(s.scenes, key=lambda x: (x.t0, x.ego_id))
-            result[i] = (spread(ordered, scenes_n) if wave is None or scenes_n is None
+            result[i] = (spread(ordered, scenes_n) if wave is None
                          else hashed_wave(ordered, scenes_n, wave, lambda x: x.scene_id))
         elif wave is not None:
             raise ValueError(f"{s.path}: --wave takes the scenes of run folders (`attnimp simulate`); this is a "
