@@ -36,10 +36,11 @@ the shared-prefix evaluation of removal copies in :mod:`attnimp_sumo.model.share
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import weakref
 import zlib
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 import numpy as np
@@ -152,6 +153,20 @@ def _layer_arrays(rec: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndar
     return dst, src, norm, w, paper
 
 
+@contextlib.contextmanager
+def _evaluating(model: Predictor) -> Iterator[None]:
+    """The model in eval mode for the block, as it was afterwards. A model already in eval mode is left alone:
+    ``Module.eval()`` walks every submodule (about 10 ms on lanegcn, 10 % of a 40-agent leave-one-out)."""
+    was_training = model.training
+    if was_training:
+        model.eval()
+    try:
+        yield
+    finally:
+        if was_training:
+            model.train(True)
+
+
 REMOVAL_METHODS = ("shared", "masked")
 Preds = dict[tuple[int, int], tuple[np.ndarray, np.ndarray]]  # (scene, removal) -> (modes (K, F, 2), probs (K,))
 
@@ -178,21 +193,16 @@ def run_removals(model: Predictor, scenes: Sequence[Scene], max_copies: int = 25
         raise ValueError(f"every_removal: {len(every)} flags for {len(scenes)} scenes")
     preds: Preds = {}
     attn: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray | None]] = {}
-    was_training = model.training
-    model.eval()
-    try:
-        with torch.no_grad():
-            if method == "masked":
-                jobs = [(s, sc, removal_copies(sc.num_agents) if every[s] else removal_copies(sc.num_agents)[:1])
-                        for s, sc in enumerate(scenes)]
-                _masked_passes(model, jobs, max_copies, preds, attn)
-                _masked_passes(model, [(s, sc, _paper_copies(sc, attn[s][0])) for s, sc in enumerate(scenes)
-                                       if not every[s]], max_copies, preds, attn)
-            else:
-                for s, sc in enumerate(scenes):
-                    _shared_scene(model, sc, s, max_copies, preds, attn, every[s])
-    finally:
-        model.train(was_training)
+    with _evaluating(model), torch.no_grad():
+        if method == "masked":
+            jobs = [(s, sc, removal_copies(sc.num_agents) if every[s] else removal_copies(sc.num_agents)[:1])
+                    for s, sc in enumerate(scenes)]
+            _masked_passes(model, jobs, max_copies, preds, attn)
+            _masked_passes(model, [(s, sc, _paper_copies(sc, attn[s][0])) for s, sc in enumerate(scenes)
+                                   if not every[s]], max_copies, preds, attn)
+        else:
+            for s, sc in enumerate(scenes):
+                _shared_scene(model, sc, s, max_copies, preds, attn, every[s])
     views = []
     for s, sc in enumerate(scenes):
         gamma, mats, soft, gpaper = attn[s]
@@ -338,9 +348,7 @@ def saliency(model: Predictor, scenes: Sequence[Scene], probes: int = 8, seed: i
         [-1.0, 1.0], size=(probes, f, 2)).astype(np.float32) for sc in scenes]
     copies = [(s, c) for s in range(len(scenes)) for c in range(probes)]
     sq = [np.zeros(sc.num_agents) for sc in scenes]
-    was_training = model.training
-    model.eval()
-    try:
+    with _evaluating(model):
         for start in range(0, len(copies), max_copies):
             chunk = copies[start:start + max_copies]
             batch = collate([scenes[s] for s, _ in chunk])
@@ -361,8 +369,6 @@ def saliency(model: Predictor, scenes: Sequence[Scene], probes: int = 8, seed: i
             off = batch.agent_offset.numpy()
             for i, (s, _) in enumerate(chunk):
                 sq[s] += g2n[off[i]:off[i + 1]]
-    finally:
-        model.train(was_training)
     return [np.sqrt(q[1:] / probes) for q in sq]
 
 

@@ -6,7 +6,8 @@ it cannot depend on which agent is removed: ActorNet (per agent), MapNet (map on
 every edge MLP of the edge features. Here the same network is evaluated once on the scene, and for each
 removal copy only the rows whose inputs differ from the factual pass are recomputed (an "overlay" of changed
 rows on the factual features), with the linear maps applied per node before the gathers (W cat(d, q, x_j)
-= W_d d + W_q q + W_s x_j). Same numbers to float round-off (tested against rebuilt scenes; checked at run
+= W_d d + W_q q + W_s x_j). A lane block's sum is linear, so a copy's is the factual sum plus the change of
+its changed nodes only; the copies' attention edges go in cache-sized chunks. Same numbers to float round-off (tested against rebuilt scenes; checked at run
 time against the model's own factual pass, falling back to the masked batch if they ever differ).
 """
 
@@ -34,6 +35,7 @@ class _Overlay:
     base: torch.Tensor
     rowid: torch.Tensor
     rows: torch.Tensor
+    _stacked: torch.Tensor | None = dataclasses.field(default=None, repr=False, compare=False)
 
     @staticmethod
     def plain(base: torch.Tensor, copies: int) -> _Overlay:
@@ -46,9 +48,11 @@ class _Overlay:
     def gather(self, c: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """(K, n): the features of (copy c[k], index u[k])."""
         if self.rows.shape[0] == 0:
-            return self.base[u]
+            return self.base.index_select(0, u)
+        if self._stacked is None:  # base and rows in one tensor, made once per overlay (gathers repeat)
+            self._stacked = torch.cat([self.base, self.rows])
         ids = self.rowid[c, u]
-        return torch.cat([self.base, self.rows]).index_select(0, torch.where(ids >= 0, ids + self.base.shape[0], u))
+        return self._stacked.index_select(0, torch.where(ids >= 0, ids + self.base.shape[0], u))
 
     def map(self, fn: Callable[[torch.Tensor], torch.Tensor]) -> _Overlay:
         return _Overlay(fn(self.base), self.rowid, fn(self.rows) if self.rows.shape[0] else fn(self.base[:0]))
@@ -67,6 +71,13 @@ def _reaches(src_flag: torch.Tensor, dst: torch.Tensor, src: torch.Tensor, m_dst
     return hits > 0
 
 
+#: Edges per chunk of the copies' attention layers (:func:`_att_rows`, :func:`_transformer_rows`): 8192 x 64
+#: float32 = 2 MB per intermediate tensor, which stays in the CPU's cache. On a 70-agent Pasubio scene the
+#: copies' first A2A layer has ~280k edges; unchunked, each of its passes over (edges, 64) streamed 72 MB
+#: through memory: 282 ms, chunked 61 ms (lanegcn; 2,048-16,384 measured the same).
+_EDGE_CHUNK = 8192
+
+
 def _att_rows(layer: Any, xd: _Overlay, xs: _Overlay, e: Any, pd: torch.Tensor, affected: torch.Tensor,
               keep: torch.Tensor, record: list[Any] | None = None) -> _Overlay:
     """model.Att on the affected (copy, dst) rows only; edges with ``keep`` (C, E) False are absent.
@@ -74,19 +85,28 @@ def _att_rows(layer: Any, xd: _Overlay, xs: _Overlay, e: Any, pd: torch.Tensor, 
     c, i, rowid = _rows_of(affected)
     x_rows = xd.gather(c, i)
     ce, ee = (affected[:, e.dst] & keep).nonzero(as_tuple=True)
-    row = rowid[ce, e.dst[ee]]
+    row = rowid.view(-1).index_select(0, ce * rowid.shape[1] + e.dst.index_select(0, ee))
     w = layer.ctx[0].linear.weight  # (n_dst, 3 n_src): blocks for dist(edge), query(x_i), x_j
     ns = w.shape[1] // 3
     pq = _linear_gn(layer.query, x_rows) @ w[:, ns:2 * ns].T
     ps = xs.map(lambda x: x @ w[:, 2 * ns:].T)
-    pre = pd[ee] + pq[row] + ps.gather(ce, e.src[ee])
-    hid = F_relu(_gn(layer.ctx[0].norm, pre))  # (E_sel, n); the message is ctx[1](hid), ctx[1] linear
+    src = e.src.index_select(0, ee)
+
+    def hidden(lo: int, hi: int) -> torch.Tensor:  # (hi - lo, n): the edges' hidden vectors, summed in place
+        pre = pd.index_select(0, ee[lo:hi])
+        pre += pq.index_select(0, row[lo:hi])
+        pre += ps.gather(ce[lo:hi], src[lo:hi])
+        return torch.relu_(_gn(layer.ctx[0].norm, pre))  # the message is ctx[1](hid), ctx[1] linear
+
     if record is not None:
-        msg = layer.ctx[1](hid)
+        msg = layer.ctx[1](hidden(0, ee.numel()))
         record.append(SimpleNamespace(dst=e.dst[ee], src=e.src[ee], vectors=msg, weights=None))
         agg = torch.zeros(x_rows.shape[0], msg.shape[1]).index_add(0, row, msg)
     else:  # sum_j W m_ij = W sum_j m_ij: one matrix product per row instead of per edge
-        agg = layer.ctx[1](torch.zeros(x_rows.shape[0], hid.shape[1]).index_add(0, row, hid))
+        agg = torch.zeros(x_rows.shape[0], w.shape[0])
+        for lo in range(0, ee.numel(), _EDGE_CHUNK):  # chunks whose (edges, n) tensors stay in the CPU's cache
+            agg.index_add_(0, row[lo:lo + _EDGE_CHUNK], hidden(lo, lo + _EDGE_CHUNK))
+        agg = layer.ctx[1](agg)
     y = F_relu(_gn(layer.norm, layer.agt(x_rows) + agg))
     y = F_relu(_linear_gn(layer.linear, y) + x_rows)
     return _Overlay(xd.base, rowid, y)
@@ -109,31 +129,83 @@ def _transformer_rows(layer: Any, x: _Overlay, e: Any, rk: torch.Tensor, rv: tor
     xn = x.map(layer.norm1)
     q = layer.q(xn.gather(c, i))
     ce, ee = (affected[:, e.dst] & keep).nonzero(as_tuple=True)
-    row = rowid[ce, e.dst[ee]]
-    k = xn.map(layer.k).gather(ce, e.src[ee]) + rk[ee]
-    v = xn.map(layer.v).gather(ce, e.src[ee]) + rv[ee]
-    logits = (q[row].view(-1, h, d) * k.view(-1, h, d)).sum(-1) / math.sqrt(d)
-    a = scatter_softmax(logits, row, x_rows.shape[0])
-    av = (a[..., None] * v.view(-1, h, d)).reshape(-1, h * d)
-    agg = layer.o(torch.zeros(x_rows.shape[0], h * d).index_add(0, row, av))  # o is linear: o(sum) = sum(o)
-    if record is not None:
+    row = rowid.view(-1).index_select(0, ce * rowid.shape[1] + e.dst.index_select(0, ee))
+    src = e.src.index_select(0, ee)
+    pk, pv = xn.map(layer.k), xn.map(layer.v)
+
+    def keys(lo: int, hi: int) -> torch.Tensor:
+        return pk.gather(ce[lo:hi], src[lo:hi]) + rk.index_select(0, ee[lo:hi])
+
+    def values(lo: int, hi: int) -> torch.Tensor:
+        return pv.gather(ce[lo:hi], src[lo:hi]) + rv.index_select(0, ee[lo:hi])
+
+    n_e = ee.numel()
+    if record is not None:  # the factual pass: every edge's vectors are kept anyway
+        v = values(0, n_e)
+        logits = (q.index_select(0, row).view(-1, h, d) * keys(0, n_e).view(-1, h, d)).sum(-1) / math.sqrt(d)
+        a = scatter_softmax(logits, row, x_rows.shape[0])
+        av = (a[..., None] * v.view(-1, h, d)).reshape(-1, h * d)
+        agg = layer.o(torch.zeros(x_rows.shape[0], h * d).index_add(0, row, av))  # o linear: o(sum) = sum(o)
         record.append(SimpleNamespace(dst=e.dst[ee], src=e.src[ee], vectors=layer.o(av), weights=a,
                                       paper=paper_vector_norms(logits, v.view(-1, h, d), row, x_rows.shape[0])))
+    else:  # the copies: keys and values in cache-sized chunks; only the (edges, heads) logits are whole
+        logits = torch.cat([(q.index_select(0, row[lo:lo + _EDGE_CHUNK]).view(-1, h, d)
+                             * keys(lo, lo + _EDGE_CHUNK).view(-1, h, d)).sum(-1)
+                            for lo in range(0, n_e, _EDGE_CHUNK)] or [torch.zeros(0, h)]) / math.sqrt(d)
+        a = scatter_softmax(logits, row, x_rows.shape[0])
+        agg = torch.zeros(x_rows.shape[0], h * d)
+        for lo in range(0, n_e, _EDGE_CHUNK):
+            hi = lo + _EDGE_CHUNK
+            agg.index_add_(0, row[lo:hi], (a[lo:hi, :, None] * values(lo, hi).view(-1, h, d)).reshape(-1, h * d))
+        agg = layer.o(agg)
     y = x_rows + agg
     y = y + layer.ff(layer.norm2(y))
     return _Overlay(x.base, rowid, y)
 
 
 def _lane_block(conv: Any, b: int, x: _Overlay, pairs: list[tuple[str, torch.Tensor]],
-                affected: torch.Tensor) -> _Overlay:
-    """Block ``b`` of model.LaneConv on the affected (copy, node) rows only."""
+                affected: torch.Tensor, memo: Callable[[str, Callable[[], Any]], Any] | None = None) -> _Overlay:
+    """Block ``b`` of model.LaneConv on the affected (copy, node) rows only.
+
+    Its sum ``temp(u) = W_ctr x_u + sum_key sum_{(u, v) in key} W_key x_v`` is linear (no bias), so for the
+    copies it is the factual sum (``memo``'d per block) plus ``W (x_c - x_f)`` over the changed rows only:
+    the edges from unchanged nodes, most of every affected row's edges, cost nothing."""
     fuse, norm, ctr2 = conv.fuse[b], conv.norm[b], conv.ctr2[b]
     c, u, rowid = _rows_of(affected)
     x_rows = x.gather(c, u)
-    temp = fuse["ctr"](x_rows)
-    for key, e in pairs:
-        ce, ee = affected[:, e[0]].nonzero(as_tuple=True)
-        temp = temp.index_add(0, rowid[ce, e[0][ee]], x.map(fuse[key]).gather(ce, e[1][ee]))
+    flat = rowid.view(-1)
+    width = rowid.shape[1]
+    if x.rows.shape[0] == 0 or memo is None:  # the factual pass (or nothing changed): the direct sum
+        temp = fuse["ctr"](x_rows)
+        for key, e in pairs:
+            ce, ee = affected[:, e[0]].nonzero(as_tuple=True)
+            src = e[1].index_select(0, ee)
+            # fuse[key] is linear and per row: apply it to the gathered edges or every row, whichever is fewer
+            msg = (fuse[key](x.gather(ce, src)) if ee.numel() < x.base.shape[0] + x.rows.shape[0]
+                   else x.map(fuse[key]).gather(ce, src))
+            temp.index_add_(0, flat.index_select(0, ce * width + e[0].index_select(0, ee)), msg)
+    else:
+        def factual_sum() -> torch.Tensor:
+            t = fuse["ctr"](x.base)
+            for key, e in pairs:
+                t = t.index_add(0, e[0], fuse[key](x.base.index_select(0, e[1])))
+            return t
+        temp = memo(f"m2m-temp{b}", factual_sum).index_select(0, u)
+        changed = x.changed
+        _, u_prev = changed.nonzero(as_tuple=True)  # the order of x.rows (``_rows_of``)
+        delta = x.rows - x.base.index_select(0, u_prev)  # (R, n): x_c - x_f of every changed row
+        xid = x.rowid.view(-1)
+        mine = changed.view(-1).index_select(0, c * width + u)  # affected rows that changed themselves
+        if bool(mine.any()):
+            k = mine.nonzero(as_tuple=True)[0]
+            temp.index_add_(0, k, fuse["ctr"](delta.index_select(0, xid.index_select(0, c[k] * width + u[k]))))
+        for key, e in pairs:
+            ce, ee = (affected[:, e[0]] & changed[:, e[1]]).nonzero(as_tuple=True)
+            if ee.numel() == 0:
+                continue
+            src_row = xid.index_select(0, ce * width + e[1].index_select(0, ee))
+            temp.index_add_(0, flat.index_select(0, ce * width + e[0].index_select(0, ee)),
+                            fuse[key](delta.index_select(0, src_row)))
     feat = _linear_gn(ctr2, F_relu(_gn(norm, temp)))
     return _Overlay(x.base, rowid, F_relu(feat + x_rows))
 
@@ -242,7 +314,7 @@ def shared_removal_modes(model: Predictor, scene: Scene, keep: np.ndarray, recor
         aff = nodes.changed.clone()
         for _, p in pairs:
             aff |= _reaches(nodes.changed[:, p[1]], p[0], p[1], n)
-        nodes = _step(lambda xd, xs, af, kp, rec, blk=blk: _lane_block(model.m2m, blk, xd, pairs, af),
+        nodes = _step(lambda xd, xs, af, kp, rec, blk=blk: _lane_block(model.m2m, blk, xd, pairs, af, memo),
                       nodes, None, aff, torch.ones(n_c, 1, dtype=torch.bool), cache=cache)
     e = edges["m2a"]  # dst agent <- src node; a removed agent's own output is never used again
     for layer in model.m2a:

@@ -312,9 +312,15 @@ def with_signals_and_lanes(scene: Scene, seed: int) -> Scene:
                                node_tl_state=tl).validate()
 
 
+@pytest.mark.parametrize("chunk", [None, 5])
 @pytest.mark.parametrize("inputs", [(), ("tl_state", "signals", "lanes")])
 @pytest.mark.parametrize("kind", ["lanegcn", "transformer"])
-def test_shared_removal_is_exact_through_several_a2m_m2m_and_m2a_layers(kind: str, inputs) -> None:
+def test_shared_removal_is_exact_through_several_a2m_m2m_and_m2a_layers(kind: str, inputs, chunk,
+                                                                         monkeypatch) -> None:
+    if chunk:  # the copies' edges in many chunks (a real scene's dense A2A layer has ~280k of them)
+        from attnimp_sumo.model import shared_removal
+
+        monkeypatch.setattr(shared_removal, "_EDGE_CHUNK", chunk)
     cfg = dict(SMALL, m2m_blocks=2, a2m_layers=2, m2a_layers=2, a2a_layers=3, inputs=inputs)
     model = build_model(ModelConfig(a2a_kind=kind, **cfg), seed=1).eval()
     scene = with_signals_and_lanes(random_scene(7, 6), 7)
