@@ -254,7 +254,8 @@ def later_stages(study: Study, work: Path, train: bool = False) -> list[Stage]:
     for i, (name, ck) in enumerate(ckpts):
         out = work / f"scores-{name}.parquet"
         scores.append(out)
-        extra = ["--supervised", str(checkpoint_path(s.supervised))] if s.supervised and i == 0 and not train else []
+        extra = ([x for sup in s.supervised_scorers for x in ("--supervised", str(checkpoint_path(sup)))]
+                 if i == 0 and not train else [])
         if s.score_scenes == "judged":
             extra += ["--scenes-file", str(judged)]
         elif s.readouts != "all":
@@ -301,8 +302,8 @@ def check_study(study: Study, train: bool = False) -> None:
         check_scorer_names(study.study.checkpoints)
         for c in study.study.checkpoints:
             checkpoint_path(c)
-    if study.study.supervised:
-        checkpoint_path(study.study.supervised)
+    for sup in study.study.supervised_scorers:
+        checkpoint_path(sup)
     check_networks(study, train)
 
 
@@ -360,8 +361,8 @@ def check_networks(study: Study, train: bool = False) -> None:
     if study.study.shared_maps:
         return
     ckpts = [] if train else [checkpoint_path(c) for c in study.study.checkpoints]
-    if study.study.supervised and not train:
-        ckpts.append(checkpoint_path(study.study.supervised))
+    if not train:
+        ckpts += [checkpoint_path(sup) for sup in study.study.supervised_scorers]
     clashes = network_clashes(study_networks(study), ckpts)
     if clashes:
         more = f" (and {len(clashes) - 1} more)" if len(clashes) > 1 else ""
@@ -502,8 +503,8 @@ def _check_checkpoint_record(study: Study, work: Path, train: bool) -> None:
         return
     s = study.study
     files = {Path(c).stem: checkpoint_path(c) for c in s.checkpoints}
-    if s.supervised:
-        files[Path(s.supervised).stem] = checkpoint_path(s.supervised)
+    for sup in s.supervised_scorers:
+        files[Path(sup).stem] = checkpoint_path(sup)
     now = checkpoint_shas(files)
     rec = work / CHECKPOINTS_RECORD
     payload = {"attnimp_sumo": __version__, "commit": _git_commit(), "sha256": now,

@@ -440,6 +440,19 @@ def test_a_supervised_scorer_is_scored_with_the_first_checkpoint_only(tmp_path: 
     assert "--supervised" not in argv["score transformer"]
     # the record of a study without one is the record written before the option existed
     assert "supervised" not in study_record(base)["study"] and study_record(study)["study"]["supervised"] == "supervised"
+    # a list: the MLP and the scene scorer, both in the first checkpoint's score stage, in order
+    both = dataclasses.replace(study, study=dataclasses.replace(study.study, supervised=["supervised", "scene_scorer"]))
+    argv = {st.name: st.argv for st in later_stages(both, w, train=False)}
+    i = argv["score lanegcn"].index("--supervised")
+    assert argv["score lanegcn"][i:i + 4] == ["--supervised", sup, "--supervised",
+                                              str(SHIPPED_CHECKPOINTS / "scene_scorer.pt")]
+    assert "--supervised" not in argv["score transformer"]
+    assert study_record(both)["study"]["supervised"] == ["supervised", "scene_scorer"]
+    for bad in (["supervised", "supervised"], ["supervised", ""]):
+        with pytest.raises(ValueError, match="study.supervised: expected distinct non-empty names"):
+            dataclasses.replace(study.study, supervised=bad)
+    with pytest.raises(ValueError, match=r"study.supervised\[1\]: expected a string"):
+        dataclasses.replace(study.study, supervised=["supervised", 3])
 
 
 @pytest.mark.parametrize("name", ["demo", "smallest", "experiment", "experiment-pilot", "experiment-deterministic"])

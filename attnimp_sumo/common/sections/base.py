@@ -80,7 +80,8 @@ def check_value(value: Any, hint: Any, where: str) -> Any:
             try:
                 return check_value(value, a, where)
             except ValueError as e:
-                errors.append(e)
+                # a list given for "str | tuple[str, ...]" is told what is wrong inside it, not "expected a string"
+                errors.insert(0 if isinstance(value, tuple | list) and typing.get_origin(a) is tuple else len(errors), e)
         raise errors[0]
     if hint is float:
         if isinstance(value, bool) or not isinstance(value, numbers.Real):

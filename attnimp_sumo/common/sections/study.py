@@ -114,9 +114,11 @@ class StudyConfig:
         cover every scene of the study) or "judged" (only the scenes the counterfactual stage re-simulates,
         ``attnimp score --scenes-file``: a study with many runs and a few judged scenes each scores a few
         percent of its scenes; the model-side tables then cover the judged scenes).
-    supervised: a supervised importance scorer (``attnimp train-scorer``: a shipped name such as
-        "supervised", or a path; "" = none), added to the scores of the *first* checkpoint, the predictor it
-        was trained with (``attnimp score --supervised``; another predictor is refused).
+    supervised: a learned importance scorer (``attnimp train-scorer``: a shipped name such as "supervised"
+        or "scene_scorer", or a path; "" = none), or a list of them, added to the scores of the *first*
+        checkpoint (``attnimp score --supervised``, once per scorer): the MLP scorer reads that predictor's
+        features, so it must be the predictor it was trained with (another is refused); the scene scorer
+        carries its own trunk and goes with any.
     shared_maps: allow held-out (val / test) runs on a map the study's own train runs or one of its
         checkpoints was trained on (default false: such a study is refused before anything runs, naming both
         runs, ``pipeline.check_networks``; true for a user who trains and tests on other seeds or hours of
@@ -147,13 +149,20 @@ class StudyConfig:
     train_config: str = "demo"
     workers: int = 0
     bootstrap: int = 1000
-    supervised: str = ""
+    supervised: str | tuple[str, ...] = ""
     readouts: str = "report"
     score_scenes: str = "all"
     external: tuple[str, ...] = ()
     robustness: bool = False
     shared_maps: bool = False
     scenario: tuple[ScenarioEntry, ...] = ()
+
+    @property
+    def supervised_scorers(self) -> tuple[str, ...]:
+        """``supervised`` as a tuple (one name, a list, or none for "")."""
+        if isinstance(self.supervised, str):
+            return (self.supervised,) if self.supervised else ()
+        return tuple(self.supervised)
 
     @property
     def exports(self) -> bool:
@@ -170,6 +179,9 @@ class StudyConfig:
             raise ValueError("study: scenes_per_run and workers must be >= 0, bootstrap >= 10")
         if not self.checkpoints:
             raise ValueError("study.checkpoints: expected at least one checkpoint")
+        names = self.supervised_scorers
+        if any(not n for n in names) or len(set(names)) != len(names):
+            raise ValueError(f"study.supervised: expected distinct non-empty names, got {list(names)}")
         if self.score_scenes not in ("all", "judged"):
             raise ValueError(f"study.score_scenes: expected \"all\" or \"judged\", got {self.score_scenes!r}")
         if self.readouts not in ("paper", "report", "all"):
