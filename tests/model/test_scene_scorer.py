@@ -284,4 +284,4 @@ def test_the_shipped_scene_scorer_loads_by_name_with_the_benchmark_scene_setting
     assert scorer.meta["scene"]["horizon"] == {"history_steps": 20, "future_steps": 80}
     assert scorer.meta["scene"]["scene"]["radius"] == 100.0
     assert set(scorer.meta["scene"]["inputs"]) == {"tl_state", "signals", "lanes"}
-    assert scorer.meta["training"]["scenes"] == 3457
+    assert scorer.meta["training"]["scenes"] == 13832  # label waves 0-3 of the train tier (the model card)
