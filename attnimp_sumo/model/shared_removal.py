@@ -7,8 +7,9 @@ every edge MLP of the edge features. Here the same network is evaluated once on 
 removal copy only the rows whose inputs differ from the factual pass are recomputed (an "overlay" of changed
 rows on the factual features), with the linear maps applied per node before the gathers (W cat(d, q, x_j)
 = W_d d + W_q q + W_s x_j). A lane block's sum is linear, so a copy's is the factual sum plus the change of
-its changed nodes only; the copies' attention edges go in cache-sized chunks. Same numbers to float round-off (tested against rebuilt scenes; checked at run
-time against the model's own factual pass, falling back to the masked batch if they ever differ).
+its changed nodes only; the copies' attention edges go in cache-sized chunks. Same numbers to float
+round-off (tested against rebuilt scenes; checked at run time against the model's own factual pass, falling
+back to the masked batch if they ever differ).
 """
 
 from __future__ import annotations
@@ -192,9 +193,11 @@ def _lane_block(conv: Any, b: int, x: _Overlay, pairs: list[tuple[str, torch.Ten
             return t
         temp = memo(f"m2m-temp{b}", factual_sum).index_select(0, u)
         changed = x.changed
-        _, u_prev = changed.nonzero(as_tuple=True)  # the order of x.rows (``_rows_of``)
-        delta = x.rows - x.base.index_select(0, u_prev)  # (R, n): x_c - x_f of every changed row
         xid = x.rowid.view(-1)
+        c_prev, u_prev = changed.nonzero(as_tuple=True)
+        node_of_row = torch.empty(x.rows.shape[0], dtype=torch.long)
+        node_of_row[xid.index_select(0, c_prev * width + u_prev)] = u_prev  # the node of each row of x.rows
+        delta = x.rows - x.base.index_select(0, node_of_row)  # (R, n): x_c - x_f of every changed row
         mine = changed.view(-1).index_select(0, c * width + u)  # affected rows that changed themselves
         if bool(mine.any()):
             k = mine.nonzero(as_tuple=True)[0]
