@@ -162,15 +162,16 @@ def entry_stage(entry: ScenarioEntry, out: Path, label: str = "") -> Stage:
     return Stage(f"import {label}", out, argv, finish=functools.partial(set_split, out, entry.split))
 
 
-def checkpoint_path(name: str) -> Path:
+def checkpoint_path(name: str, entry: str = "study.checkpoints") -> Path:
+    """A shipped checkpoint's name or a .pt path -> its file; ``entry`` names the config entry in the error."""
     p = Path(name)
     if p.suffix == ".pt":
         if not p.is_file():
-            raise ValueError(f"{p}: checkpoint not found")
+            raise ValueError(f"{entry}: {p}: checkpoint not found")
         return p
     shipped = SHIPPED_CHECKPOINTS / f"{name}.pt"
     if not shipped.is_file():
-        raise ValueError(f"study.checkpoints: no shipped checkpoint {name!r} (expected {shipped})")
+        raise ValueError(f"{entry}: no shipped checkpoint {name!r} (expected {shipped})")
     return shipped
 
 
@@ -303,7 +304,7 @@ def check_study(study: Study, train: bool = False) -> None:
         for c in study.study.checkpoints:
             checkpoint_path(c)
     for sup in study.study.supervised_scorers:
-        checkpoint_path(sup)
+        checkpoint_path(sup, "study.supervised")
     check_networks(study, train)
 
 

@@ -453,6 +453,9 @@ def test_a_supervised_scorer_is_scored_with_the_first_checkpoint_only(tmp_path: 
             dataclasses.replace(study.study, supervised=bad)
     with pytest.raises(ValueError, match=r"study.supervised\[1\]: expected a string"):
         dataclasses.replace(study.study, supervised=["supervised", 3])
+    nosuch = dataclasses.replace(study, study=dataclasses.replace(study.study, supervised=["supervised", "nosuch"]))
+    with pytest.raises(ValueError, match="study.supervised: no shipped checkpoint 'nosuch'"):
+        check_study(nosuch)
 
 
 @pytest.mark.parametrize("name", ["demo", "smallest", "experiment", "experiment-pilot", "experiment-deterministic"])
