@@ -165,7 +165,7 @@ def _transformer_rows(layer: Any, x: _Overlay, e: Any, rk: torch.Tensor, rv: tor
 
 
 def _lane_block(conv: Any, b: int, x: _Overlay, pairs: list[tuple[str, torch.Tensor]],
-                affected: torch.Tensor, memo: Callable[[str, Callable[[], Any]], Any] | None = None) -> _Overlay:
+                affected: torch.Tensor, memo: Callable[[str, Callable[[], Any]], Any]) -> _Overlay:
     """Block ``b`` of model.LaneConv on the affected (copy, node) rows only.
 
     Its sum ``temp(u) = W_ctr x_u + sum_key sum_{(u, v) in key} W_key x_v`` is linear (no bias), so for the
@@ -176,7 +176,7 @@ def _lane_block(conv: Any, b: int, x: _Overlay, pairs: list[tuple[str, torch.Ten
     x_rows = x.gather(c, u)
     flat = rowid.view(-1)
     width = rowid.shape[1]
-    if x.rows.shape[0] == 0 or memo is None:  # the factual pass (or nothing changed): the direct sum
+    if x.rows.shape[0] == 0:  # the factual pass (or no copy changed a node): the direct sum
         temp = fuse["ctr"](x_rows)
         for key, e in pairs:
             ce, ee = affected[:, e[0]].nonzero(as_tuple=True)
